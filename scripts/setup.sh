@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Create the virtual environment and install fovden with everything it needs.
+# Idempotent: re-running only installs what is missing.
+set -euo pipefail
+VENV=${VENV:-.venv}
+PY=${PYTHON:-python3}
+
+# Mitsuba's LLVM backend needs Debian's libllvm19 (the system's older LLVM crashes it).
+if [ ! -e /usr/lib/x86_64-linux-gnu/libLLVM-19.so ] && [ ! -e /usr/lib/x86_64-linux-gnu/libLLVM-19.so.1 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing libllvm19 for Mitsuba's LLVM backend"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19) \
+      || echo "[setup] warning: libllvm19 could not be installed; Mitsuba falls back to scalar_rgb (slow)"
+  else
+    echo "[setup] note: libllvm19 missing and not root; Mitsuba falls back to scalar_rgb (slow)"
+  fi
+fi
+
+[ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+"$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+# torch 2.13.0 is the CPU build this machine installs from local disk; users with CUDA keep theirs.
+if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
+  "$VENV/bin/python" -m pip install -q "torch==2.13.0"
+fi
+"$VENV/bin/python" -m pip install -q -e ".[all]"
+touch "$VENV/.installed"
+echo "[setup] ready: $VENV"

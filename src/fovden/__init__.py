@@ -1,0 +1,2 @@
+"""fovden: foveated Monte-Carlo denoising."""
+__version__ = "0.1.0"

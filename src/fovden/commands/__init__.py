@@ -1,0 +1,1 @@
+"""One module per ``fovden`` subcommand (see :mod:`fovden.cli` for the protocol)."""

@@ -1,0 +1,118 @@
+"""Options and helpers shared by every subcommand.
+
+Conventions (issue #2):
+
+* ``--gaze X,Y|center|corner``: continuous pixel coordinates, x right, y down, origin at the
+  top-left corner of pixel (0, 0), so pixel (i, j)'s centre is (i + 0.5, j + 0.5).
+  ``center`` is (W/2, H/2), ``corner`` is (0, 0).
+* ``--json [FILE]``: JSON to FILE, or to standard output when no FILE is given.
+* ``--device cpu|cuda``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from typing import Any
+
+from ..errors import FovdenError
+
+
+class GazeSpec:
+    """A parsed ``--gaze`` value; resolve it against a frame size with :meth:`resolve`."""
+
+    def __init__(self, text: str):
+        self.text = text.strip().lower()
+        self.xy: tuple[float, float] | None = None
+        if self.text not in ("center", "centre", "corner"):
+            parts = self.text.split(",")
+            try:
+                x, y = (float(p) for p in parts)
+            except ValueError:
+                raise argparse.ArgumentTypeError(
+                    f"invalid gaze {text!r}: expected X,Y in pixels, 'center' or 'corner'"
+                ) from None
+            if not (math.isfinite(x) and math.isfinite(y)):
+                raise argparse.ArgumentTypeError(f"invalid gaze {text!r}: coordinates must be finite")
+            self.xy = (x, y)
+
+    def resolve(self, width: int, height: int) -> tuple[float, float]:
+        """Gaze in continuous pixel coordinates of a ``width`` x ``height`` frame."""
+        if self.xy is not None:
+            return self.xy
+        if self.text == "corner":
+            return (0.0, 0.0)
+        return (width / 2.0, height / 2.0)
+
+    def __repr__(self) -> str:  # pragma: no cover - debugging aid
+        return f"GazeSpec({self.text!r})"
+
+
+def add_gaze(parser: argparse.ArgumentParser, default: str | None = "center") -> None:
+    """Add ``--gaze X,Y|center|corner``."""
+    parser.add_argument(
+        "--gaze", type=GazeSpec, default=GazeSpec(default) if default else None, metavar="X,Y|center|corner",
+        help="gaze point in pixels (pixel (i,j)'s centre is (i+0.5, j+0.5)), 'center' = (W/2,H/2) "
+        "or 'corner' = (0,0)" + (f" (default: {default})" if default else ""),
+    )
+
+
+def add_json(parser: argparse.ArgumentParser) -> None:
+    """Add ``--json [FILE]`` (no FILE: standard output)."""
+    parser.add_argument(
+        "--json", nargs="?", const="-", default=None, metavar="FILE",
+        help="write the results as JSON to FILE, or to standard output without FILE",
+    )
+
+
+def add_device(parser: argparse.ArgumentParser) -> None:
+    """Add ``--device cpu|cuda`` (default: cuda when available, else cpu)."""
+    parser.add_argument("--device", choices=("cpu", "cuda"), default=None,
+                        help="compute device (default: cuda if available, else cpu)")
+
+
+def resolve_device(name: str | None):
+    """Turn a ``--device`` value into a ``torch.device``, with a clear error for missing CUDA."""
+    import torch
+
+    if name is None:
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise FovdenError("--device cuda was asked for but this PyTorch build sees no CUDA GPU; use --device cpu")
+    return torch.device(name)
+
+
+def write_json(target: str | None, payload: Any) -> None:
+    """Write ``payload`` as indented JSON to ``target`` ('-' = stdout; None = do nothing).
+
+    Files are written atomically (temporary name, then rename).
+    """
+    if target is None:
+        return
+    text = json.dumps(payload, indent=2, sort_keys=False, default=_json_default) + "\n"
+    if target == "-":
+        sys.stdout.write(text)
+        return
+    directory = os.path.dirname(os.path.abspath(target))
+    os.makedirs(directory, exist_ok=True)
+    tmp = f"{target}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, target)
+
+
+def _json_default(obj: Any) -> Any:
+    """JSON encoder for numpy scalars/arrays and tuples-of-numbers."""
+    try:
+        import numpy as np
+
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, np.ndarray):
+            return obj.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
