@@ -1,0 +1,370 @@
+"""Foveated inference: the stateful per-frame denoiser an engine or script calls.
+
+Per frame (Milef & Kalantari 2021, Sec. 2.1 and 3):
+
+1. reproject the previous *final* output by the motion vectors and test its validity
+   (:mod:`fovden.warp`); build the features and their pyramid (:mod:`fovden.model.features`);
+2. compute layer 4 (coarsest) over the whole frame; then layers 3, 2, 1 only over their
+   *computed region*: the core box of the foveation model (:meth:`FoveationLayout.core_box`,
+   widened by one pixel for the bilinear upsampling footprint, and by whatever the next
+   finer layer needs from it) plus the network's context halo
+   (:attr:`MultiScaleDenoiser.halo`), each scale fed the next coarser result over the matching
+   region. Nothing outside that region is computed at a layer;
+3. composite coarse to fine with the smoothstep weights, in the log-illumination domain,
+   upsampling each layer bilinearly, then re-modulate with the full-resolution albedo (so
+   the periphery keeps the noise-free texture detail of the G-buffer).
+
+Within the part of layer i's core box that the halo covers, every value equals the
+non-foveated run of the same network (up to float rounding): tests/test_infer.py proves it.
+
+Boxes are ``(x0, y0, x1, y1)``, half-open, in the pixels of the layer they belong to.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import torch
+import torch.nn.functional as F
+
+from .errors import FovdenError
+from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout
+from .model.features import feature_pyramid, frame_depth_scale, linear_features, compress, to_radiance
+from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
+from .pyramid import build_pyramid
+from .warp import backward_warp, validity_mask
+
+Box = tuple[int, int, int, int]
+FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
+
+
+@dataclass
+class LayerResult:
+    """One layer's own output for a frame.
+
+    Attributes:
+        scale: layer index, 1 (finest) .. 4.
+        log_illum: (1, 3, h, w) denoised log-illumination over ``box``.
+        radiance: (1, 3, h, w) the same re-modulated by the layer's downsampled albedo.
+        box: the exact (core) region of this layer that ``log_illum`` covers, layer pixels.
+        computed: the region the UNet actually ran on (box + halo, clipped), layer pixels.
+        size: ``(width, height)`` of the whole layer.
+    """
+
+    scale: int
+    log_illum: torch.Tensor
+    radiance: torch.Tensor
+    box: Box
+    computed: Box
+    size: tuple[int, int]
+
+
+@dataclass
+class DenoiseResult:
+    """Output of one :meth:`FoveatedDenoiser.__call__`.
+
+    Attributes:
+        radiance: (1, 3, H, W) denoised linear HDR radiance.
+        layers: scale -> :class:`LayerResult` (layers not computed this frame are absent).
+        layout: the frame's :class:`FoveationLayout` (None in full mode).
+        timings_ms: wall time per stage ("prepare", "layer4".."layer1", "composite", "total").
+    """
+
+    radiance: torch.Tensor
+    layers: dict[int, LayerResult]
+    layout: FoveationLayout | None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------- box helpers
+
+def box_area(box: Box | None) -> int:
+    """Pixel count of a half-open box (0 for None)."""
+    return 0 if box is None else max(0, box[2] - box[0]) * max(0, box[3] - box[1])
+
+
+def expand_box(box: Box, margin: int, size: tuple[int, int], align: int = 1) -> Box:
+    """Grow ``box`` by ``margin`` on every side, snap outward to multiples of ``align``, clip to ``size=(w, h)``."""
+    x0, y0, x1, y1 = box[0] - margin, box[1] - margin, box[2] + margin, box[3] + margin
+    x0, y0 = (x0 // align) * align, (y0 // align) * align
+    x1, y1 = -(-x1 // align) * align, -(-y1 // align) * align
+    return (max(0, x0), max(0, y0), min(size[0], x1), min(size[1], y1))
+
+
+def union_box(a: Box | None, b: Box | None) -> Box | None:
+    """Smallest box containing both (None is the empty box)."""
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+
+
+def coarser_box(box: Box, size_coarse: tuple[int, int]) -> Box:
+    """The layer-(i+1) pixels under a layer-i box: floor/ceil of half, clipped."""
+    x0, y0, x1, y1 = box
+    return (x0 // 2, y0 // 2, min(size_coarse[0], -(-x1 // 2)), min(size_coarse[1], -(-y1 // 2)))
+
+
+def crop(x: torch.Tensor, box: Box) -> torch.Tensor:
+    """``x[..., y0:y1, x0:x1]`` for an NCHW tensor."""
+    return x[..., box[1]:box[3], box[0]:box[2]]
+
+
+def sub_box(inner: Box, outer: Box) -> Box:
+    """``inner`` expressed relative to ``outer``'s origin."""
+    return (inner[0] - outer[0], inner[1] - outer[1], inner[2] - outer[0], inner[3] - outer[1])
+
+
+# ---------------------------------------------------------------------------------- denoiser
+
+class FoveatedDenoiser:
+    """Stateful foveated (or full) denoiser; create once, call once per frame.
+
+    Args:
+        weights: checkpoint path, or None for the weights shipped with the package.
+        display: the :class:`~fovden.foveation.Display` the frames are shown on.
+        device: "cpu", "cuda" or a ``torch.device``.
+        full: default mode; True runs every layer at full size (no foveation).
+        band: smoothstep fade width in frame pixels (None: the foveation model's default).
+        channels_last: run the UNets in channels-last memory format (faster on CPU and GPU).
+        half: run the UNets under fp16 autocast (CUDA only).
+
+    Example::
+
+        den = FoveatedDenoiser()
+        for frame in frames:                         # dict of (1, C, H, W) tensors
+            out = den(frame, gaze=(960.0, 540.0))    # out.radiance: (1, 3, H, W)
+        den.reset()                                  # camera cut: drop the history
+    """
+
+    def __init__(self, weights: str | Path | None = None, display: Display | None = None,
+                 device: str | torch.device = "cpu", full: bool = False, band: float | None = None,
+                 channels_last: bool = True, half: bool = False, model: MultiScaleDenoiser | None = None):
+        self.device = torch.device(device)
+        if model is None:
+            path = Path(weights) if weights is not None else default_weights_path()
+            if weights is None and not path.is_file():
+                raise FovdenError(f"no shipped weights at {path}; pass --weights FILE (see `fovden train`)")
+            model, _ = load_checkpoint(path, self.device)
+        self.model = model.to(self.device).eval()
+        self.channels_last = channels_last
+        if channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        if half and self.device.type != "cuda":
+            raise FovdenError("half precision is only supported on CUDA (--device cuda)")
+        self.half = half
+        self.display = display or Display()
+        self.full = full
+        self.band = band
+        self._state: dict[str, torch.Tensor] | None = None
+
+    # ------------------------------------------------------------------------------ public
+    def reset(self) -> None:
+        """Forget the temporal history (call on a camera cut or a new sequence)."""
+        self._state = None
+
+    def layout(self, width: int, height: int, gaze: tuple[float, float]) -> FoveationLayout:
+        """The foveation layout this denoiser uses for a frame size and gaze."""
+        return make_layout(width, height, gaze, self.display, band=self.band, n_layers=self.model.n_scales)
+
+    def regions(self, layout: FoveationLayout) -> dict[int, tuple[Box | None, Box | None]]:
+        """Per layer: ``(exact box, computed box)`` in layer pixels, or ``(None, None)`` if skipped.
+
+        The exact box is the core box widened by 1 (bilinear upsampling footprint) joined with
+        what the next finer layer reads from this one; the computed box adds the halo.
+        """
+        n, m = self.model.n_scales, self.model
+        align, halo = m.alignment, m.halo
+        out: dict[int, tuple[Box | None, Box | None]] = {}
+        need_from_finer: Box | None = None
+        for i in range(1, n + 1):
+            size = layer_size(layout.width, layout.height, i)
+            if i == n:
+                whole = (0, 0, size[0], size[1])
+                out[i] = (whole, whole)
+                break
+            core = layout.core_box(i, align=1, margin=1)
+            exact = union_box(core, need_from_finer)
+            if exact is None:
+                out[i] = (None, None)
+                need_from_finer = None
+                continue
+            exact = expand_box(exact, 0, size, align)
+            computed = expand_box(exact, halo, size, align)
+            out[i] = (exact, computed)
+            # the next coarser layer must be exact under the coarse crop this layer reads (+1 bilinear tap)
+            coarse_size = layer_size(layout.width, layout.height, i + 1)
+            need_from_finer = expand_box(coarser_box(computed, coarse_size), 1, coarse_size)
+        return out
+
+    @torch.inference_mode()
+    def __call__(self, frame: Mapping[str, torch.Tensor], gaze: tuple[float, float] | None = None,
+                 full: bool | None = None) -> DenoiseResult:
+        """Denoise one frame.
+
+        Args:
+            frame: ``color``, ``albedo``, ``normal``, ``depth``, ``motion`` tensors, each
+                (1, C, H, W) float32 (or a :class:`fovden.sequence.Frame`'s ``layers``); linear
+                HDR colour, camera-space normals, view depth, backward motion in pixels.
+            gaze: ``(x, y)`` continuous pixels; None = frame centre. Ignored in full mode.
+            full: override the denoiser's default mode for this frame.
+
+        Returns:
+            :class:`DenoiseResult`; the output also becomes the next frame's history.
+        """
+        t0 = self._clock()
+        f = self._frame_to_device(frame)
+        _, _, h, w = f["color"].shape
+        full = self.full if full is None else full
+        lin, d = self._linear_features(f)
+        timings = {"prepare": 0.0}
+        if full:
+            radiance, layers = self._run_full(lin, d, timings)
+            layout = None
+        else:
+            gx, gy = gaze if gaze is not None else (w / 2.0, h / 2.0)
+            layout = self.layout(w, h, (float(gx), float(gy)))
+            radiance, layers = self._run_foveated(lin, d, layout, timings)
+        timings["prepare"] += 0.0
+        self._state = {"radiance": radiance, "depth": f["depth"], "normal": f["normal"]}
+        timings["total"] = self._clock() - t0
+        return DenoiseResult(radiance.float(), layers, layout, timings)
+
+    # ----------------------------------------------------------------------------- internals
+    def _clock(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter() * 1000.0
+
+    def _frame_to_device(self, frame: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        out = {}
+        for name in FRAME_LAYERS:
+            if name not in frame:
+                raise FovdenError(f"frame has no '{name}' buffer (needs {', '.join(FRAME_LAYERS)})")
+            t = frame[name]
+            if t.dim() == 3:
+                t = t[None]
+            out[name] = t.to(self.device, torch.float32)
+        shape = out["color"].shape[-2:]
+        for name, t in out.items():
+            if t.shape[-2:] != shape:
+                raise FovdenError(f"frame buffer '{name}' is {tuple(t.shape[-2:])}, color is {tuple(shape)}")
+        return out
+
+    def _linear_features(self, f: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Warp history, test validity, stack linear full-resolution features (N, 10, H, W)."""
+        state = self._state
+        if state is not None and state["radiance"].shape[-2:] != f["color"].shape[-2:]:
+            state = None  # frame size changed: treat as a cut
+        if state is None:
+            history = torch.zeros_like(f["color"])
+            valid = torch.zeros_like(f["depth"])
+        else:
+            history = backward_warp(state["radiance"], f["motion"])
+            valid = validity_mask(f["motion"], f["depth"], f["normal"], state["depth"], state["normal"])
+        return linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
+                               frame_depth_scale(f["depth"]), eps=self.model.config.demod_eps)
+
+    def _prep(self, x: torch.Tensor) -> torch.Tensor:
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
+
+    def _run_scale(self, scale: int, feats: torch.Tensor, coarse: torch.Tensor | None):
+        if self.half:
+            with torch.autocast("cuda", dtype=torch.float16):
+                out = self.model.run_scale(scale, self._prep(feats), coarse)
+            return out.result.float()
+        return self.model.run_scale(scale, self._prep(feats), coarse).result
+
+    def _run_full(self, lin: torch.Tensor, d: torch.Tensor, timings: dict[str, float]):
+        t = self._clock()
+        pyr = feature_pyramid(lin, self.model.n_scales)
+        ds = build_pyramid(d, self.model.n_scales)
+        timings["prepare"] += self._clock() - t
+        layers: dict[int, LayerResult] = {}
+        coarse = None
+        for i in range(self.model.n_scales, 0, -1):
+            t = self._clock()
+            res = self._run_scale(i, pyr[i - 1], coarse)
+            timings[f"layer{i}"] = self._clock() - t
+            hh, ww = res.shape[-2:]
+            whole = (0, 0, ww, hh)
+            layers[i] = LayerResult(i, res, to_radiance(res, ds[i - 1]), whole, whole, (ww, hh))
+            coarse = res
+        t = self._clock()
+        radiance = to_radiance(layers[1].log_illum, d)
+        timings["composite"] = self._clock() - t
+        return radiance, layers
+
+    def _run_foveated(self, lin: torch.Tensor, d: torch.Tensor, layout: FoveationLayout,
+                      timings: dict[str, float]):
+        n = self.model.n_scales
+        regions = self.regions(layout)
+        t = self._clock()
+        lin_pyr = build_pyramid(lin, n)   # linear features; log-compressed per computed crop below
+        ds = build_pyramid(d, n)
+        timings["prepare"] += self._clock() - t
+
+        layers: dict[int, LayerResult] = {}
+        coarse_full: torch.Tensor | None = None   # previous (coarser) layer's result over its computed box
+        coarse_box: Box | None = None
+        for i in range(n, 0, -1):
+            exact, computed = regions[i]
+            if exact is None:
+                coarse_full, coarse_box = None, None
+                continue
+            t = self._clock()
+            feats = compress(crop(lin_pyr[i - 1], computed))
+            coarse = None
+            if i < n:
+                if coarse_full is None:
+                    raise RuntimeError(f"layer {i} needs layer {i + 1}, which was not computed")
+                size_c = layer_size(layout.width, layout.height, i + 1)
+                coarse = crop(coarse_full, sub_box(coarser_box(computed, size_c), coarse_box))
+            res = self._run_scale(i, feats, coarse)       # (1, 3, h_c, w_c) over `computed`
+            timings[f"layer{i}"] = self._clock() - t
+            log_exact = crop(res, sub_box(exact, computed))
+            layers[i] = LayerResult(i, log_exact, to_radiance(log_exact, crop(ds[i - 1], exact)), exact,
+                                    computed, layer_size(layout.width, layout.height, i))
+            coarse_full, coarse_box = res, computed
+
+        t = self._clock()
+        log_out = self._composite(layers, layout)
+        radiance = to_radiance(log_out, d)
+        timings["composite"] = self._clock() - t
+        return radiance, layers
+
+    def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout) -> torch.Tensor:
+        """Coarse-to-fine alpha blend at full resolution, region-wise (paper Sec. 2.1)."""
+        n, h, w = self.model.n_scales, layout.height, layout.width
+        out = _upsample_to(layers[n].log_illum, layer_scale(n), (h, w))     # (1, 3, H, W)
+        for i in range(n - 1, 0, -1):
+            if i not in layers:
+                continue
+            s = layer_scale(i)
+            region = layout.core_box_frame(i)        # where w_i may be nonzero, frame pixels
+            if region is None:
+                continue
+            lr = layers[i]
+            up = _upsample_to(lr.log_illum, s, None)                         # covers lr.box * s
+            x0, y0 = lr.box[0] * s, lr.box[1] * s
+            up = up[..., region[1] - y0:region[3] - y0, region[0] - x0:region[2] - x0]
+            wgt = layout.weight(i, device=out.device, box=region).to(out.dtype)
+            target = crop(out, region)
+            out[..., region[1]:region[3], region[0]:region[2]] = torch.lerp(target, up, wgt)
+        return out
+
+
+def _upsample_to(x: torch.Tensor, s: int, size: tuple[int, int] | None) -> torch.Tensor:
+    """Bilinear upsampling by integer factor ``s`` (``align_corners=False``), cropped to ``size``."""
+    if s == 1:
+        y = x
+    else:
+        y = F.interpolate(x, scale_factor=float(s), mode="bilinear", align_corners=False)
+    if size is not None:
+        y = y[..., : size[0], : size[1]]
+    return y.contiguous()

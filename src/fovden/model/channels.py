@@ -1,0 +1,69 @@
+"""The network's channel layout, declared once (style guide: OIDN's named channel lists).
+
+Every scale's UNet sees the **per-scale features** below, downsampled to its layer
+(2x2 averaging of the linear quantities, then the log compression), followed, at every
+scale but the coarsest, by the **coarse** channels: the next coarser scale's denoised
+illumination bilinearly upsampled to this scale. Names follow the EXR layer naming of
+``docs/sequence-format.md`` where a channel comes from the file.
+
+=================  ====  ===================================================================
+name               from  meaning
+=================  ====  ===================================================================
+illum.R/G/B        file  log1p(color / d): demodulated noisy illumination, d = demodulation
+                         factor (:func:`fovden.model.features.demodulation_factor`)
+normal.X/Y         file  camera-space shading normal, x and y (z is implied, facing camera)
+depth.Z            file  linear view depth / frame-wide depth scale (never per crop)
+history.R/G/B      warp  log1p(warp(previous final radiance) / d): history demodulated by the
+                         *current* frame's albedo
+history.valid      warp  1 where reprojection is valid (:func:`fovden.warp.validity_mask`),
+                         0 on disocclusions / off-screen; averaged to a fraction at coarse scales
+coarse.R/G/B       net   upsampled denoised log-illumination of scale i+1 (scales 1..N-1 only)
+=================  ====  ===================================================================
+
+Each UNet outputs ``OUTPUT_CHANNELS``: the intermediate log-illumination, the compositor
+weight (Vogels et al. 2018, Sec. 5) and the temporal blend weight (Hasselgren et al. 2020).
+"""
+
+from __future__ import annotations
+
+#: Per-scale features, in tensor order; width = len(FEATURE_CHANNELS).
+FEATURE_CHANNELS: tuple[str, ...] = (
+    "illum.R", "illum.G", "illum.B",
+    "normal.X", "normal.Y",
+    "depth.Z",
+    "history.R", "history.G", "history.B",
+    "history.valid",
+)
+#: Channels appended at scales that have a coarser scale.
+COARSE_CHANNELS: tuple[str, ...] = ("coarse.R", "coarse.G", "coarse.B")
+#: UNet outputs, in tensor order.
+OUTPUT_CHANNELS: tuple[str, ...] = (
+    "out.R", "out.G", "out.B",   # intermediate denoised log-illumination
+    "compositor.a",              # weight of the coarse scale's low frequencies (sigmoid)
+    "temporal.alpha",            # weight of the warped history (sigmoid, times history.valid)
+)
+#: Full input list of a scale that has a coarser neighbour (scale 1..N-1).
+INPUT_CHANNELS: tuple[str, ...] = FEATURE_CHANNELS + COARSE_CHANNELS
+
+
+def _slice(names: tuple[str, ...], prefix: str) -> slice:
+    """Contiguous slice of the channels in ``names`` that start with ``prefix``."""
+    idx = [i for i, n in enumerate(names) if n.startswith(prefix)]
+    return slice(idx[0], idx[-1] + 1)
+
+
+ILLUM = _slice(FEATURE_CHANNELS, "illum.")
+NORMAL = _slice(FEATURE_CHANNELS, "normal.")
+DEPTH = _slice(FEATURE_CHANNELS, "depth.")
+HISTORY = slice(_slice(FEATURE_CHANNELS, "history.R").start, _slice(FEATURE_CHANNELS, "history.B").stop)
+VALID = _slice(FEATURE_CHANNELS, "history.valid")
+#: Channels that are log-compressed after downsampling (linear illumination-like values).
+LOG_CHANNELS = (ILLUM, HISTORY)
+OUT_RGB = _slice(OUTPUT_CHANNELS, "out.")
+OUT_A = _slice(OUTPUT_CHANNELS, "compositor.a")
+OUT_ALPHA = _slice(OUTPUT_CHANNELS, "temporal.alpha")
+
+
+def input_channels(has_coarse: bool) -> tuple[str, ...]:
+    """The input channel names of one scale's UNet."""
+    return INPUT_CHANNELS if has_coarse else FEATURE_CHANNELS

@@ -1,0 +1,98 @@
+"""From a frame's buffers to the per-scale network inputs, and back to radiance.
+
+All tensors are float32 NCHW. Radiance is linear HDR; "log" quantities are
+``log1p`` of demodulated (albedo-divided) illumination, which keeps HDR values in a range
+that trains stably (as in Bako et al. 2017 / Vogels et al. 2018's diffuse log transform).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..pyramid import build_pyramid
+from . import channels as ch
+
+#: Added to the albedo before dividing (demodulation) so dark albedo does not blow up
+#: illumination; the same factor re-modulates the output, so the round trip is exact.
+DEMOD_EPS = 0.01
+
+
+def demodulation_factor(albedo: torch.Tensor, depth: torch.Tensor, eps: float = DEMOD_EPS) -> torch.Tensor:
+    """Per-pixel demodulation factor d = albedo + eps, with albedo := 1 where the ray escaped.
+
+    Args:
+        albedo: (N, 3, H, W) first-hit albedo in [0, 1] (0 where the ray escaped).
+        depth: (N, 1, H, W) view depth (0 where the ray escaped).
+
+    Returns:
+        (N, 3, H, W) factor; radiance = illumination * d.
+    """
+    escaped = depth <= 0
+    return torch.where(escaped, torch.ones_like(albedo), albedo) + eps
+
+
+def frame_depth_scale(depth: torch.Tensor) -> torch.Tensor:
+    """Depth normaliser taken from the **whole** frame: mean depth of pixels that hit.
+
+    Args:
+        depth: (N, 1, H, W) view depth of the full frame (never a crop).
+
+    Returns:
+        (N, 1, 1, 1) scale (1 where nothing was hit).
+    """
+    hit = (depth > 0).to(depth.dtype)
+    total = (depth * hit).sum(dim=(1, 2, 3), keepdim=True)
+    count = hit.sum(dim=(1, 2, 3), keepdim=True)
+    return torch.where(count > 0, total / count.clamp_min(1), torch.ones_like(total))
+
+
+def linear_features(
+    color: torch.Tensor,
+    albedo: torch.Tensor,
+    normal: torch.Tensor,
+    depth: torch.Tensor,
+    history: torch.Tensor,
+    valid: torch.Tensor,
+    depth_scale: torch.Tensor,
+    eps: float = DEMOD_EPS,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack the full-resolution features in :data:`~fovden.model.channels.FEATURE_CHANNELS` order.
+
+    Args:
+        color: (N, 3, H, W) noisy radiance (linear HDR, non-negative).
+        albedo: (N, 3, H, W); normal: (N, 3, H, W) camera space; depth: (N, 1, H, W).
+        history: (N, 3, H, W) previous final radiance already warped to this frame
+            (zeros on the first frame).
+        valid: (N, 1, H, W) reprojection validity (zeros on the first frame).
+        depth_scale: (N, 1, 1, 1) from :func:`frame_depth_scale` of the whole frame.
+
+    Returns:
+        ``(features, d)``: (N, 10, H, W) **linear** features (illumination and history
+        demodulated but not yet log-compressed), and the (N, 3, H, W) demodulation factor.
+    """
+    d = demodulation_factor(albedo, depth, eps)
+    feats = torch.cat(
+        (color / d, normal[:, 0:2], depth / depth_scale, history / d, valid), dim=1
+    )
+    return feats, d
+
+
+def compress(features: torch.Tensor) -> torch.Tensor:
+    """log1p on the illumination-like channels of a (N, 10, h, w) linear feature tensor."""
+    out = features.clone()
+    for sl in ch.LOG_CHANNELS:
+        out[:, sl] = torch.log1p(features[:, sl].clamp_min(0.0))
+    return out
+
+
+def feature_pyramid(features: torch.Tensor, n_scales: int) -> list[torch.Tensor]:
+    """Downsample the linear features to every scale, then log-compress each.
+
+    Returns ``[scale1, ..., scaleN]``, each (N, 10, ceil(H/2^(i-1)), ceil(W/2^(i-1))).
+    """
+    return [compress(level) for level in build_pyramid(features, n_scales)]
+
+
+def to_radiance(log_illum: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Invert the compression and re-modulate: expm1(log_illum) * d, clamped at 0."""
+    return torch.expm1(log_illum).clamp_min(0.0) * d

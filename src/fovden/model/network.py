@@ -1,0 +1,248 @@
+"""The multi-scale temporal denoiser (Milef & Kalantari 2021, Sec. 2) and its checkpoints.
+
+Per frame, from the coarsest scale N to the finest scale 1, scale i's UNet sees the
+features of :mod:`fovden.model.channels` at its resolution (plus the upsampled result of
+scale i+1) and predicts an intermediate log-illumination ``f``, a compositor weight ``a``
+and a temporal weight ``alpha``. The scale's result is
+
+    c = f - a * up(down(f)) + a * up(result_{i+1})        # Vogels et al. 2018, Sec. 5
+    result_i = (1 - alpha * v) * c + alpha * v * history_i   # Hasselgren et al. 2020, Sec. 4
+
+(the coarsest scale has no compositor: c = f), with ``v`` the reprojection validity
+(``history.valid``), so disoccluded pixels always reject history. The final radiance is
+scale 1's result decompressed and re-modulated by albedo. All blending happens in the
+log-illumination domain.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..errors import CheckpointError
+from ..pyramid import low_pass, upsample2x
+from . import channels as ch
+from .unet import UNet
+
+#: Format of checkpoint files; bump when the layout of the network changes incompatibly.
+CHECKPOINT_FORMAT = "fovden-weights"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class NetworkConfig:
+    """Everything needed to rebuild the network; stored in every checkpoint.
+
+    The paper gives N = 4 scales and "a small UNet" per scale, no widths. Ours are chosen
+    for CPU speed at 1080p (issue #6's targets): three levels of (16, 24, 32) channels
+    cost about 20 k multiply-adds per pixel, a tenth of OIDN's UNet, which is what makes a
+    foveated 1080p frame cheap; measured in BENCHMARKS.md.
+    """
+
+    n_scales: int = 4                      # paper: N = 4 scales, factor 2 apart
+    widths: tuple[int, ...] = (16, 24, 32)  # UNet channels per level, finest first
+    convs_per_level: int = 2               # 3x3 convolutions per UNet level
+    demod_eps: float = 0.01                # see fovden.model.features.DEMOD_EPS
+    feature_channels: tuple[str, ...] = ch.FEATURE_CHANNELS
+    coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
+    output_channels: tuple[str, ...] = ch.OUTPUT_CHANNELS
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "NetworkConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise CheckpointError(f"network config has fields this fovden does not know: {', '.join(unknown)}")
+        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**kwargs)
+
+
+@dataclass
+class ScaleOutput:
+    """One scale's outputs, all (N, C, h, w) at that scale's resolution, log-illumination domain.
+
+    Attributes:
+        result: (N, 3, h, w) denoised log-illumination after compositor and temporal blend.
+        intermediate: (N, 3, h, w) the UNet's own prediction ``f``.
+        composited: (N, 3, h, w) after the scale compositor, before the temporal blend.
+        a: (N, 1, h, w) compositor weight (zeros at the coarsest scale).
+        alpha: (N, 1, h, w) effective history weight (already multiplied by validity).
+    """
+
+    result: torch.Tensor
+    intermediate: torch.Tensor
+    composited: torch.Tensor
+    a: torch.Tensor
+    alpha: torch.Tensor
+
+
+class MultiScaleDenoiser(nn.Module):
+    """N UNets, one per scale; index 0 of :attr:`unets` is scale 1 (full resolution)."""
+
+    def __init__(self, config: NetworkConfig | None = None):
+        super().__init__()
+        self.config = config or NetworkConfig()
+        c = self.config
+        if tuple(c.feature_channels) != ch.FEATURE_CHANNELS or tuple(c.coarse_channels) != ch.COARSE_CHANNELS \
+                or tuple(c.output_channels) != ch.OUTPUT_CHANNELS:
+            raise CheckpointError("the checkpoint's channel layout differs from this fovden's "
+                                  f"(expected inputs {ch.INPUT_CHANNELS}, outputs {ch.OUTPUT_CHANNELS})")
+        self.unets = nn.ModuleList(
+            UNet(len(ch.input_channels(has_coarse=i < c.n_scales)), len(ch.OUTPUT_CHANNELS),
+                 tuple(c.widths), c.convs_per_level)
+            for i in range(1, c.n_scales + 1)
+        )
+
+    @property
+    def n_scales(self) -> int:
+        return self.config.n_scales
+
+    @property
+    def alignment(self) -> int:
+        """Crop offsets at every scale must be multiples of this (also even, for the compositor)."""
+        return max(2, self.unets[0].alignment)
+
+    @property
+    def halo(self) -> int:
+        """Context pixels, at a scale's own resolution, needed around a crop for exact results.
+
+        The UNet's receptive radius, plus 2 for the compositor's ``up(down(f))`` and 1 for
+        the bilinear upsampling of the coarse result, rounded up to :attr:`alignment`.
+        """
+        r = self.unets[0].receptive_radius + 3
+        return int(math.ceil(r / self.alignment) * self.alignment)
+
+    def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None) -> ScaleOutput:
+        """Denoise one scale on the whole layer or on a crop of it.
+
+        Args:
+            scale: 1 (finest) .. n_scales (coarsest).
+            features: (N, 10, h, w) compressed features of this scale (FEATURE_CHANNELS).
+            coarse: (N, 3, ceil(h/2), ceil(w/2)) result of scale+1 over the matching region
+                (crop offsets even), or None at the coarsest scale.
+
+        Returns:
+            :class:`ScaleOutput` at (h, w). Sizes that are not multiples of the UNet's
+            alignment are replicate-padded at the bottom/right and cropped back.
+        """
+        h, w = features.shape[-2:]
+        has_coarse = scale < self.n_scales
+        if has_coarse != (coarse is not None):
+            raise ValueError(f"scale {scale}: coarse input {'missing' if has_coarse else 'unexpected'}")
+        x = features
+        coarse_up = None
+        if has_coarse:
+            coarse_up = upsample2x(coarse, size=(h, w))          # (N, 3, h, w)
+            x = torch.cat((features, coarse_up), dim=1)           # (N, 13, h, w)
+        align = self.unets[scale - 1].alignment
+        ph, pw = (-h) % align, (-w) % align
+        if ph or pw:
+            x = F.pad(x, (0, pw, 0, ph), mode="replicate")
+        raw = self.unets[scale - 1](x)[..., :h, :w]               # (N, 5, h, w)
+        f = raw[:, ch.OUT_RGB]
+        if has_coarse:
+            a = torch.sigmoid(raw[:, ch.OUT_A])
+            composited = f - a * low_pass(f) + a * coarse_up      # Vogels et al. 2018, Sec. 5
+        else:
+            a = torch.zeros_like(raw[:, ch.OUT_A])
+            composited = f
+        alpha = torch.sigmoid(raw[:, ch.OUT_ALPHA]) * features[:, ch.VALID]
+        history = features[:, ch.HISTORY]
+        result = composited + alpha * (history - composited)      # Hasselgren et al. 2020
+        return ScaleOutput(result, f, composited, a, alpha)
+
+    def forward(self, pyramid: list[torch.Tensor]) -> list[ScaleOutput]:
+        """Run every scale at its full size (training, ``--full``).
+
+        Args:
+            pyramid: ``[scale1, ..., scaleN]`` compressed features from
+                :func:`fovden.model.features.feature_pyramid`.
+
+        Returns:
+            ``[out_scale1, ..., out_scaleN]`` (index 0 = finest).
+        """
+        outs: list[ScaleOutput | None] = [None] * self.n_scales
+        coarse = None
+        for scale in range(self.n_scales, 0, -1):
+            out = self.run_scale(scale, pyramid[scale - 1], coarse)
+            outs[scale - 1] = out
+            coarse = out.result
+        return outs  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+def save_checkpoint(path: str | os.PathLike, model: MultiScaleDenoiser, meta: dict[str, Any] | None = None,
+                    extra: dict[str, Any] | None = None) -> None:
+    """Write weights + config (+ ``meta`` record, + ``extra`` e.g. optimizer state) atomically."""
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "config": model.config.to_dict(),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "meta": meta or {},
+    }
+    if extra:
+        payload.update(extra)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Load and check a checkpoint's envelope (format, version); raise CheckpointError."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: weights file not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # corrupt / not a torch file
+        raise CheckpointError(f"{path}: not a readable fovden weights file ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a fovden weights file (no '{CHECKPOINT_FORMAT}' header)")
+    version = payload.get("format_version")
+    if version != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: weights format version {version} is not supported "
+                              f"(this fovden reads version {CHECKPOINT_VERSION})")
+    return payload
+
+
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu"
+                    ) -> tuple[MultiScaleDenoiser, dict[str, Any]]:
+    """Rebuild the network from a checkpoint alone; returns ``(model in eval mode, payload)``."""
+    payload = read_checkpoint(path)
+    try:
+        config = NetworkConfig.from_dict(payload["config"])
+        model = MultiScaleDenoiser(config)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
+    except (KeyError, TypeError) as exc:
+        raise CheckpointError(f"{path}: malformed network config ({exc})") from None
+    missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: weights do not fit the network of its config "
+                              f"(missing {len(missing)} tensors, e.g. {missing[:2]}; unexpected {unexpected[:2]})")
+    try:
+        model.load_state_dict(payload["state_dict"], strict=True)
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[1:2]
+        raise CheckpointError(f"{path}: weights do not fit the network of its config: {first}") from None
+    return model.to(device).eval(), payload
+
+
+def default_weights_path() -> Path:
+    """The weights shipped inside the package (``fovden/weights/default.pt``)."""
+    return Path(__file__).resolve().parent.parent / "weights" / "default.pt"
