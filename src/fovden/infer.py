@@ -36,7 +36,7 @@ from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_l
 from .model.features import feature_pyramid, frame_depth_scale, linear_features, compress, to_radiance
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid
-from .warp import backward_warp, validity_mask
+from .warp import reproject
 
 Box = tuple[int, int, int, int]
 FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
@@ -161,7 +161,7 @@ class FoveatedDenoiser:
         self.display = display or Display()
         self.full = full
         self.band = band
-        self._state: dict[str, torch.Tensor] | None = None
+        self._state: torch.Tensor | None = None   # (1, 7, H, W) previous [radiance, depth, normal]
 
     # ------------------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -222,7 +222,7 @@ class FoveatedDenoiser:
         _, _, h, w = f["color"].shape
         full = self.full if full is None else full
         lin, d = self._linear_features(f)
-        timings = {"prepare": 0.0}
+        timings = {"prepare": self._clock() - t0}
         if full:
             radiance, layers = self._run_full(lin, d, timings)
             layout = None
@@ -230,8 +230,8 @@ class FoveatedDenoiser:
             gx, gy = gaze if gaze is not None else (w / 2.0, h / 2.0)
             layout = self.layout(w, h, (float(gx), float(gy)))
             radiance, layers = self._run_foveated(lin, d, layout, timings)
-        timings["prepare"] += 0.0
-        self._state = {"radiance": radiance, "depth": f["depth"], "normal": f["normal"]}
+        # history for the next frame, packed for one-pass reprojection: [radiance, depth, normal]
+        self._state = torch.cat((radiance, f["depth"], f["normal"]), dim=1)
         timings["total"] = self._clock() - t0
         return DenoiseResult(radiance.float(), layers, layout, timings)
 
@@ -259,14 +259,13 @@ class FoveatedDenoiser:
     def _linear_features(self, f: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Warp history, test validity, stack linear full-resolution features (N, 10, H, W)."""
         state = self._state
-        if state is not None and state["radiance"].shape[-2:] != f["color"].shape[-2:]:
+        if state is not None and state.shape[-2:] != f["color"].shape[-2:]:
             state = None  # frame size changed: treat as a cut
         if state is None:
             history = torch.zeros_like(f["color"])
             valid = torch.zeros_like(f["depth"])
         else:
-            history = backward_warp(state["radiance"], f["motion"])
-            valid = validity_mask(f["motion"], f["depth"], f["normal"], state["depth"], state["normal"])
+            history, valid = reproject(state, f["motion"], f["depth"], f["normal"])
         return linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
                                frame_depth_scale(f["depth"]), eps=self.model.config.demod_eps)
 

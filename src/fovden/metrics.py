@@ -4,19 +4,16 @@ Every image is a float32 NCHW tensor ``(1, 3, H, W)`` (a batch ``N > 1`` is aver
 Arguments named ``*_tm`` are display-encoded sRGB in [0, 1] produced by
 :func:`fovden.tonemap.tonemap`; the others are linear scene-referred HDR radiance.
 
-=================  ===========================  ===========================================
-metric             input                        definition
-=================  ===========================  ===========================================
-:func:`relmse`     linear HDR                   ``mean((x - r)^2 / (r^2 + eps))``, eps 0.01
-:func:`psnr`       tone-mapped                  ``10 log10(1 / MSE)``, ``inf`` if identical
-:func:`ssim`       tone-mapped                  Wang et al. 2004, Gaussian 11x11, sigma 1.5
-:func:`flip`       linear HDR (tone-mapped      LDR-FLIP (Andersson et al. 2020) on our
-                   inside)                      tone map, pixels per degree from the display
-:func:`temporal_error`  linear HDR (tone-mapped  warped frame-to-frame differences against
-                   inside)                      the reference's, on valid pixels
-:func:`fovvideovdp`  linear HDR (tone-mapped    FovVideoVDP (Mantiuk et al. 2021), foveated,
-                   inside)                      SDR display photometry
-=================  ===========================  ===========================================
+* :func:`relmse` - linear HDR: ``mean((x - r)^2 / (r^2 + eps))``, eps = 0.01, per channel.
+* :func:`psnr` - tone-mapped: ``10 log10(1 / MSE)``, ``inf`` for identical images.
+* :func:`ssim` - tone-mapped: Wang et al. 2004, Gaussian window 11x11, sigma 1.5.
+* :func:`flip` - linear HDR, tone-mapped inside: LDR-FLIP (Andersson et al. 2020),
+  pixels per degree from the display.
+* :func:`temporal_error` - linear HDR, tone-mapped inside: warped frame-to-frame
+  differences against the reference's, on valid pixels.
+* :func:`fovvideovdp` - linear HDR, tone-mapped inside: FovVideoVDP (Mantiuk et al. 2021),
+  foveated at the gaze, standard SDR display photometry.
+* :func:`downsample_to_layer` - the paper's Fig. 3 per-layer downsampling.
 
 FLIP, the temporal error and FovVideoVDP all judge what a viewer would see: the tone-mapped
 sRGB frame on a standard SDR monitor. Our radiance has no absolute unit (cd/m^2), so an HDR
@@ -126,15 +123,15 @@ def ssim(x_tm: torch.Tensor, ref_tm: torch.Tensor, data_range: float = 1.0) -> f
     x = x_tm.double().reshape(n * c, 1, h, w)
     y = ref_tm.double().reshape(n * c, 1, h, w)
     g = _gaussian_window(dtype=torch.float64).to(x.device)
-    gx, gy = g.view(1, 1, 1, -1), g.view(1, 1, -1, 1)
-
-    def blur(z: torch.Tensor) -> torch.Tensor:  # separable weighted mean, 'valid' region
-        return F.conv2d(F.conv2d(z, gx), gy)
-
-    mu_x, mu_y = blur(x), blur(y)
-    var_x = blur(x * x) - mu_x**2  # Eq. 14-16 with weights w_i
-    var_y = blur(y * y) - mu_y**2
-    cov = blur(x * y) - mu_x * mu_y
+    # the five local moments of every channel in one grouped separable convolution ('valid')
+    z = torch.cat([x, y, x * x, y * y, x * y], 1).reshape(1, 5 * n * c, h, w)
+    k = z.shape[1]
+    z = F.conv2d(z, g.view(1, 1, 1, -1).expand(k, 1, 1, -1), groups=k)
+    z = F.conv2d(z, g.view(1, 1, -1, 1).expand(k, 1, -1, 1), groups=k)
+    mu_x, mu_y, e_xx, e_yy, e_xy = z.reshape(n * c, 5, h - 10, w - 10).unbind(1)
+    var_x = e_xx - mu_x**2  # Eq. 14-16 with weights w_i
+    var_y = e_yy - mu_y**2
+    cov = e_xy - mu_x * mu_y
     num = (2 * mu_x * mu_y + c1) * (2 * cov + c2)  # Eq. 13
     den = (mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2)
     return float((num / den).mean())

@@ -23,23 +23,37 @@ DEPTH_REL_TOL = 0.1
 NORMAL_COS_TOL = 0.8
 
 
+_GRID_CACHE: dict = {}
+
+
+def _pixel_centres(h: int, w: int, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cached (H, W) pixel-centre coordinates x + 0.5 and y + 0.5 (row-major)."""
+    key = (h, w, str(device), dtype)
+    if key not in _GRID_CACHE:
+        if len(_GRID_CACHE) > 8:
+            _GRID_CACHE.clear()
+        ys = torch.arange(h, device=device, dtype=dtype) + 0.5
+        xs = torch.arange(w, device=device, dtype=dtype) + 0.5
+        _GRID_CACHE[key] = (xs.view(1, w).expand(h, w), ys.view(h, 1).expand(h, w))
+    return _GRID_CACHE[key]
+
+
+def _previous_positions(motion: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Continuous previous-frame positions (N, H, W) x and y of every pixel centre."""
+    _, _, h, w = motion.shape
+    cx, cy = _pixel_centres(h, w, motion.device, motion.dtype)
+    return cx + motion[:, 0], cy + motion[:, 1]
+
+
 def _sample_grid(motion: torch.Tensor) -> torch.Tensor:
     """Normalised ``grid_sample`` grid (N, H, W, 2) for the previous-frame positions.
 
     Args:
         motion: (N, 2, H, W) backward motion in pixels.
     """
-    n, _, h, w = motion.shape
-    ys, xs = torch.meshgrid(
-        torch.arange(h, device=motion.device, dtype=motion.dtype),
-        torch.arange(w, device=motion.device, dtype=motion.dtype),
-        indexing="ij",
-    )
-    px = xs + 0.5 + motion[:, 0]  # (N, H, W) continuous x in the previous frame
-    py = ys + 0.5 + motion[:, 1]
-    gx = px * (2.0 / w) - 1.0
-    gy = py * (2.0 / h) - 1.0
-    return torch.stack((gx, gy), dim=-1)
+    _, _, h, w = motion.shape
+    px, py = _previous_positions(motion)
+    return torch.stack((px * (2.0 / w) - 1.0, py * (2.0 / h) - 1.0), dim=-1)
 
 
 def backward_warp(image: torch.Tensor, motion: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
@@ -62,16 +76,44 @@ def backward_warp(image: torch.Tensor, motion: torch.Tensor, mode: str = "biline
 
 def in_bounds_mask(motion: torch.Tensor) -> torch.Tensor:
     """(N, 1, H, W) float mask: 1 where the previous position lies inside the previous frame."""
-    n, _, h, w = motion.shape
-    ys, xs = torch.meshgrid(
-        torch.arange(h, device=motion.device, dtype=motion.dtype),
-        torch.arange(w, device=motion.device, dtype=motion.dtype),
-        indexing="ij",
-    )
-    px = xs + 0.5 + motion[:, 0]
-    py = ys + 0.5 + motion[:, 1]
+    _, _, h, w = motion.shape
+    px, py = _previous_positions(motion)
     ok = (px >= 0) & (px <= w) & (py >= 0) & (py <= h)
     return ok.unsqueeze(1).to(motion.dtype)
+
+
+def _geometry_valid(warped_depth, warped_normal, depth, normal, depth_tol, normal_cos) -> torch.Tensor:
+    """Boolean (N, 1, H, W): same surface (or sky on both sides) - see :func:`validity_mask`."""
+    escaped = depth <= 0
+    prev_escaped = warped_depth <= 0   # bilinear depth is 0 only if every tap escaped
+    # |d_prev - d| < tol * d, written without a division
+    depth_ok = (warped_depth - depth).abs() < depth_tol * depth
+    # current normals are unit length; the bilinear mix of previous normals is at most unit
+    # length, so the dot product also drops where the taps straddle a crease (rejected too)
+    cos_ok = (warped_normal * normal).sum(1, keepdim=True) > normal_cos
+    surface_ok = ~escaped & ~prev_escaped & depth_ok & cos_ok
+    return surface_ok | (escaped & prev_escaped)
+
+
+def reproject(prev: torch.Tensor, motion: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor,
+              depth_tol: float = None, normal_cos: float = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Warp a packed previous frame in one pass and test validity (the inference fast path).
+
+    Args:
+        prev: (N, C + 4, H, W) previous frame packed as ``[quantity (C), depth (1), normal (3)]``.
+        motion, depth, normal: the current frame's buffers (see :func:`validity_mask`).
+
+    Returns:
+        ``(warped quantity (N, C, H, W), valid (N, 1, H, W) float in {0, 1})``; identical to
+        :func:`backward_warp` + :func:`validity_mask`.
+    """
+    depth_tol = DEPTH_REL_TOL if depth_tol is None else depth_tol
+    normal_cos = NORMAL_COS_TOL if normal_cos is None else normal_cos
+    warped = backward_warp(prev, motion)
+    c = prev.shape[1] - 4
+    ok = _geometry_valid(warped[:, c:c + 1], warped[:, c + 1:], depth, normal, depth_tol, normal_cos)
+    valid = ok.to(depth.dtype) * in_bounds_mask(motion)
+    return warped[:, :c], valid
 
 
 def validity_mask(
@@ -103,14 +145,6 @@ def validity_mask(
     with torch.no_grad():
         warped_depth = backward_warp(prev_depth, motion)
         warped_normal = backward_warp(prev_normal, motion)
-        escaped = depth <= 0
-        # bilinear depth is exactly 0 only if all taps escaped; any mix counts as a hit-vs-miss change
-        prev_escaped = warped_depth <= 0
-        rel = (warped_depth - depth).abs() / depth.clamp_min(1e-6)
-        cos = (warped_normal * normal).sum(1, keepdim=True) / (
-            warped_normal.norm(dim=1, keepdim=True) * normal.norm(dim=1, keepdim=True)
-        ).clamp_min(1e-6)
-        surface_ok = (~escaped) & (~prev_escaped) & (rel < depth_tol) & (cos > normal_cos)
-        sky_ok = escaped & (warped_depth <= 0)
-        valid = (surface_ok | sky_ok).to(depth.dtype) * in_bounds_mask(motion)
+        ok = _geometry_valid(warped_depth, warped_normal, depth, normal, depth_tol, normal_cos)
+        valid = ok.to(depth.dtype) * in_bounds_mask(motion)
     return valid

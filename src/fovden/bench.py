@@ -1,0 +1,432 @@
+"""``fovden bench``: frame times of full vs foveated denoising, against Intel Open Image Denoise.
+
+What is timed (issue #6): one whole denoising step on in-memory tensors, as an engine would
+call it - :class:`fovden.infer.FoveatedDenoiser` ``__call__`` (warp of the history, features,
+pyramid, every UNet, compositing), without file I/O or input generation. The denoiser is
+called on consecutive frames of one synthetic sequence so the temporal (warp) path runs;
+its history is reset only between modes. OIDN (:class:`fovden.baselines.oidn.OIDNDenoiser`)
+is timed on the same frames, device and run, at qualities ``fast``, ``balanced``, ``high``.
+
+Reported per mode: the median wall time per frame after ``warmup`` frames (and the median of
+each stage of :attr:`DenoiseResult.timings_ms`), the speed-ups, the pixel-count bound on the
+speed-up (whole-layer pixels / pixels the UNets ran on, halos included) next to the bound
+without halos (:meth:`FoveationLayout.speedup_bound`), thread count and peak memory.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import resource
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from .errors import FovdenError
+from .foveation import layer_size
+from .infer import DenoiseResult, FoveatedDenoiser, box_area
+
+#: Issue #6's targets (1920x1080, this machine's CPU).
+TARGET_SPEEDUP_CENTRE = 6.0    # full / foveated, gaze at the centre (paper's worst case; paper: 4.8x)
+TARGET_SPEEDUP_CORNER = 15.0   # full / foveated, gaze at (0, 0) (paper: 7.1x)
+TARGET_OIDN_FRACTION = 0.25    # foveated time <= a quarter of OIDN "fast"
+
+OIDN_QUALITIES = ("fast", "balanced", "high")
+STAGES = ("prepare", "layer4", "layer3", "layer2", "layer1", "composite")
+
+
+@dataclass
+class BenchConfig:
+    """Settings of one benchmark run.
+
+    Attributes:
+        width, height: frame size in pixels (the issue's targets are for 1920x1080).
+        device: "cpu" or "cuda".
+        frames: timed frames per mode (the median is reported).
+        warmup: untimed frames per mode before those (allocator, caches, oneDNN kernels).
+        weights: checkpoint path; None = the shipped weights, or a randomly initialised
+            network if none are shipped (frame time does not depend on weight values).
+        threads: intra-op threads for torch and OIDN; None = library defaults.
+        oidn: also time OIDN at every quality.
+        seed: seed of the synthetic sequence and of a random network.
+    """
+
+    width: int = 1920
+    height: int = 1080
+    device: str = "cpu"
+    frames: int = 10
+    warmup: int = 2
+    weights: str | None = None
+    threads: int | None = None
+    oidn: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.width < 16 or self.height < 16:
+            raise FovdenError(f"bench frame size {self.width}x{self.height} is too small; use at least 16x16")
+        if self.frames < 1 or self.warmup < 0:
+            raise FovdenError(f"bench needs --frames >= 1 and --warmup >= 0 (got {self.frames}, {self.warmup})")
+        if self.threads is not None and self.threads < 1:
+            raise FovdenError(f"--threads must be >= 1 (got {self.threads})")
+
+
+@dataclass
+class ModeResult:
+    """Timings of one mode (a denoiser configuration) over the timed frames.
+
+    Attributes:
+        name: "full", "foveated-centre", "foveated-corner", "oidn-fast", ...
+        median_ms, min_ms, max_ms: wall time per frame (ms) over the timed frames.
+        frames: number of timed frames.
+        stages_ms: median of each ``timings_ms`` stage (fovden modes only); "other" is the
+            median of total minus the stages (work outside the named stages).
+        whole_px: sum over layers of whole-layer pixel counts (fovden modes).
+        computed_px: sum over layers of the pixels the UNets ran on (halos included).
+        core_bound: :meth:`FoveationLayout.speedup_bound` (no halos), foveated modes only.
+        peak_mem_mb: CUDA: peak allocated memory of this mode; CPU: process peak RSS so far.
+        gaze: gaze point (pixels) of a foveated mode.
+    """
+
+    name: str
+    median_ms: float
+    min_ms: float
+    max_ms: float
+    frames: int
+    stages_ms: dict[str, float] = field(default_factory=dict)
+    whole_px: int | None = None
+    computed_px: int | None = None
+    core_bound: float | None = None
+    peak_mem_mb: float | None = None
+    gaze: tuple[float, float] | None = None
+
+    @property
+    def halo_bound(self) -> float | None:
+        """Pixel-count bound on the speed-up with halos: whole / computed pixels."""
+        if self.whole_px is None or not self.computed_px:
+            return None
+        return self.whole_px / self.computed_px
+
+
+@dataclass
+class Target:
+    """One of issue #6's targets and whether this run met it."""
+
+    name: str
+    value: float
+    goal: str
+    passed: bool
+
+
+@dataclass
+class BenchResult:
+    """Everything one ``fovden bench`` run measured."""
+
+    config: BenchConfig
+    machine: dict[str, Any]
+    weights: str
+    modes: dict[str, ModeResult]
+    targets: list[Target]
+
+    def speedup(self, num: str, den: str) -> float | None:
+        """``modes[num].median_ms / modes[den].median_ms`` (None if either is missing)."""
+        a, b = self.modes.get(num), self.modes.get(den)
+        return None if a is None or b is None else a.median_ms / b.median_ms
+
+    def to_dict(self) -> dict[str, Any]:
+        modes = {}
+        for name, m in self.modes.items():
+            d = asdict(m)
+            d["halo_bound"] = m.halo_bound
+            modes[name] = d
+        return {
+            "config": asdict(self.config),
+            "machine": self.machine,
+            "weights": self.weights,
+            "modes": modes,
+            "speedups": {
+                "full_over_foveated_centre": self.speedup("full", "foveated-centre"),
+                "full_over_foveated_corner": self.speedup("full", "foveated-corner"),
+                "oidn_fast_over_foveated_centre": self.speedup("oidn-fast", "foveated-centre"),
+                "oidn_fast_over_foveated_corner": self.speedup("oidn-fast", "foveated-corner"),
+            },
+            "targets": [asdict(t) for t in self.targets],
+        }
+
+
+# ------------------------------------------------------------------------------ synthetic input
+
+def synthetic_frame(width: int, height: int, t: int, seed: int = 0,
+                    device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """Frame ``t`` of a synthetic, slowly panning sequence with realistic buffer statistics.
+
+    A textured surface (smooth sinusoidal albedo in [0.05, 0.95]) at depth 2..3, lit by a
+    smooth gradient, panning 1.5 px/frame right and 0.5 px/frame down; normals face the
+    camera with a gentle tilt; ``color`` is the lit albedo times heavy-tailed (exponential)
+    1-spp-like noise with sparse fireflies.
+
+    Returns:
+        ``color`` (1, 3, H, W) linear HDR, ``albedo`` (1, 3, H, W) in [0, 1], ``normal``
+        (1, 3, H, W) unit camera-space (OpenGL, +Z to the viewer), ``depth`` (1, 1, H, W) > 0,
+        ``motion`` (1, 2, H, W) backward motion in pixels; float32 on ``device``.
+    """
+    vx, vy = 1.5, 0.5
+    g = torch.Generator().manual_seed(seed * 100003 + t)
+    ys = torch.arange(height, dtype=torch.float32)[:, None] + 0.5 - vy * t   # surface coordinates
+    xs = torch.arange(width, dtype=torch.float32)[None, :] + 0.5 - vx * t
+    albedo = torch.stack([0.5 + 0.45 * torch.sin(xs / 23.0) * torch.cos(ys / 31.0),
+                          0.5 + 0.45 * torch.sin((xs + ys) / 41.0),
+                          0.5 + 0.45 * torch.cos(xs / 57.0 - ys / 17.0)])[None]     # (1, 3, H, W)
+    light = (1.0 + 0.8 * torch.sin(xs / 97.0) * torch.sin(ys / 71.0))[None, None]   # (1, 1, H, W)
+    noise = torch.empty(1, 3, height, width).exponential_(1.0, generator=g)
+    fireflies = (torch.rand(1, 1, height, width, generator=g) < 1e-3).float() * 50.0
+    color = albedo * light * (noise + fireflies)
+    tilt_x = 0.2 * torch.sin(xs / 61.0).expand(height, width)
+    tilt_y = 0.2 * torch.cos(ys / 43.0).expand(height, width)
+    normal = torch.nn.functional.normalize(torch.stack([tilt_x, tilt_y, torch.ones(height, width)])[None], dim=1)
+    depth = (2.5 + 0.5 * torch.sin(xs / 131.0) * torch.cos(ys / 89.0))[None, None]
+    motion = torch.empty(1, 2, height, width)
+    motion[:, 0], motion[:, 1] = -vx, -vy     # backward: the surface at p was at p - v last frame
+    frame = {"color": color, "albedo": albedo, "normal": normal, "depth": depth, "motion": motion}
+    return {k: v.to(device).contiguous() for k, v in frame.items()}
+
+
+# ---------------------------------------------------------------------------------- timing
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _peak_mem_mb(device: torch.device) -> float:
+    """CUDA: peak allocated since the last reset; CPU: process peak RSS (Linux ru_maxrss is KiB)."""
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _reset_peak(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def _time_mode(step: Callable[[dict[str, torch.Tensor]], Any], cfg: BenchConfig,
+               device: torch.device) -> list[float]:
+    """Run ``step`` on ``warmup + frames`` consecutive frames; wall ms of the timed ones.
+
+    Input generation is outside the timed region; CUDA is synchronised before and after.
+    """
+    times = []
+    for t in range(cfg.warmup + cfg.frames):
+        frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, device)
+        _sync(device)
+        t0 = time.perf_counter()
+        out = step(frame)
+        _sync(device)
+        ms = (time.perf_counter() - t0) * 1000.0
+        if t >= cfg.warmup:
+            times.append(ms)
+        del frame, out
+    return times
+
+
+def _fovden_mode(name: str, den: FoveatedDenoiser, gaze: tuple[float, float] | None, full: bool,
+                 cfg: BenchConfig, device: torch.device) -> ModeResult:
+    """Time the fovden denoiser in one mode; keep only the stats of each output (not the tensors)."""
+    den.reset()
+    _reset_peak(device)
+    stats: list[tuple[dict[str, float], int, int, float | None]] = []
+    # every layer's whole pixel count, including layers a foveated frame skips entirely
+    whole = sum(math.prod(layer_size(cfg.width, cfg.height, i)) for i in range(1, den.model.n_scales + 1))
+
+    def step(frame):
+        res: DenoiseResult = den(frame, gaze=gaze, full=full)
+        computed = sum(box_area(lr.computed) for lr in res.layers.values())
+        bound = res.layout.speedup_bound() if res.layout is not None else None
+        stats.append((dict(res.timings_ms), whole, computed, bound))
+        return None
+
+    times = _time_mode(step, cfg, device)
+    stats = stats[cfg.warmup:]
+    stages = {}
+    for s in STAGES:
+        vals = [st[0][s] for st in stats if s in st[0]]
+        if vals:
+            stages[s] = statistics.median(vals)
+    stages["other"] = statistics.median(
+        [st[0]["total"] - sum(st[0].get(s, 0.0) for s in STAGES) for st in stats])
+    stages["total"] = statistics.median([st[0]["total"] for st in stats])
+    return ModeResult(name, statistics.median(times), min(times), max(times), len(times), stages,
+                      whole_px=stats[-1][1], computed_px=stats[-1][2], core_bound=stats[-1][3],
+                      peak_mem_mb=_peak_mem_mb(device), gaze=gaze)
+
+
+def _oidn_mode(quality: str, cfg: BenchConfig, device: torch.device) -> ModeResult:
+    from .baselines.oidn import OIDNDenoiser
+
+    _reset_peak(device)
+    with OIDNDenoiser(quality=quality, device=device, num_threads=cfg.threads) as oidn:
+        times = _time_mode(lambda f: oidn(f["color"], f["albedo"], f["normal"]), cfg, device)
+    return ModeResult(f"oidn-{quality}", statistics.median(times), min(times), max(times), len(times),
+                      peak_mem_mb=_peak_mem_mb(device))
+
+
+# ---------------------------------------------------------------------------------- the run
+
+def make_denoiser(cfg: BenchConfig, device: torch.device, log: Callable[[str], None]) -> tuple[FoveatedDenoiser, str]:
+    """The denoiser to time, and a description of its weights (shipped, file, or random)."""
+    from .model import MultiScaleDenoiser
+    from .model.network import default_weights_path
+
+    if cfg.weights is not None:
+        return FoveatedDenoiser(weights=cfg.weights, device=device), str(cfg.weights)
+    path = default_weights_path()
+    if path.is_file():
+        return FoveatedDenoiser(device=device), f"shipped ({path.name})"
+    log(f"note: no shipped weights at {path}; timing a randomly initialised MultiScaleDenoiser "
+        "(frame time does not depend on weight values)")
+    torch.manual_seed(cfg.seed)
+    return FoveatedDenoiser(model=MultiScaleDenoiser(), device=device), "random init (no shipped weights)"
+
+
+def machine_info(device: torch.device) -> dict[str, Any]:
+    """CPU / GPU, core and thread counts, library versions and load average of this run."""
+    import os
+
+    info: dict[str, Any] = {
+        "cpu": _cpu_model(),
+        "logical_cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+    try:
+        import pyoidn
+
+        info["pyoidn"] = getattr(pyoidn, "__version__", "unknown")
+    except ImportError:
+        info["pyoidn"] = None
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+    return info
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def evaluate_targets(modes: dict[str, ModeResult]) -> list[Target]:
+    """Issue #6's three speed targets, for the modes that were measured."""
+    out = []
+    full, cen, cor, fast = (modes.get(k) for k in ("full", "foveated-centre", "foveated-corner", "oidn-fast"))
+    if full and cen:
+        v = full.median_ms / cen.median_ms
+        out.append(Target("speedup full/foveated, gaze centre", v, f">= {TARGET_SPEEDUP_CENTRE:g}x",
+                          v >= TARGET_SPEEDUP_CENTRE))
+    if full and cor:
+        v = full.median_ms / cor.median_ms
+        out.append(Target("speedup full/foveated, gaze corner", v, f">= {TARGET_SPEEDUP_CORNER:g}x",
+                          v >= TARGET_SPEEDUP_CORNER))
+    if fast and cen:
+        v = cen.median_ms / fast.median_ms
+        out.append(Target("foveated (centre) / OIDN fast time", v, f"<= {TARGET_OIDN_FRACTION:g}",
+                          v <= TARGET_OIDN_FRACTION))
+    return out
+
+
+def run_bench(cfg: BenchConfig, log: Callable[[str], None] = print) -> BenchResult:
+    """Time full, foveated (gaze centre and corner) and OIDN (fast/balanced/high) on one device.
+
+    Args:
+        cfg: the run's settings.
+        log: progress lines (one per mode).
+
+    Returns:
+        :class:`BenchResult`; nothing is written.
+    """
+    device = torch.device(cfg.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise FovdenError("bench --device cuda was asked for but this PyTorch build sees no CUDA GPU")
+    threads_before = torch.get_num_threads()
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _run_modes(cfg, device, log)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None]) -> BenchResult:
+    machine = machine_info(device)            # load average before the run
+    den, weights = make_denoiser(cfg, device, log)
+    w, h = cfg.width, cfg.height
+    plan = [("full", None, True), ("foveated-centre", (w / 2.0, h / 2.0), False),
+            ("foveated-corner", (0.0, 0.0), False)]
+    modes: dict[str, ModeResult] = {}
+    for name, gaze, full in plan:
+        log(f"timing {name} at {w}x{h} ({cfg.warmup} warm-up + {cfg.frames} frames)")
+        modes[name] = _fovden_mode(name, den, gaze, full, cfg, device)
+        log(f"  median {modes[name].median_ms:.1f} ms")
+    if cfg.oidn:
+        for q in OIDN_QUALITIES:
+            log(f"timing oidn-{q}")
+            modes[f"oidn-{q}"] = _oidn_mode(q, cfg, device)
+            log(f"  median {modes[f'oidn-{q}'].median_ms:.1f} ms")
+    machine["load_average_after"] = machine_info(device)["load_average"]
+    return BenchResult(cfg, machine, weights, modes, evaluate_targets(modes))
+
+
+# ---------------------------------------------------------------------------------- report
+
+def _load(avg: list[float] | None) -> str:
+    return "n/a" if avg is None else "/".join(f"{v:.2f}" for v in avg)
+
+
+def format_report(res: BenchResult) -> str:
+    """Markdown tables: frame times, per-stage shares, bounds, targets."""
+    m, cfg = res.modes, res.config
+    lines = [f"fovden bench: {cfg.width}x{cfg.height} on {cfg.device} ({res.machine['cpu']}"
+             + (f", {res.machine['gpu']}" if "gpu" in res.machine else "")
+             + f"), torch {res.machine['torch']}, {res.machine['torch_threads']} threads, "
+             f"weights: {res.weights}; median of {cfg.frames} frames after {cfg.warmup} warm-up; "
+             f"load average (1/5/15 min) before {_load(res.machine.get('load_average'))}, "
+             f"after {_load(res.machine.get('load_average_after'))}", ""]
+    lines += ["| mode | median ms | min ms | max ms | speed-up vs full | vs OIDN fast | "
+              "pixel bound (halos) | pixel bound (no halos) | peak mem MB |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    full, fast = m.get("full"), m.get("oidn-fast")
+    for r in m.values():
+        sp = f"{full.median_ms / r.median_ms:.2f}x" if full else "-"
+        vo = f"{fast.median_ms / r.median_ms:.2f}x" if fast else "-"
+        hb = f"{r.halo_bound:.2f}x" if r.halo_bound is not None else "-"
+        cb = f"{r.core_bound:.2f}x" if r.core_bound is not None else "-"
+        mem = f"{r.peak_mem_mb:.0f}" if r.peak_mem_mb is not None else "-"
+        lines.append(f"| {r.name} | {r.median_ms:.1f} | {r.min_ms:.1f} | {r.max_ms:.1f} | {sp} | {vo} | "
+                     f"{hb} | {cb} | {mem} |")
+    stage_modes = [r for r in m.values() if r.stages_ms]
+    if stage_modes:
+        cols = list(STAGES) + ["other"]
+        lines += ["", "Median ms per stage (share of the denoiser's total); 'other' = total - named stages "
+                  "(history warp, validity, full-resolution features):", "",
+                  "| mode | " + " | ".join(cols) + " | total |", "|---|" + "---:|" * (len(cols) + 1)]
+        for r in stage_modes:
+            tot = r.stages_ms["total"]
+            cells = [f"{r.stages_ms[c]:.1f} ({100 * r.stages_ms[c] / tot:.0f}%)" if c in r.stages_ms else "-"
+                     for c in cols]
+            lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {tot:.1f} |")
+    if res.targets:
+        lines += ["", "| target (issue #6) | measured | goal | result |", "|---|---:|---|---|"]
+        for t in res.targets:
+            val = f"{t.value:.2f}x" if "speedup" in t.name else f"{t.value:.3f}"
+            lines.append(f"| {t.name} | {val} | {t.goal} | {'PASS' if t.passed else 'MISS'} |")
+    return "\n".join(lines)

@@ -1,0 +1,37 @@
+"""``fovden bench``: median frame times of full vs foveated fovden and Intel Open Image Denoise."""
+
+from __future__ import annotations
+
+from . import common
+
+HELP = "time full vs foveated denoising (gaze centre/corner) against OIDN fast/balanced/high"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--width", type=int, default=1920, help="frame width in pixels (default: 1920)")
+    p.add_argument("--height", type=int, default=1080, help="frame height in pixels (default: 1080)")
+    common.add_device(p)
+    p.add_argument("--frames", type=int, default=10, help="timed frames per mode; the median is reported "
+                   "(default: 10)")
+    p.add_argument("--warmup", type=int, default=2, help="untimed warm-up frames per mode (default: 2)")
+    p.add_argument("--weights", metavar="FILE", help="checkpoint (default: the shipped weights, or a "
+                   "randomly initialised network when none are shipped)")
+    p.add_argument("--threads", type=int, default=None, help="intra-op threads for torch and OIDN "
+                   "(default: library defaults)")
+    p.add_argument("--no-oidn", action="store_true", help="skip the OIDN baselines")
+    common.add_json(p)
+
+
+def run(args) -> int:
+    from ..bench import BenchConfig, format_report, run_bench
+
+    device = common.resolve_device(args.device)
+    cfg = BenchConfig(width=args.width, height=args.height, device=device.type, frames=args.frames,
+                      warmup=args.warmup, weights=args.weights, threads=args.threads, oidn=not args.no_oidn)
+    quiet = args.json == "-"
+    result = run_bench(cfg, log=(lambda *a: None) if quiet else print)
+    if not quiet:
+        print()
+        print(format_report(result))
+    common.write_json(args.json, result.to_dict())
+    return 0

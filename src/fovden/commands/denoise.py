@@ -1,0 +1,53 @@
+"""``fovden denoise SEQ_DIR --out OUT_DIR``: denoise a sequence, foveated around a gaze or full."""
+
+from __future__ import annotations
+
+from . import common
+
+HELP = "denoise a sequence (foveated around the gaze, or --full) and write EXR/PNG/video outputs"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("seq_dir", metavar="SEQ_DIR", help="input sequence folder (sequence.json + frames)")
+    p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder (never the input)")
+    common.add_gaze(p, default=None)
+    p.add_argument("--gaze-file", metavar="FILE", help="per-frame gaze CSV (header frame,x,y; pixels); "
+                   "overrides the sequence's gaze.csv")
+    p.add_argument("--full", action="store_true", help="no foveation: every layer at full size")
+    p.add_argument("--weights", metavar="FILE", help="checkpoint (default: the shipped weights)")
+    common.add_device(p)
+    p.add_argument("--band", type=float, default=None, help="smoothstep fade width in frame pixels "
+                   "(default: a quarter of each layer radius)")
+    p.add_argument("--png", action="store_true", help="also write tone-mapped sRGB PNGs")
+    p.add_argument("--video", metavar="FILE.mp4", help="write an MP4 of the output")
+    p.add_argument("--no-overlay", action="store_true", help="video without gaze marker / layer outlines")
+    p.add_argument("--save-layers", action="store_true", help="write every layer's own output to layer{1..4}/")
+    p.add_argument("--half", action="store_true", help="fp16 UNets (CUDA only)")
+    common.add_json(p)
+
+
+def run(args) -> int:
+    from ..denoise import denoise_sequence
+    from ..infer import FoveatedDenoiser
+
+    device = common.resolve_device(args.device)
+    den = FoveatedDenoiser(weights=args.weights, device=device, full=args.full, band=args.band, half=args.half)
+    gaze_xy = None
+    if args.gaze is not None:
+        from ..sequence import read_sequence_json
+
+        info = read_sequence_json(args.seq_dir)
+        gaze_xy = args.gaze.resolve(info.width, info.height)
+    quiet = args.json == "-"
+    result = denoise_sequence(args.seq_dir, args.out, denoiser=den, gaze_xy=gaze_xy, gaze_file=args.gaze_file,
+                              png=args.png, video=args.video, video_overlay=not args.no_overlay,
+                              save_layers=args.save_layers, progress=not quiet,
+                              log=(lambda *a: None) if quiet else print)
+    if not quiet:
+        print(f"wrote {result.frames} frames to {result.out_dir}" + (f", video {result.video}" if result.video else ""))
+        parts = ", ".join(f"{k} {v:.1f}" for k, v in result.median_ms.items() if k != "total")
+        print(f"median ms per frame: total {result.median_ms.get('total', 0):.1f} ({parts})")
+        if result.sanitized_pixels:
+            print(f"sanitised {result.sanitized_pixels} non-finite/negative input pixels")
+    common.write_json(args.json, result.to_dict())
+    return 0

@@ -1,0 +1,61 @@
+"""``fovden eval SEQ_DIR...``: quality of full / foveated fovden, OIDN and the noisy input vs the reference."""
+
+from __future__ import annotations
+
+from . import common
+
+HELP = ("measure fovden (full and foveated), OIDN and the noisy input against the reference: "
+        "the paper's per-layer tests, relMSE/PSNR/SSIM/FLIP, temporal error, FovVideoVDP")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("seq_dirs", nargs="+", metavar="SEQ_DIR", help="sequence folders with a reference layer")
+    common.add_gaze(p, default=None)
+    p.add_argument("--gaze-file", metavar="FILE", help="per-frame gaze CSV (header frame,x,y; pixels) for every "
+                   "sequence; overrides each sequence's gaze.csv (default: gaze.csv, else the frame centre)")
+    p.add_argument("--weights", metavar="FILE", help="checkpoint (default: the shipped weights)")
+    common.add_device(p)
+    p.add_argument("--band", type=float, default=None, help="smoothstep fade width in frame pixels "
+                   "(default: a quarter of each layer radius)")
+    p.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate the first N frames only")
+    p.add_argument("--no-fvvdp", action="store_true", help="skip FovVideoVDP (the slowest metric)")
+    p.add_argument("--report", metavar="DIR", help="write DIR/report.md, DIR/fig3_layers.png, DIR/comparison.png")
+    common.add_json(p)
+
+
+def run(args) -> int:
+    from ..evaluate import EvalConfig, evaluate, to_json, write_report
+
+    device = common.resolve_device(args.device)
+    quiet = args.json == "-"
+    gaze = (lambda w, h: args.gaze.resolve(w, h)) if args.gaze is not None else None
+    config = EvalConfig(frames=args.frames, fvvdp=not args.no_fvvdp)
+    results = evaluate(args.seq_dirs, weights=args.weights, device=device, gaze_xy=gaze,
+                       gaze_file=args.gaze_file, band=args.band, config=config, progress=not quiet,
+                       log=(lambda *a: None) if quiet else print)
+    if args.report:
+        paths = write_report(results, args.report)
+    if not quiet:
+        _print_summary(results)
+        if args.report:
+            print(f"report: {paths['report']}")
+    common.write_json(args.json, to_json(results))
+    return 0
+
+
+def _print_summary(results: dict) -> None:
+    from ..evaluate import METHOD_LABELS
+
+    for r in results["sequences"]:
+        print(f"{r['scene']}: per-layer relMSE test1/test2: "
+              + ", ".join(f"L{i} {v['test1']:.4g}/{v['test2']:.4g}" for i, v in sorted(r["per_layer"].items())))
+        for m, row in r["metrics"].items():
+            cells = ", ".join(f"{k} {v:.4g}" for k, v in row.items() if isinstance(v, float))
+            print(f"  {METHOD_LABELS[m]:>16}: {cells}")
+    t = results["target"]
+    if t["holds"]:
+        print(f"target holds: {t['rule']}")
+    else:
+        worst = max(t["misses"], key=lambda m: m["ratio"])
+        print(f"target MISSED: {t['rule']}; {len(t['misses'])} miss(es), worst {worst['scene']} "
+              f"layer {worst['layer']} ratio {worst['ratio']:.3g}")

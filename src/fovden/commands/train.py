@@ -1,0 +1,69 @@
+"""``fovden train``: train the multi-scale temporal denoiser on rendered sequences.
+
+Multi-process / multi-GPU: launch with ``torchrun --nproc-per-node N -m fovden.cli train ...``
+(or the ``fovden`` script under torchrun); see :mod:`fovden.train.trainer`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+HELP = "train the denoising network on sequences with references (supports torchrun / DDP)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..train.trainer import AMP_MODES, TrainConfig
+
+    d = TrainConfig(data="", out="")
+    parser.add_argument("--data", required=True, metavar="DIR",
+                        help="training sequences: one sequence directory or a folder of them")
+    parser.add_argument("--val", metavar="DIR", default=None, help="validation sequences (same forms as --data)")
+    parser.add_argument("--out", required=True, metavar="RUN",
+                        help="run folder: checkpoint.pt, log.csv, config.json")
+    parser.add_argument("--steps", type=int, default=d.steps, help=f"total optimizer steps (default {d.steps})")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from RUN/checkpoint.pt when it exists (otherwise start)")
+    parser.add_argument("--batch-size", type=int, default=d.batch_size,
+                        help=f"clips per step and process (default {d.batch_size})")
+    parser.add_argument("--crop", type=int, default=d.crop, help=f"square crop in pixels, 0 = whole frames (default {d.crop})")
+    parser.add_argument("--frames", type=int, default=d.frames, help=f"clip length T (default {d.frames})")
+    parser.add_argument("--lr", type=float, default=d.lr, help=f"Adam peak learning rate (default {d.lr})")
+    parser.add_argument("--warmup", type=int, default=d.warmup_steps, help=f"warm-up steps (default {d.warmup_steps})")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default=None,
+                        help="compute device (default: cuda if available, else cpu)")
+    parser.add_argument("--workers", type=int, default=d.workers, help=f"data loader processes (default {d.workers})")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (default: torch's)")
+    parser.add_argument("--val-every", type=int, default=d.val_every,
+                        help=f"validation every M steps, 0 = at the end only (default {d.val_every})")
+    parser.add_argument("--val-clips", type=int, default=d.val_clips, help=f"validation clips (default {d.val_clips})")
+    parser.add_argument("--val-crop", type=int, default=d.val_crop,
+                        help=f"validation centre crop in pixels, 0 = whole frames (default {d.val_crop})")
+    parser.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help=f"checkpoint every K steps (default {d.ckpt_every})")
+    parser.add_argument("--log-every", type=int, default=d.log_every, help=f"CSV row every N steps (default {d.log_every})")
+    parser.add_argument("--config-widths", type=int, nargs="+", default=None, metavar="C",
+                        help="UNet channels per level, finest first (default: NetworkConfig's)")
+    parser.add_argument("--amp", choices=AMP_MODES, default="none", help="mixed precision on CUDA (unverified)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the network on CUDA (unverified)")
+    parser.add_argument("--seed", type=int, default=d.seed, help=f"random seed (default {d.seed})")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..model.network import NetworkConfig
+    from ..train.trainer import TrainConfig, train
+
+    network = NetworkConfig(widths=tuple(args.config_widths)) if args.config_widths else NetworkConfig()
+    config = TrainConfig(
+        data=args.data, out=args.out, val=args.val, steps=args.steps, batch_size=args.batch_size, crop=args.crop,
+        frames=args.frames, lr=args.lr, warmup_steps=args.warmup, device=args.device, workers=args.workers,
+        threads=args.threads, val_every=args.val_every, val_clips=args.val_clips, val_crop=args.val_crop, ckpt_every=args.ckpt_every,
+        log_every=args.log_every, amp=args.amp, compile=args.compile, seed=args.seed, network=network,
+    )
+    result = train(config, resume=args.resume, progress=not args.no_progress)
+    if int(os.environ.get("RANK", "0")) == 0:
+        val = "n/a" if result.val_loss is None else f"{result.val_loss:.5g}"
+        loss = "n/a" if result.loss is None else f"{result.loss:.5g}"
+        print(f"trained to step {result.step} in {result.wall_s:.0f} s: loss {loss}, validation loss {val}; "
+              f"checkpoint {result.checkpoint}")
+    return 0

@@ -1,0 +1,215 @@
+"""Training data: clips of T consecutive frames from rendered sequences, cropped and augmented.
+
+A clip is a dict of float32 tensors (``torch.utils.data`` collates a batch to (N, T, ...))::
+
+    color, albedo, normal, reference   (T, 3, h, w)   linear HDR / [0, 1] / camera space
+    depth                              (T, 1, h, w)   linear view depth, 0 = escaped
+    motion                             (T, 2, h, w)   backward, pixels, x right, y down
+    depth_scale                        (T, 1, 1, 1)   frame_depth_scale of the WHOLE frame
+
+Augmentation is one of the 8 symmetries of the square (optional horizontal flip, then k
+counter-clockwise quarter turns as displayed), the same for every frame and buffer of a clip.
+Vector buffers are transformed with the image: motion is an image-space vector (y down);
+the normal's (X, Y) is a camera-space vector with +Y **up**, i.e. the image vector
+(X, -Y), transformed and converted back. Z, depth and the depth scale are unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import torch
+
+from ..errors import SequenceError
+from ..model.features import frame_depth_scale
+from ..sequence import SEQUENCE_JSON, Sequence, open_sequence
+
+#: Layers a training clip reads, in the order of the clip dict.
+CLIP_LAYERS = ("color", "albedo", "normal", "depth", "motion", "reference")
+
+
+# ----------------------------------------------------------------------------- finding data
+
+def find_sequences(path: str | os.PathLike) -> list[Path]:
+    """Sequence directories under ``path``: ``path`` itself if it holds ``sequence.json``,
+    else its immediate subdirectories that do (sorted by name).
+
+    Raises :class:`SequenceError` when there is none.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise SequenceError(f"{path}: not a directory; --data/--val take a sequence directory "
+                            f"or a folder of sequence directories")
+    if (path / SEQUENCE_JSON).is_file():
+        return [path]
+    found = sorted(p for p in path.iterdir() if p.is_dir() and (p / SEQUENCE_JSON).is_file())
+    if not found:
+        raise SequenceError(f"{path}: no sequences found (neither {SEQUENCE_JSON} here nor in any "
+                            f"subdirectory); render some with 'fovden render'")
+    return found
+
+
+def open_training_sequences(paths: Iterable[str | os.PathLike], frames: int, crop: int) -> list[Sequence]:
+    """Open sequences and check they can feed clips of ``frames`` frames cropped to ``crop`` px.
+
+    ``crop`` 0 means whole frames. Raises :class:`SequenceError` naming the sequence for a
+    missing ``reference`` layer, too few frames, or frames smaller than the crop.
+    """
+    seqs = []
+    for p in paths:
+        seq = open_sequence(p)
+        if not seq.has_reference:
+            raise SequenceError(f"{seq.path}: has no reference.R/G/B channels; training needs a "
+                                f"high-spp reference in every frame (render with a reference spp)")
+        if len(seq) < frames:
+            raise SequenceError(f"{seq.path}: has {len(seq)} frames, fewer than the clip length "
+                                f"{frames}; lower --frames or render longer sequences")
+        if crop and (seq.width < crop or seq.height < crop):
+            raise SequenceError(f"{seq.path}: frames are {seq.width}x{seq.height}, smaller than the "
+                                f"crop {crop}x{crop}; lower --crop")
+        seqs.append(seq)
+    return seqs
+
+
+# ----------------------------------------------------------------------------- augmentation
+
+@dataclass(frozen=True)
+class Augmentation:
+    """An element of the dihedral group of the square: ``flip`` (mirror x), then ``rot``
+    quarter turns of :func:`torch.rot90` on (H, W) (counter-clockwise as displayed).
+
+    Pixel mapping in continuous coordinates of a W x H image: the flip sends (x, y) to
+    (W - x, y); one quarter turn sends (x, y) to (y, W - x) (the image becomes H x W wide).
+    """
+
+    flip: bool = False
+    rot: int = 0
+
+    @staticmethod
+    def random(generator: torch.Generator | None = None) -> "Augmentation":
+        k = int(torch.randint(0, 8, (1,), generator=generator))
+        return Augmentation(flip=bool(k & 4), rot=k & 3)
+
+    def image(self, x: torch.Tensor) -> torch.Tensor:
+        """Move the pixels of (..., C, H, W) ``x``; channels untouched."""
+        if self.flip:
+            x = x.flip(-1)
+        return torch.rot90(x, self.rot, dims=(-2, -1)) if self.rot else x
+
+    def image_vector(self, v: torch.Tensor) -> torch.Tensor:
+        """Transform an image-space vector field (..., 2, H, W), components (x right, y down)."""
+        v = self.image(v)
+        vx, vy = v[..., 0:1, :, :], v[..., 1:2, :, :]
+        if self.flip:
+            vx = -vx                       # (x, y) -> (W - x, y): dx -> -dx
+        for _ in range(self.rot):
+            vx, vy = vy, -vx               # (x, y) -> (y, W - x): (dx, dy) -> (dy, -dx)
+        return torch.cat((vx, vy), dim=-3)
+
+    def motion(self, m: torch.Tensor) -> torch.Tensor:
+        """Backward motion (..., 2, H, W) in pixels: an image-space vector."""
+        return self.image_vector(m)
+
+    def normal(self, n: torch.Tensor) -> torch.Tensor:
+        """Camera-space normals (..., 3, H, W), +Y up: (X, Y) is the image vector (X, -Y)."""
+        flip_y = torch.tensor([1.0, -1.0], dtype=n.dtype, device=n.device).view(2, 1, 1)
+        xy = self.image_vector(n[..., 0:2, :, :] * flip_y) * flip_y
+        return torch.cat((xy, self.image(n[..., 2:3, :, :])), dim=-3)
+
+    def clip(self, clip: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Apply to every buffer of a clip dict (see the module docstring)."""
+        out = {}
+        for name, x in clip.items():
+            if name == "motion":
+                out[name] = self.motion(x)
+            elif name == "normal":
+                out[name] = self.normal(x)
+            elif name == "depth_scale":
+                out[name] = x
+            else:
+                out[name] = self.image(x)
+        return out
+
+
+# ----------------------------------------------------------------------------- data set
+
+class _FrameCache:
+    """Least-recently-used cache of decoded frames ((C, H, W) tensors per layer + depth scale)."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self._items: OrderedDict = OrderedDict()
+
+    def get(self, seq: Sequence, key: tuple[int, int]) -> dict[str, torch.Tensor]:
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key]
+        frame = seq.read_frame(key[1], layers=CLIP_LAYERS)
+        item = {name: frame.layers[name][0] for name in CLIP_LAYERS}
+        item["depth_scale"] = frame_depth_scale(frame.layers["depth"])[0]   # (1, 1, 1), whole frame
+        if self.capacity > 0:
+            self._items[key] = item
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+        return item
+
+
+class SequenceClips(torch.utils.data.Dataset):
+    """Clips of ``frames`` consecutive frames, one per (sequence, start frame).
+
+    Args:
+        paths: sequence directories (see :func:`find_sequences`).
+        frames: clip length T (training uses T >= 6).
+        crop: square crop size in pixels; 0 = whole frames.
+        random: True for training (random crop position and augmentation, every start frame);
+            False for validation (centred crop, no augmentation, non-overlapping clips from
+            frame 0, so the validation loss is comparable across evaluations).
+        max_clips: keep at most this many clips (evenly spread; validation), None = all.
+        cache_frames: decoded frames kept in memory per process (0 = none).
+    """
+
+    def __init__(self, paths: Iterable[str | os.PathLike], frames: int, crop: int, random: bool = True,
+                 max_clips: int | None = None, cache_frames: int = 0):
+        if frames < 1:
+            raise ValueError(f"clip length must be >= 1, got {frames}")
+        self.sequences = open_training_sequences(list(paths), frames, crop)
+        self.frames, self.crop, self.random = frames, crop, random
+        step = 1 if random else frames
+        self.clips = [(si, s) for si, seq in enumerate(self.sequences)
+                      for s in range(0, len(seq) - frames + 1, step)]
+        if max_clips is not None and len(self.clips) > max_clips:
+            stride = len(self.clips) / max_clips
+            self.clips = [self.clips[int(i * stride)] for i in range(max_clips)]
+        self._cache = _FrameCache(cache_frames)
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def _window(self, seq: Sequence) -> tuple[int, int, int, int]:
+        """(y0, x0, h, w) of the crop."""
+        if not self.crop:
+            return 0, 0, seq.height, seq.width
+        c = self.crop
+        if self.random:
+            y0 = int(torch.randint(0, seq.height - c + 1, (1,)))
+            x0 = int(torch.randint(0, seq.width - c + 1, (1,)))
+        else:
+            y0, x0 = (seq.height - c) // 2, (seq.width - c) // 2
+        return y0, x0, c, c
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        si, start = self.clips[index]
+        seq = self.sequences[si]
+        y0, x0, h, w = self._window(seq)
+        frames = [self._cache.get(seq, (si, start + t)) for t in range(self.frames)]
+        clip = {}
+        for name in CLIP_LAYERS:
+            clip[name] = torch.stack([f[name][:, y0:y0 + h, x0:x0 + w] for f in frames]).contiguous()
+        clip["depth_scale"] = torch.stack([f["depth_scale"] for f in frames])   # (T, 1, 1, 1)
+        if self.random:
+            clip = {k: v.contiguous() for k, v in Augmentation.random().clip(clip).items()}
+        return clip

@@ -1,0 +1,141 @@
+"""Training losses: a relative L2 that stays unbiased with noisy references, spatial and temporal.
+
+Our references have only 64-256 spp, so the loss must not learn their noise. An L2 loss whose
+per-pixel weight does not depend on the target has the same minimiser for a noisy target
+as for its expectation, ``E[(x - r)^2] = (x - E[r])^2 + Var[r]`` (Lehtinen et al. 2018,
+"Noise2Noise", Sec. 2). For HDR radiance Noise2Noise (Sec. 3.4, Monte-Carlo rendering)
+normalises by the *network output* with the gradient stopped; per channel::
+
+    L_rel(x, r) = mean( (x - r)^2 / (sg(x)^2 + eps) ),   eps = 0.01       (1)
+
+(the same form as the relMSE metric, ``fovden.metrics.relmse``, but with the denominator
+taken from the detached output instead of the unknown clean reference). L1 or SMAPE on a
+compressed range would converge to a median / a biased value of the noisy target instead.
+
+Temporal term (Vogels et al. 2018, Sec. 6.2; Hasselgren et al. 2020, Sec. 5), for frame t
+with ``warp`` = backward warp by frame t's motion and ``v_t`` the reprojection validity::
+
+    d_x = x_t - warp(x_{t-1}),   d_r = r_t - warp(r_{t-1})
+    L_temp = sum( v_t * (d_x - d_r)^2 / (sg(x_t)^2 + eps) ) / (3 sum(v_t))          (2)
+
+again unbiased with independent reference noise in r_t and r_{t-1}; the denominator is the
+output's brightness, not the (near-zero) difference. Both terms are applied to the final
+output (layer 1) and, with weight ``coarse_weight``, to every coarser layer's re-modulated
+radiance against the 2x2-averaged reference (motion averaged and divided by 2^(i-1), validity
+averaged to a fraction used as the weight)::
+
+    L = sum_t [ w_s L_rel(x_t, r_t) ] / T + sum_{t >= t0} [ w_t L_temp(t) ] / (T - t0)   (layer 1)
+        + coarse_weight * (the same for every layer i = 2..N)
+
+The spatial term covers every frame, the first one too (inference starts without history);
+the temporal term starts at frame ``t0 = temporal_start`` (default 2): frame 0 has no history
+and the pair (0, 1) compares against a history-less frame, a transient that every sequence
+has once and that should not dominate the flicker penalty.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict
+from typing import Mapping, Sequence
+
+import torch
+
+from ..pyramid import downsample_to_layer
+from ..warp import backward_warp
+from .unroll import StepRecord, layer_radiances
+
+
+@dataclass
+class LossConfig:
+    """Weights of the loss terms (module docstring, Eq. 1-2)."""
+
+    spatial_weight: float = 1.0    # Eq. 1 on every frame
+    temporal_weight: float = 1.0   # Eq. 2; flicker matters as much as per-frame error
+    coarse_weight: float = 0.25    # every coarser layer, each term (issue #4: "weighted lower")
+    eps: float = 0.01              # Noise2Noise's HDR epsilon (Lehtinen et al. 2018, Sec. 3.4)
+    temporal_start: int = 2        # first frame index of the temporal term (see module docstring)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class LossTerms:
+    """Scalar loss tensors of one clip batch: ``total`` (with graph), and its two parts."""
+
+    total: torch.Tensor
+    spatial: torch.Tensor
+    temporal: torch.Tensor
+
+
+def relative_l2(x: torch.Tensor, r: torch.Tensor, scale: torch.Tensor | None = None,
+                weight: torch.Tensor | None = None, eps: float = 0.01) -> torch.Tensor:
+    """Eq. 1 (Lehtinen et al. 2018, Sec. 3.4): ``(x - r)^2 / (sg(scale)^2 + eps)``, mean.
+
+    Args:
+        x: (N, C, H, W) prediction, linear HDR; r: (N, C, H, W) (noisy) target.
+        scale: brightness for the denominator (default ``x``); always detached.
+        weight: optional (N, 1, H, W) per-pixel weight; the mean is then weighted.
+
+    Returns:
+        Scalar float32 tensor (0 when ``weight`` is all zero).
+    """
+    x, r = x.float(), r.float()
+    scale = (x if scale is None else scale.float()).detach()
+    err = (x - r) ** 2 / (scale**2 + eps)                   # Lehtinen et al. 2018, Sec. 3.4
+    if weight is None:
+        return err.mean()
+    weight = weight.float()
+    return (err * weight).sum() / (weight.sum() * x.shape[1]).clamp_min(1.0)
+
+
+def layer_motion(motion: torch.Tensor, layer: int) -> torch.Tensor:
+    """Backward motion (N, 2, H, W) in layer-1 pixels -> layer ``layer``'s pixels (2x2 means / 2^(i-1))."""
+    return downsample_to_layer(motion, layer) / 2 ** (layer - 1)
+
+
+def temporal_l2(x_t: torch.Tensor, x_prev: torch.Tensor, r_t: torch.Tensor, r_prev: torch.Tensor,
+                motion: torch.Tensor, valid: torch.Tensor, eps: float = 0.01) -> torch.Tensor:
+    """Eq. 2: relative L2 of warped frame-to-frame differences, weighted by validity.
+
+    Args:
+        x_t, x_prev: (N, 3, h, w) output radiance of frames t and t-1 (linear HDR).
+        r_t, r_prev: the references of the same frames.
+        motion: (N, 2, h, w) frame t's backward motion in pixels of this resolution.
+        valid: (N, 1, h, w) frame t's reprojection validity in [0, 1].
+    """
+    d_x = x_t - backward_warp(x_prev, motion)
+    d_r = r_t - backward_warp(r_prev, motion)
+    return relative_l2(d_x, d_r, scale=x_t, weight=valid, eps=eps)
+
+
+def clip_loss(records: Sequence[StepRecord], clip: Mapping[str, torch.Tensor], config: LossConfig) -> LossTerms:
+    """The loss of one unrolled clip batch (module docstring), every layer.
+
+    Args:
+        records: :func:`fovden.train.unroll.unroll` output for the T frames of ``clip``.
+        clip: the batch, ``reference`` (N, T, 3, H, W) and ``motion`` (N, T, 2, H, W).
+    """
+    t_count = len(records)
+    n_layers = len(records[0].outs)
+    spatial = records[0].radiance.new_zeros(())
+    temporal = records[0].radiance.new_zeros(())
+    prev = None
+    for t, rec in enumerate(records):
+        xs = layer_radiances(rec.outs, rec.state.d)
+        xs[0] = rec.radiance
+        cur = []
+        for layer in range(1, n_layers + 1):
+            w = 1.0 if layer == 1 else config.coarse_weight
+            r = downsample_to_layer(clip["reference"][:, t], layer)
+            cur.append((xs[layer - 1], r))
+            spatial = spatial + w * relative_l2(xs[layer - 1], r, eps=config.eps) / t_count
+            if prev is not None and t >= max(config.temporal_start, 1):
+                motion = layer_motion(clip["motion"][:, t], layer)
+                valid = downsample_to_layer(rec.state.valid, layer)
+                term = temporal_l2(xs[layer - 1], prev[layer - 1][0], r, prev[layer - 1][1],
+                                   motion, valid, config.eps)
+                temporal = temporal + w * term / (t_count - max(config.temporal_start, 1))
+        prev = cur
+    total = config.spatial_weight * spatial + config.temporal_weight * temporal
+    return LossTerms(total, spatial.detach(), temporal.detach())

@@ -1,0 +1,163 @@
+"""The per-frame recurrent step, written once for training, validation and inference.
+
+For frame t (Milef & Kalantari 2021, Sec. 2; channel layout in :mod:`fovden.model.channels`)::
+
+    history_t = backward_warp(radiance_{t-1}, motion_t)            # zeros on the first frame
+    valid_t   = validity_mask(motion_t, depth_t, normal_t,
+                              depth_{t-1}, normal_{t-1})            # zeros on the first frame
+    feats, d  = linear_features(color_t, albedo_t, normal_t, depth_t,
+                                history_t, valid_t, depth_scale_t)  # scale of the WHOLE frame
+    outs      = model(feature_pyramid(feats, N))                    # outs[0] = layer 1 (finest)
+    radiance_t = to_radiance(outs[0].result, d)                     # final linear HDR output
+    layer i's radiance = to_radiance(outs[i-1].result, downsample_to_layer(d, i))
+
+``radiance_{t-1}`` is the previous **final** output radiance, so the history is demodulated by
+the *current* frame's albedo inside :func:`linear_features`, exactly as foveated inference
+feeds it. All tensors are float32 NCHW, radiance linear scene-referred HDR; motion backward, in
+pixels (x right, y down); normals camera space, OpenGL (+Y up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import torch
+
+from ..model.features import feature_pyramid, frame_depth_scale, linear_features, to_radiance
+from ..model.network import ScaleOutput
+from ..pyramid import downsample_to_layer
+from ..warp import backward_warp, validity_mask
+
+
+@dataclass
+class FrameInputs:
+    """One frame's buffers (a batch of N frames at the same time index).
+
+    Attributes:
+        color: (N, 3, H, W) noisy radiance, linear HDR.
+        albedo: (N, 3, H, W) first-hit albedo in [0, 1].
+        normal: (N, 3, H, W) camera-space normal (OpenGL: +X right, +Y up, +Z to viewer).
+        depth: (N, 1, H, W) linear view depth, 0 where the ray escaped.
+        motion: (N, 2, H, W) backward motion in pixels (x right, y down).
+        depth_scale: (N, 1, 1, 1) :func:`frame_depth_scale` of the **whole** frame, also when
+            the other buffers are a crop of it.
+        reference: (N, 3, H, W) high-spp radiance, or None (not needed to denoise).
+    """
+
+    color: torch.Tensor
+    albedo: torch.Tensor
+    normal: torch.Tensor
+    depth: torch.Tensor
+    motion: torch.Tensor
+    depth_scale: torch.Tensor
+    reference: torch.Tensor | None = None
+
+    @classmethod
+    def from_full_frame(cls, color, albedo, normal, depth, motion, reference=None) -> "FrameInputs":
+        """Inputs of an uncropped frame: the depth scale is computed from ``depth`` itself."""
+        return cls(color, albedo, normal, depth, motion, frame_depth_scale(depth), reference)
+
+    @classmethod
+    def from_clip(cls, clip: Mapping[str, torch.Tensor], t: int) -> "FrameInputs":
+        """Frame ``t`` of a clip batch from :class:`fovden.train.data.SequenceClips`.
+
+        ``clip`` maps ``color, albedo, normal, depth, motion, reference`` to (N, T, C, H, W)
+        and ``depth_scale`` to (N, T, 1, 1, 1).
+        """
+        ref = clip.get("reference")
+        return cls(clip["color"][:, t], clip["albedo"][:, t], clip["normal"][:, t], clip["depth"][:, t],
+                   clip["motion"][:, t], clip["depth_scale"][:, t], None if ref is None else ref[:, t])
+
+    def to(self, device: torch.device | str) -> "FrameInputs":
+        move = (lambda x: None if x is None else x.to(device, non_blocking=True))
+        return FrameInputs(*(move(getattr(self, f)) for f in
+                             ("color", "albedo", "normal", "depth", "motion", "depth_scale", "reference")))
+
+
+@dataclass
+class RecurrentState:
+    """What a step leaves for the next one, plus the inputs it used (for losses and tests).
+
+    Attributes:
+        radiance: (N, 3, H, W) this frame's final output radiance (linear HDR), with its graph.
+        depth, normal: this frame's G-buffer, for the next frame's :func:`validity_mask`.
+        history: (N, 3, H, W) the warped previous radiance this frame was fed.
+        valid: (N, 1, H, W) the validity this frame was fed (0 = history rejected).
+        d: (N, 3, H, W) this frame's demodulation factor (``radiance = illumination * d``).
+    """
+
+    radiance: torch.Tensor
+    depth: torch.Tensor
+    normal: torch.Tensor
+    history: torch.Tensor
+    valid: torch.Tensor
+    d: torch.Tensor
+
+    def detached(self) -> "RecurrentState":
+        """The same state cut from the autograd graph (truncated back-propagation / inference)."""
+        return RecurrentState(*(getattr(self, f).detach() for f in
+                                ("radiance", "depth", "normal", "history", "valid", "d")))
+
+
+def warped_history(frame: FrameInputs, prev: RecurrentState | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(history, valid)`` for ``frame``: the previous output warped by this frame's motion.
+
+    Returns (N, 3, H, W) linear radiance and an (N, 1, H, W) {0, 1} mask; zeros when ``prev``
+    is None (the first frame of a sequence).
+    """
+    if prev is None:
+        return torch.zeros_like(frame.color), torch.zeros_like(frame.depth)
+    history = backward_warp(prev.radiance, frame.motion)
+    valid = validity_mask(frame.motion, frame.depth, frame.normal, prev.depth, prev.normal)
+    return history, valid
+
+
+def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None
+                 ) -> tuple[torch.Tensor, list[ScaleOutput], RecurrentState]:
+    """Denoise one frame at every scale, full size (training / ``--full`` inference).
+
+    Args:
+        model: a :class:`fovden.model.MultiScaleDenoiser` (or a ``torch.compile`` of one).
+        frame: this frame's buffers; ``frame.depth_scale`` from the whole frame.
+        prev_state: the previous step's state, or None on the first frame.
+
+    Returns:
+        ``(radiance, outs, new_state)``: (N, 3, H, W) float32 linear HDR output, the
+        per-scale :class:`ScaleOutput` list (index 0 = layer 1), and the state for frame t+1.
+    """
+    history, valid = warped_history(frame, prev_state)
+    feats, d = linear_features(frame.color, frame.albedo, frame.normal, frame.depth,
+                               history, valid, frame.depth_scale, eps=model.config.demod_eps)
+    outs = model(feature_pyramid(feats, model.config.n_scales))   # coarse-to-fine, [layer1..layerN]
+    radiance = to_radiance(outs[0].result.float(), d)               # re-modulate by the albedo
+    return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d)
+
+
+def layer_radiances(outs: Sequence[ScaleOutput], d: torch.Tensor) -> list[torch.Tensor]:
+    """Every layer's re-modulated radiance: element i-1 is layer i, (N, 3, ceil(H/2^(i-1)), ...)."""
+    return [to_radiance(o.result.float(), downsample_to_layer(d, i)) for i, o in enumerate(outs, start=1)]
+
+
+@dataclass
+class StepRecord:
+    """One unrolled frame: its output radiance, per-scale outputs and the state it produced."""
+
+    radiance: torch.Tensor
+    outs: list[ScaleOutput]
+    state: RecurrentState
+
+
+def unroll(model, frames: Sequence[FrameInputs], detach_history: bool = False,
+           state: RecurrentState | None = None) -> list[StepRecord]:
+    """Run :func:`denoise_step` over consecutive frames, feeding each its predecessor's output.
+
+    ``detach_history`` cuts the gradient through the history (truncated BPTT); the default
+    back-propagates through the whole unroll, as the network learns from its own history.
+    """
+    records = []
+    for frame in frames:
+        prev = state.detached() if (detach_history and state is not None) else state
+        radiance, outs, state = denoise_step(model, frame, prev)
+        records.append(StepRecord(radiance, outs, state))
+    return records

@@ -1,0 +1,61 @@
+"""fovden bench (fovden.bench): synthetic input consistency and a tiny smoke run (no timing assertions)."""
+
+import json
+import math
+
+import torch
+
+from fovden.bench import BenchConfig, format_report, run_bench, synthetic_frame
+from fovden.cli import main
+from fovden.warp import backward_warp
+
+W, H = 128, 72
+
+
+def test_synthetic_frames_are_consistent_with_their_motion():
+    f0, f1 = synthetic_frame(W, H, 0), synthetic_frame(W, H, 1)
+    assert f1["color"].shape == (1, 3, H, W) and f1["motion"].shape == (1, 2, H, W)
+    assert torch.allclose(f1["normal"].norm(dim=1), torch.ones(1, H, W), atol=1e-5)
+    assert (f1["normal"][:, 2] > 0).all() and (f1["depth"] > 0).all() and (f1["color"] >= 0).all()
+    assert ((f1["albedo"] >= 0) & (f1["albedo"] <= 1)).all()
+    # backward motion: frame 0 sampled at p + motion(p) is frame 1 at p (away from the borders)
+    warped = backward_warp(f0["albedo"], f1["motion"])
+    assert torch.allclose(warped[..., 2:-2, 2:-2], f1["albedo"][..., 2:-2, 2:-2], atol=1e-3)
+    assert not torch.allclose(f0["albedo"], f1["albedo"], atol=1e-3)   # it does move
+
+
+def test_run_bench_smoke_reports_every_mode_and_bounds():
+    res = run_bench(BenchConfig(width=W, height=H, frames=2, warmup=0), log=lambda *a: None)
+    assert list(res.modes) == ["full", "foveated-centre", "foveated-corner", "oidn-fast", "oidn-balanced",
+                               "oidn-high"]
+    whole = sum(math.ceil(W / 2 ** k) * math.ceil(H / 2 ** k) for k in range(4))
+    for m in res.modes.values():
+        assert m.frames == 2 and 0 < m.min_ms <= m.median_ms <= m.max_ms and m.peak_mem_mb > 0
+    full = res.modes["full"]
+    assert full.whole_px == full.computed_px == whole and full.halo_bound == 1.0 and full.core_bound is None
+    for name in ("foveated-centre", "foveated-corner"):
+        fov = res.modes[name]
+        assert fov.whole_px == whole and 0 < fov.computed_px <= whole
+        assert fov.core_bound >= fov.halo_bound >= 1.0       # halos only ever add pixels
+        assert {"prepare", "layer4", "composite", "other", "total"} <= set(fov.stages_ms)
+    # the corner gaze computes fewer pixels than the centre gaze
+    assert res.modes["foveated-corner"].computed_px < res.modes["foveated-centre"].computed_px
+    assert [t.name for t in res.targets][0].startswith("speedup") and len(res.targets) == 3
+    assert "| full |" in format_report(res) and ("PASS" in format_report(res) or "MISS" in format_report(res))
+
+
+def test_cli_writes_json(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--width", str(W), "--height", str(H), "--frames", "1", "--warmup", "0",
+                 "--no-oidn", "--threads", "1", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert set(data["modes"]) == {"full", "foveated-centre", "foveated-corner"}
+    assert data["config"]["threads"] == 1 and data["machine"]["torch_threads"] == 1
+    assert data["speedups"]["full_over_foveated_centre"] > 0
+    assert data["speedups"]["oidn_fast_over_foveated_centre"] is None
+    assert "speedup full/foveated" in capsys.readouterr().out
+
+
+def test_cli_bad_size_is_a_one_line_error(capsys):
+    assert main(["bench", "--width", "8", "--height", "8", "--no-oidn"]) == 2
+    assert "too small" in capsys.readouterr().err
