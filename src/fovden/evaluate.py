@@ -201,10 +201,11 @@ def evaluate_sequence(seq_path: str | Path, *, full: FrameDenoiser, foveated: Fr
         metric_device: where FovVideoVDP runs.
 
     Returns:
-        A JSON-ready dict (non-finite numbers still as floats; see :func:`to_json`) with the
-        keys ``path, scene, width, height, frames, fps, gaze, gaze_moving, per_layer, metrics,
-        fvvdp, median_ms, strip`` (``strip``: method -> (1, 3, H, W) frame, dropped by
-        :func:`to_json`).
+        A dict (non-finite numbers still as floats; :func:`to_json` makes it strict JSON) with
+        ``path``, ``scene`` (the folder name), ``scene_kind`` (``sequence.json``'s scene),
+        ``width, height, frames, fps, gaze, gaze_moving``, ``per_layer`` (layer -> test1, test2,
+        ratio), ``target_misses``, ``metrics`` (method -> metric -> value), ``fvvdp`` (display
+        used), ``median_ms``, ``strip_frame`` and ``strip`` (method -> (1, 3, H, W) frame).
 
     Raises:
         SequenceError: the sequence has no reference, or fewer frames than asked for.
@@ -263,7 +264,7 @@ def evaluate_sequence(seq_path: str | Path, *, full: FrameDenoiser, foveated: Fr
 
     per_layer = _mean_per_layer(per_layer_frames)
     result = {
-        "path": str(seq.path), "scene": seq.info.scene or seq.path.name, "width": seq.width,
+        "path": str(seq.path), "scene": seq.path.name, "scene_kind": seq.info.scene, "width": seq.width,
         "height": seq.height, "frames": n, "fps": seq.info.fps, "gaze": gaze.description,
         "gaze_moving": _is_moving(gaze.per_frame[:n]), "per_layer": per_layer,
         "target_misses": check_layer_target(per_layer), "metrics": {}, "fvvdp": None,
@@ -402,7 +403,7 @@ def plot_fig3(results: dict, path: str | Path) -> Path:
     if len(groups) > 1:
         groups.append(("mean", results["mean"]["per_layer"]))
     layers = sorted(groups[0][1])
-    fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups) + 0.6, 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups) + 0.6, 3.6), squeeze=False)
     x = np.arange(len(layers))
     for ax, (name, pl) in zip(axes[0], groups):
         ax.bar(x - 0.2, [pl[i]["test1"] for i in layers], 0.4, label="test 1: layer output", color="#3b75af")
@@ -411,8 +412,9 @@ def plot_fig3(results: dict, path: str | Path) -> Path:
         ax.set_title(name)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("relMSE")
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -231,7 +231,8 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu"
         raise CheckpointError(f"{path}: {exc}") from None
     except (KeyError, TypeError) as exc:
         raise CheckpointError(f"{path}: malformed network config ({exc})") from None
-    missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
+    given, expected = set(payload["state_dict"]), set(model.state_dict())
+    missing, unexpected = sorted(expected - given), sorted(given - expected)
     if missing or unexpected:
         raise CheckpointError(f"{path}: weights do not fit the network of its config "
                               f"(missing {len(missing)} tensors, e.g. {missing[:2]}; unexpected {unexpected[:2]})")

@@ -304,7 +304,7 @@ def _environment(rng, cfg: ProceduralConfig) -> tuple[dict, str]:
         return ({"type": "sunsky", "sun_direction": sun, "turbidity": float(rng.uniform(2.0, 6.0)),
                  "sun_scale": float(rng.uniform(0.02, 0.08)), "sky_scale": float(rng.uniform(0.1, 0.4))},
                 "sunsky")
-    color = random_color(rng, 0.2, 1.0) * rng.uniform(0.05, 0.8)
+    color = random_color(rng, 0.2, 1.0) * rng.uniform(0.1, 0.8)
     return {"type": "constant", "radiance": _rgb(color)}, "constant"
 
 
@@ -312,7 +312,7 @@ def _lights(rng, cfg: ProceduralConfig) -> list[SceneObject]:
     lights = []
     for i in range(int(rng.integers(cfg.min_lights, cfg.max_lights + 1))):
         pos = np.array([rng.uniform(-3, 3), rng.uniform(2.5, 5.0), rng.uniform(-3, 3)])
-        power = rng.uniform(15, 60)                      # ~ total emitted flux, arbitrary units
+        power = rng.uniform(30, 120)                     # ~ total emitted flux, arbitrary units
         color = random_color(rng, 0.6, 1.0)
         color = color / color.mean()
         if rng.random() < 0.5:

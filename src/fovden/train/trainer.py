@@ -376,6 +376,7 @@ class TrainResult:
     loss: float | None
     val_loss: float | None
     checkpoint: Path
+    model: MultiScaleDenoiser | None = None   # this process's trained network
 
 
 @dataclass
@@ -535,7 +536,7 @@ def _train(config: TrainConfig, ctx: DistContext, resume: bool, progress: bool) 
     if ctx.is_main:
         _log_row(run, acc, epoch, time.time() - t_log, val, force=True)
     run.checkpoint()
-    return TrainResult(run.step, run.wall_s, run.last_loss, run.last_val, run.out / CHECKPOINT_NAME)
+    return TrainResult(run.step, run.wall_s, run.last_loss, run.last_val, run.out / CHECKPOINT_NAME, run.model)
 
 
 def _log_row(run: _Run, acc: list[dict[str, float]], epoch: int, seconds: float, val: float | None,

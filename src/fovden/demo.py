@@ -1,0 +1,224 @@
+"""``fovden demo``: render a built-in scene, denoise it foveated and full, write things to look at.
+
+Steps (issue #5): render the textured Cornell box with an orbiting camera at 1 spp plus a
+reference (:mod:`fovden.render`), give it a moving gaze path (``gaze.csv``), denoise it
+with the shipped weights in foveated and full mode (:mod:`fovden.denoise`), then write
+
+* ``demo.mp4``: noisy input | foveated output with gaze marker and layer outlines | layer map;
+* ``comparison.png``: one frame, noisy | foveated | full | reference (+ zoom on the gaze);
+* ``report.md``: median timings (foveated vs full) and quality against the reference.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FovdenError
+
+XY = tuple[float, float]
+
+
+@dataclass
+class DemoConfig:
+    """Size of the demo. The default renders and denoises in a few minutes on a 2-core CPU.
+
+    384x216 is the paper's 1920x1080 layout scaled by 0.2, so the layer rings look as they
+    would on the 1080p display of the foveation model.
+    """
+
+    width: int = 384
+    height: int = 216
+    frames: int = 24
+    spp: int = 1
+    reference_spp: int = 64
+    camera_speed: float = 2.0     # px/frame of the orbiting camera
+    still_frame: int | None = None  # frame of comparison.png (default: the last)
+
+
+def gaze_path(frames: int, width: int, height: int) -> dict[int, XY]:
+    """A smooth Lissajous gaze path over the frame: the layers sweep across the image."""
+    path = {}
+    for t in range(frames):
+        a = 2 * math.pi * t / max(1, frames)
+        path[t] = (width * (0.5 + 0.3 * math.sin(a)), height * (0.5 + 0.25 * math.sin(2 * a)))
+    return path
+
+
+def render_demo_sequence(out: Path, cfg: DemoConfig, progress: bool = True) -> Path:
+    """Render (or resume) the demo's input sequence into ``out`` and add its gaze path."""
+    from .render.renderer import RenderConfig, render_sequence
+    from .render.scenes import cornell_scene
+    from .sequence import write_gaze_csv
+
+    spec = cornell_scene(cfg.width, camera_motion="orbit", camera_speed=cfg.camera_speed, object_speed=1.0,
+                         textured=True)
+    rc = RenderConfig(width=cfg.width, height=cfg.height, frames=cfg.frames, spp=cfg.spp,
+                      reference_spp=cfg.reference_spp)
+    _drop_stale(out, cfg)
+    render_sequence(spec, out, rc, seed=2021, progress=progress)
+    write_gaze_csv(out / "gaze.csv", gaze_path(cfg.frames, cfg.width, cfg.height))
+    return out
+
+
+def _drop_stale(out: Path, cfg: DemoConfig) -> None:
+    """Delete a previous demo render in ``out`` made with other settings (it is the demo's own output)."""
+    import json
+    import shutil
+
+    meta = out / "sequence.json"
+    frames = sorted(out.glob("frame_*.exr")) if out.is_dir() else []
+    if not frames:
+        return
+    try:
+        m = json.loads(meta.read_text()) if meta.is_file() else {}
+    except ValueError:
+        m = {}
+    from .sequence import read_exr_header
+
+    try:
+        size = read_exr_header(frames[0])["display_size"]
+    except Exception:  # unreadable leftovers: render again
+        size = None
+    same = size == (cfg.width, cfg.height) and (m.get("width"), m.get("height"), m.get("frame_count"), m.get("reference_spp"), m.get("spp")) == (
+        cfg.width, cfg.height, cfg.frames, cfg.reference_spp, cfg.spp)
+    if not same:
+        shutil.rmtree(out)
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    """Burn a small caption into the top-left corner of an (H, W, 3) uint8 image."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    h, w = img.shape[:2]
+    fig = Figure(figsize=(w / 100, h / 100), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.imshow(img)
+    ax.axis("off")
+    ax.text(4, 4, text, color="white", fontsize=max(6, h / 30), va="top",
+            bbox={"facecolor": "black", "alpha": 0.6, "pad": 2, "lw": 0})
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def _zoom(img: np.ndarray, centre: XY, size: int) -> np.ndarray:
+    """Nearest-neighbour 2x zoom of a ``size`` square around ``centre``, padded at borders."""
+    h, w = img.shape[:2]
+    half = size // 2
+    x0 = int(min(max(0, centre[0] - half), max(0, w - size)))
+    y0 = int(min(max(0, centre[1] - half), max(0, h - size)))
+    patch = img[y0:y0 + size, x0:x0 + size]
+    return patch.repeat(2, 0).repeat(2, 1)
+
+
+def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None, weights: str | Path | None = None,
+             device: str = "cpu", progress: bool = True, log=print) -> dict:
+    """Run the whole demo into ``out_dir``; returns a summary dict (paths, timings, quality)."""
+    import torch
+
+    from .denoise import denoise_sequence
+    from .foveation import make_layout
+    from .infer import FoveatedDenoiser
+    from .metrics import psnr, relmse
+    from .sequence import open_sequence, read_exr
+    from .tonemap import save_png, to_srgb8, tonemap
+    from .video import VideoWriter, layer_map, overlay
+
+    cfg = cfg or DemoConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log(f"[demo] 1/4 rendering {cfg.frames} frames {cfg.width}x{cfg.height} (1 spp + {cfg.reference_spp} spp reference)")
+    seq_dir = render_demo_sequence(out / "sequence", cfg, progress)
+    den_fov = FoveatedDenoiser(weights=weights, device=device)
+    den_full = FoveatedDenoiser(weights=weights, device=device, full=True)
+    den_full.model = den_fov.model
+    log("[demo] 2/4 denoising, foveated (gaze from gaze.csv)")
+    fov = denoise_sequence(seq_dir, out / "foveated", denoiser=den_fov, progress=progress, log=lambda *a: None)
+    log("[demo] 3/4 denoising, full (no foveation)")
+    full = denoise_sequence(seq_dir, out / "full", denoiser=den_full, progress=progress, log=lambda *a: None)
+
+    log("[demo] 4/4 video, comparison image and report")
+    seq = open_sequence(seq_dir)
+    gaze = seq.gaze_for_frames((cfg.width / 2, cfg.height / 2))
+
+    def load(folder: Path, t: int) -> torch.Tensor:
+        ch, _ = read_exr(folder / f"frame_{t:04d}.exr")
+        return torch.from_numpy(np.stack([ch["R"], ch["G"], ch["B"]]))[None]
+
+    quality = {"noisy": [], "foveated": [], "full": []}
+    video = VideoWriter(out / "demo.mp4", fps=seq.info.fps)
+    still = cfg.still_frame if cfg.still_frame is not None else len(seq) - 1
+    for t in range(len(seq)):
+        frame = seq.read_frame(t, layers=("color", "reference"))
+        ref = frame.reference
+        images = {"noisy": frame.color, "foveated": load(out / "foveated", t), "full": load(out / "full", t)}
+        for k, img in images.items():
+            quality[k].append((relmse(img, ref), psnr(tonemap(img), tonemap(ref))))
+        layout = make_layout(cfg.width, cfg.height, gaze[t], den_fov.display)
+        panels = [_label(to_srgb8(images["noisy"]), "noisy 1 spp"),
+                  _label(overlay(to_srgb8(images["foveated"]), layout, layers=False), "fovden foveated"),
+                  _label(layer_map(layout), "layer map")]
+        video.append(np.concatenate(panels, axis=1))
+        if t == still:
+            row = [_label(to_srgb8(images["noisy"]), "noisy 1 spp"),
+                   _label(overlay(to_srgb8(images["foveated"]), layout, layers=False), "foveated"),
+                   _label(to_srgb8(images["full"]), "full (no foveation)"),
+                   _label(to_srgb8(ref), f"reference {cfg.reference_spp} spp")]
+            size = max(32, cfg.height // 3)
+            zoom = [_label(_zoom(to_srgb8(x), gaze[t], size), f"gaze zoom: {k}")
+                    for k, x in (("noisy", images["noisy"]), ("foveated", images["foveated"]),
+                                 ("full", images["full"]), ("reference", ref))]
+            zoom = [np.pad(z, ((0, max(0, cfg.height - z.shape[0])), (0, max(0, cfg.width - z.shape[1])), (0, 0)))
+                    [:cfg.height, :cfg.width] for z in zoom]
+            comp = np.concatenate([np.concatenate(row, 1), np.concatenate(zoom, 1)], 0)
+            import imageio.v2 as imageio
+
+            tmp = out / "comparison.tmp.png"
+            imageio.imwrite(tmp, comp)
+            tmp.replace(out / "comparison.png")
+    video.close()
+
+    summary = {
+        "out_dir": str(out), "frames": len(seq), "size": [cfg.width, cfg.height],
+        "timings_ms": {"foveated": fov.median_ms, "full": full.median_ms},
+        "quality": {k: {"relmse": statistics.mean(v[0] for v in vals), "psnr_db": statistics.mean(v[1] for v in vals)}
+                    for k, vals in quality.items()},
+        "files": {"video": str(out / "demo.mp4"), "comparison": str(out / "comparison.png"),
+                  "report": str(out / "report.md"), "sequence": str(seq_dir)},
+    }
+    _write_report(out / "report.md", summary, cfg)
+    for key, path in summary["files"].items():
+        log(f"[demo] {key:10s} {path}")
+    return summary
+
+
+def _write_report(path: Path, s: dict, cfg: DemoConfig) -> None:
+    """The demo's short Markdown report (timings and quality against the reference)."""
+    tf, tu = s["timings_ms"]["foveated"], s["timings_ms"]["full"]
+    lines = [
+        "# fovden demo report", "",
+        f"Scene: textured Cornell box, orbiting camera, {s['frames']} frames at {cfg.width}x{cfg.height}, "
+        f"{cfg.spp} spp input, {cfg.reference_spp} spp reference, moving gaze (gaze.csv).", "",
+        "## Median time per frame (ms, this machine, includes nothing but the denoising step)", "",
+        "| stage | foveated | full |", "|---|---:|---:|",
+    ]
+    for k in ["total", "prepare", "layer4", "layer3", "layer2", "layer1", "composite"]:
+        lines.append(f"| {k} | {tf.get(k, float('nan')):.1f} | {tu.get(k, float('nan')):.1f} |")
+    speed = tu.get("total", float("nan")) / tf.get("total", float("nan"))
+    lines += ["", f"Foveated vs full: {speed:.2f}x at this small size (fixed costs dominate here; "
+              "the 1080p numbers are in BENCHMARKS.md, `fovden bench`).", "",
+              "## Quality against the reference (mean over frames)", "",
+              "| image | relMSE | PSNR (dB, tone-mapped) |", "|---|---:|---:|"]
+    for k, q in s["quality"].items():
+        lines.append(f"| {k} | {q['relmse']:.4f} | {q['psnr_db']:.2f} |")
+    lines += ["", "Foveated quality is measured over the whole frame, so it includes the periphery that "
+              "is deliberately reconstructed from coarser layers."]
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)

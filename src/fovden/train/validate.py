@@ -1,0 +1,352 @@
+"""The validation table of the shipped weights, and the training record ``weights/TRAINING.md``.
+
+On every validation sequence (whole frames, the sequence's own spp, normally 1), for
+
+* ``noisy``: the input ``color`` itself,
+* ``ours``: the network, full resolution, recurrent (:func:`fovden.train.unroll.denoise_step`),
+* ``oidn``: Intel Open Image Denoise, quality "high", albedo + normal, ``cleanAux`` (our
+  auxiliary buffers are noise-free; :class:`fovden.baselines.oidn.OIDNDenoiser`),
+
+it reports relMSE (linear HDR), PSNR and SSIM (on :func:`fovden.tonemap.tonemap` output), all
+averaged over frames and then sequences, and the temporal error
+(:func:`fovden.metrics.temporal_error`: warped frame-to-frame differences against the
+reference's, outside disocclusions given by :func:`fovden.warp.validity_mask`), pooled per
+sequence and averaged over sequences. A second table gives our per-layer relMSE (the paper's
+Fig. 3): layer i's output against the 2x2-averaged reference, and layer 1's output
+downsampled to layer i against the same.
+
+Command line (also ``scripts/validate_weights.py``)::
+
+    python -m fovden.train.validate --val /work/data/val --weights src/fovden/weights/default.pt \
+        --run /work/runs/default --train-data /work/data/train --record src/fovden/weights/TRAINING.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence as Seq
+
+import torch
+
+from .. import metrics
+from ..errors import FovdenError
+from ..pyramid import downsample_to_layer
+from ..sequence import Sequence, open_sequence
+from ..tonemap import tonemap
+from ..warp import validity_mask
+from .data import find_sequences
+from .unroll import FrameInputs, denoise_step, layer_radiances
+
+METHODS = ("noisy", "ours", "oidn")
+METHOD_LABELS = {"noisy": "noisy input", "ours": "ours (fovden)", "oidn": "OIDN 2 high, albedo+normal, cleanAux"}
+
+
+@dataclass
+class SequenceScores:
+    """Per-method scores of one sequence: frame means of relMSE/PSNR/SSIM, pooled temporal error."""
+
+    name: str
+    frames: int
+    size: tuple[int, int]
+    scores: dict[str, dict[str, float]] = field(default_factory=dict)
+    layer_relmse: list[float] = field(default_factory=list)           # ours, layer i vs down(ref)
+    layer_relmse_from_full: list[float] = field(default_factory=list)  # down(ours layer 1) vs down(ref)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _frame_scores(x: torch.Tensor, ref: torch.Tensor) -> dict[str, float]:
+    x_tm, r_tm = tonemap(x), tonemap(ref)
+    return {"relmse": metrics.relmse(x, ref), "psnr": metrics.psnr(x_tm, r_tm), "ssim": metrics.ssim(x_tm, r_tm)}
+
+
+def _mean(values: Seq[float]) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return sum(finite) / len(finite) if finite else math.nan
+
+
+@torch.no_grad()
+def evaluate_sequence(seq: Sequence, model, oidn, max_frames: int | None = None) -> SequenceScores:
+    """Score noisy / ours / OIDN on one sequence (whole frames, CPU)."""
+    if not seq.has_reference:
+        raise FovdenError(f"{seq.path}: has no reference.R/G/B; validation needs references")
+    n = len(seq) if max_frames is None else min(len(seq), max_frames)
+    outs: dict[str, list[torch.Tensor]] = {m: [] for m in METHODS}
+    per_frame: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS}
+    refs, motions, valids = [], [], []
+    layers: list[list[float]] = [[] for _ in range(model.config.n_scales)]
+    layers_full: list[list[float]] = [[] for _ in range(model.config.n_scales)]
+    seconds = {"ours": 0.0, "oidn": 0.0}
+    state, prev = None, None
+    for i in range(n):
+        f = seq.read_frame(i)
+        frame = FrameInputs.from_full_frame(f.color, f.albedo, f.normal, f.depth, f.motion)
+        t0 = time.perf_counter()
+        radiance, scale_outs, state = denoise_step(model, frame, state)
+        seconds["ours"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        denoised = oidn(f.color, f.albedo, f.normal)
+        seconds["oidn"] += time.perf_counter() - t0
+        for m, x in (("noisy", f.color), ("ours", radiance), ("oidn", denoised)):
+            outs[m].append(x)
+            per_frame[m].append(_frame_scores(x, f.reference))
+        for li, x in enumerate(layer_radiances(scale_outs, state.d), start=1):
+            r = downsample_to_layer(f.reference, li)
+            layers[li - 1].append(metrics.relmse(x, r))
+            layers_full[li - 1].append(metrics.relmse(downsample_to_layer(radiance, li), r))
+        valids.append(torch.zeros_like(f.depth) if prev is None else
+                      validity_mask(f.motion, f.depth, f.normal, prev.depth, prev.normal))
+        refs.append(f.reference)
+        motions.append(f.motion)
+        prev = f
+    result = SequenceScores(seq.path.name, n, (seq.width, seq.height), seconds=seconds)
+    for m in METHODS:
+        s = {k: _mean([p[k] for p in per_frame[m]]) for k in ("relmse", "psnr", "ssim")}
+        s["temporal"] = metrics.temporal_error(outs[m], refs, motions, valids) if n >= 2 else math.nan
+        result.scores[m] = s
+    result.layer_relmse = [_mean(v) for v in layers]
+    result.layer_relmse_from_full = [_mean(v) for v in layers_full]
+    return result
+
+
+@dataclass
+class ValidationTable:
+    """Scores of every validation sequence and their means."""
+
+    sequences: list[SequenceScores]
+
+    def mean(self, method: str, key: str) -> float:
+        return _mean([s.scores[method][key] for s in self.sequences])
+
+    def layer_means(self) -> tuple[list[float], list[float]]:
+        n = len(self.sequences[0].layer_relmse)
+        return ([_mean([s.layer_relmse[i] for s in self.sequences]) for i in range(n)],
+                [_mean([s.layer_relmse_from_full[i] for s in self.sequences]) for i in range(n)])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mean": {m: {k: self.mean(m, k) for k in ("relmse", "psnr", "ssim", "temporal")} for m in METHODS},
+                "sequences": [s.__dict__ for s in self.sequences]}
+
+
+def evaluate(paths: Seq[str | Path], model, max_frames: int | None = None, oidn_quality: str = "high",
+             progress: bool = True) -> ValidationTable:
+    """:func:`evaluate_sequence` over ``paths`` with one OIDN filter."""
+    from tqdm import tqdm
+
+    from ..baselines.oidn import OIDNDenoiser
+
+    results = []
+    with OIDNDenoiser(oidn_quality, num_threads=torch.get_num_threads()) as oidn:
+        for p in tqdm(list(paths), desc="validating", unit="seq", disable=not progress):
+            results.append(evaluate_sequence(open_sequence(p), model, oidn, max_frames))
+    return ValidationTable(results)
+
+
+# ----------------------------------------------------------------------------- the record
+
+def _fmt(v: float, digits: int = 4) -> str:
+    return "n/a" if not math.isfinite(v) else f"{v:.{digits}g}"
+
+
+def markdown_table(table: ValidationTable) -> str:
+    """The main table (means over the validation sequences) as Markdown."""
+    lines = ["| method | relMSE | PSNR (dB, tone-mapped) | SSIM (tone-mapped) | temporal error |",
+             "|---|---|---|---|---|"]
+    for m in METHODS:
+        lines.append(f"| {METHOD_LABELS[m]} | {_fmt(table.mean(m, 'relmse'))} | {_fmt(table.mean(m, 'psnr'))} | "
+                     f"{_fmt(table.mean(m, 'ssim'))} | {_fmt(table.mean(m, 'temporal'))} |")
+    return "\n".join(lines)
+
+
+def layer_table(table: ValidationTable) -> str:
+    own, full = table.layer_means()
+    lines = ["| layer | relMSE, layer i's output vs down(ref) | relMSE, down(layer 1 output) vs down(ref) |",
+             "|---|---|---|"]
+    for i, (a, b) in enumerate(zip(own, full), start=1):
+        lines.append(f"| {i} | {_fmt(a)} | {_fmt(b)} |")
+    return "\n".join(lines)
+
+
+def per_sequence_table(table: ValidationTable) -> str:
+    lines = ["| sequence | frames | size | relMSE noisy / ours / OIDN | temporal noisy / ours / OIDN |",
+             "|---|---|---|---|---|"]
+    for s in table.sequences:
+        r = " / ".join(_fmt(s.scores[m]["relmse"]) for m in METHODS)
+        t = " / ".join(_fmt(s.scores[m]["temporal"]) for m in METHODS)
+        lines.append(f"| {s.name} | {s.frames} | {s.size[0]}x{s.size[1]} | {r} | {t} |")
+    return "\n".join(lines)
+
+
+def data_recipe(train_dir: str | Path | None) -> str:
+    """Summary of the training sequences from their ``sequence.json`` files."""
+    if not train_dir:
+        return "(training data folder not given)"
+    seqs = [open_sequence(p) for p in find_sequences(train_dir)]
+    sizes = sorted({f"{s.width}x{s.height}" for s in seqs})
+    frames = sum(len(s) for s in seqs)
+    spp = sorted({str(s.info.spp) for s in seqs})
+    ref = sorted({str(s.info.reference_spp) for s in seqs})
+    scenes = sorted({str(s.info.scene) for s in seqs})
+    extra = sorted({k for s in seqs for k in s.info.meta} - {"format", "version", "width", "height", "frame_count",
+                                                               "frames", "fps", "spp", "reference_spp", "scene"})
+    out = [f"- {len(seqs)} sequences, {frames} frames in total, size {', '.join(sizes)}",
+           f"- input spp {', '.join(spp)}; reference spp {', '.join(ref)}",
+           f"- scenes: {', '.join(scenes[:12])}{' ...' if len(scenes) > 12 else ''}"]
+    if extra:
+        first = seqs[0].info.meta
+        out.append("- renderer metadata of the first sequence: " +
+                   ", ".join(f"{k}={json.dumps(first[k])}" for k in extra if k in first))
+    return "\n".join(out)
+
+
+def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str:
+    """Steps, wall time, configuration and final losses from the checkpoint meta and RUN/log.csv."""
+    meta = payload_meta or {}
+    cfg = meta.get("train_config", {})
+    lines = [f"- steps: {meta.get('step', 'n/a')}; training wall time: "
+             f"{_fmt(float(meta.get('wall_s', math.nan)) / 60, 3)} min (2-core CPU, shared with the renderer)"]
+    if cfg:
+        net = cfg.get("network", {})
+        lines.append(f"- clips: batch {cfg.get('batch_size')} x T={cfg.get('frames')} frames, crop "
+                     f"{cfg.get('crop')} px, random flips/rotations; Adam lr {cfg.get('lr')} with "
+                     f"{cfg.get('warmup_steps')} warm-up steps + cosine to {cfg.get('min_lr_ratio')}x; "
+                     f"grad clip {cfg.get('grad_clip')}")
+        lines.append(f"- network: widths {net.get('widths')}, {net.get('convs_per_level')} convs/level, "
+                     f"{net.get('n_scales')} scales; loss {cfg.get('loss')}")
+    log = Path(run_dir) / "log.csv" if run_dir else None
+    if log is not None and log.is_file():
+        with log.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        train_rows = [r for r in rows if r.get("loss")]
+        val_rows = [r for r in rows if r.get("val_loss")]
+        if train_rows:
+            tail = train_rows[-5:]
+            lines.append(f"- final training loss (mean of the last {len(tail)} log rows, step "
+                         f"{tail[-1]['step']}): {_fmt(_mean([float(r['loss']) for r in tail]))}; first logged: "
+                         f"{_fmt(float(train_rows[0]['loss']))} (step {train_rows[0]['step']})")
+            sps = [float(r["steps_per_s"]) for r in train_rows if r.get("steps_per_s")]
+            if sps:
+                lines.append(f"- speed: {_fmt(_mean(sps), 3)} steps/s on average")
+        if val_rows:
+            lines.append(f"- validation loss (same loss, fixed centre crops): "
+                         + ", ".join(f"{_fmt(float(r['val_loss']))} @ {r['step']}" for r in val_rows[-6:]))
+    return "\n".join(lines)
+
+
+def verdict(table: ValidationTable) -> str:
+    """Where the network stands against issue #4's goals (temporal < OIDN, relMSE <= 1.5x OIDN)."""
+    ours_r, oidn_r = table.mean("ours", "relmse"), table.mean("oidn", "relmse")
+    ours_t, oidn_t = table.mean("ours", "temporal"), table.mean("oidn", "temporal")
+    ratio = ours_r / oidn_r if oidn_r > 0 else math.nan
+    t_ok = "beats" if ours_t < oidn_t else "does NOT beat"
+    r_ok = "within" if ratio <= 1.5 else "NOT within"
+    return (f"Ours {t_ok} OIDN on temporal error ({_fmt(ours_t)} vs {_fmt(oidn_t)}) and its relMSE is "
+            f"{_fmt(ratio, 3)}x OIDN's ({r_ok} the 1.5x goal).")
+
+
+def training_record(table: ValidationTable, weights: Path, meta: dict[str, Any], run_dir, train_dir,
+                    val_dir, seconds: float) -> str:
+    """The Markdown of ``weights/TRAINING.md``."""
+    n_frames = sum(s.frames for s in table.sequences)
+    return f"""# Training record of `{weights.name}`
+
+Generated by `scripts/validate_weights.py` (module `fovden.train.validate`); do not edit by hand.
+
+## Data
+
+Training set (`{train_dir}`), from the sequences' `sequence.json`:
+
+{data_recipe(train_dir)}
+
+Validation set (`{val_dir}`):
+
+{data_recipe(val_dir)}
+
+## Training
+
+{run_summary(run_dir, meta)}
+
+Loss: Noise2Noise-style relative L2 on linear radiance, `(x - r)^2 / (sg(x)^2 + 0.01)`
+(Lehtinen et al. 2018, Sec. 3.4) + the same on warped frame-to-frame differences (temporal),
+on the final output and at 0.25 weight on every coarser layer (`fovden/train/losses.py`).
+
+## Validation
+
+{len(table.sequences)} sequences from `{val_dir}`, {n_frames} frames, whole frames at the
+sequences' own spp. relMSE = `mean((x-r)^2/(r^2+0.01))` on linear radiance; PSNR / SSIM on
+the tone map of `fovden/tonemap.py` (Reinhard per channel + sRGB); temporal error =
+MSE of tone-mapped warped frame-to-frame differences against the reference's, on pixels
+whose reprojection is valid (`fovden.metrics.temporal_error`). Reference = the sequences'
+`reference` layer (itself a finite-spp render, so every number includes its noise).
+
+{markdown_table(table)}
+
+{verdict(table)}
+
+Per-layer relMSE of ours (cf. the paper's Fig. 3):
+
+{layer_table(table)}
+
+Per sequence:
+
+{per_sequence_table(table)}
+
+Evaluation time on this 2-core CPU: {seconds:.0f} s.
+"""
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m fovden.train.validate", description=__doc__.splitlines()[0])
+    p.add_argument("--val", required=True, help="validation sequences (folder of sequences or one)")
+    p.add_argument("--weights", default=None, help="weights file (default: the shipped default.pt)")
+    p.add_argument("--export-from", default=None, metavar="CKPT",
+                   help="first strip this training checkpoint into --weights (weights + config + meta)")
+    p.add_argument("--run", default=None, help="run folder (for log.csv: final losses)")
+    p.add_argument("--train-data", default=None, help="training data folder (for the data recipe)")
+    p.add_argument("--record", default=None, help="write the training record (Markdown) here")
+    p.add_argument("--json", default=None, help="also write the table as JSON here")
+    p.add_argument("--max-frames", type=int, default=None, help="frames per validation sequence (default: all)")
+    p.add_argument("--threads", type=int, default=None, help="torch / OIDN threads")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Export (optional), evaluate, print the table and write the record; returns an exit status."""
+    from ..model.network import default_weights_path, load_checkpoint
+    from .trainer import export_weights
+
+    args = _parse(argv)
+    try:
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        weights = Path(args.weights) if args.weights else default_weights_path()
+        if args.export_from:
+            export_weights(args.export_from, weights)
+            print(f"exported {args.export_from} -> {weights} ({weights.stat().st_size / 1e6:.2f} MB)")
+        model, payload = load_checkpoint(weights)
+        t0 = time.time()
+        table = evaluate(find_sequences(args.val), model, args.max_frames)
+        seconds = time.time() - t0
+    except FovdenError as exc:
+        print(f"validate: error: {exc}", file=sys.stderr)
+        return 2
+    print(markdown_table(table))
+    print(verdict(table))
+    print(layer_table(table))
+    if args.json:
+        Path(args.json).write_text(json.dumps(table.to_dict(), indent=2, default=str) + "\n")
+    if args.record:
+        text = training_record(table, weights, payload.get("meta", {}), args.run, args.train_data, args.val, seconds)
+        Path(args.record).write_text(text)
+        print(f"wrote {args.record}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

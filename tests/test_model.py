@@ -1,0 +1,178 @@
+"""The multi-scale network (fovden.model): shapes, crop-equivariance, gradients, checkpoints."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from fovden.errors import CheckpointError
+from fovden.model import MultiScaleDenoiser, NetworkConfig, load_checkpoint, save_checkpoint
+from fovden.model import channels as ch
+from fovden.model.features import feature_pyramid, frame_depth_scale, linear_features
+from fovden.model.network import CHECKPOINT_VERSION, default_weights_path
+from fovden.train.losses import LossConfig, clip_loss
+from fovden.train.synthetic import synthetic_frame
+from fovden.train.unroll import FrameInputs, unroll
+
+TINY = NetworkConfig(widths=(8, 12), convs_per_level=1)
+
+
+def _model(config: NetworkConfig = TINY, seed: int = 0) -> MultiScaleDenoiser:
+    torch.manual_seed(seed)
+    return MultiScaleDenoiser(config).eval()
+
+
+def _pyramid(h: int, w: int, seed: int = 0, n_scales: int = 4) -> list[torch.Tensor]:
+    """Compressed features of random but plausible buffers, with some valid history."""
+    g = torch.Generator().manual_seed(seed)
+    color = torch.rand(1, 3, h, w, generator=g) * 4
+    albedo = torch.rand(1, 3, h, w, generator=g)
+    normal = torch.nn.functional.normalize(torch.rand(1, 3, h, w, generator=g) - 0.5 + torch.tensor([0, 0, 1.0]).view(1, 3, 1, 1), dim=1)
+    depth = 1 + torch.rand(1, 1, h, w, generator=g)
+    history = torch.rand(1, 3, h, w, generator=g)
+    valid = (torch.rand(1, 1, h, w, generator=g) > 0.3).float()
+    feats, _ = linear_features(color, albedo, normal, depth, history, valid, frame_depth_scale(depth))
+    return feature_pyramid(feats, n_scales)
+
+
+def test_output_shapes_at_every_scale():
+    model = _model(NetworkConfig())
+    h, w = 37, 50                                  # odd, not multiples of the alignment
+    pyr = _pyramid(h, w)
+    with torch.no_grad():
+        outs = model(pyr)
+    assert len(outs) == 4
+    for i, out in enumerate(outs, start=1):
+        size = (math.ceil(h / 2 ** (i - 1)), math.ceil(w / 2 ** (i - 1)))
+        assert pyr[i - 1].shape == (1, len(ch.FEATURE_CHANNELS), *size)
+        for name in ("result", "intermediate", "composited"):
+            assert getattr(out, name).shape == (1, 3, *size), (i, name)
+        assert out.a.shape == out.alpha.shape == (1, 1, *size)
+    assert torch.all(outs[3].a == 0)                # coarsest scale: no compositor
+    # history is never taken where reprojection is invalid
+    invalid = pyr[0][:, ch.VALID] == 0
+    assert torch.all(outs[0].alpha[invalid] == 0)
+    assert model.alignment == 4 and model.halo % model.alignment == 0
+
+
+@pytest.mark.parametrize("scale", [2, 4])
+def test_run_scale_on_aligned_crop_equals_crop_of_full_run(scale):
+    model = _model(NetworkConfig())
+    feats = _pyramid(96, 104, seed=1)[0]            # used as "this scale's" features
+    a, halo = model.alignment, model.halo
+    coarse = torch.randn(1, 3, 48, 52) if scale < 4 else None
+    with torch.no_grad():
+        full = model.run_scale(scale, feats, coarse).result
+        y0, x0, size = 40, 44, 16                   # target box, offsets multiples of the alignment
+        cy, cx = y0 - halo, x0 - halo
+        assert cy % a == 0 and cx % a == 0 and cy >= 0
+        crop = feats[..., cy:y0 + size + halo, cx:x0 + size + halo]
+        c = None if coarse is None else coarse[..., cy // 2:(y0 + size + halo) // 2, cx // 2:(x0 + size + halo) // 2]
+        part = model.run_scale(scale, crop, c).result
+    got = part[..., halo:halo + size, halo:halo + size]
+    want = full[..., y0:y0 + size, x0:x0 + size]
+    assert torch.allclose(got, want, atol=1e-5, rtol=1e-5), float((got - want).abs().max())
+    # and the border of the crop does differ (the test would notice missing context)
+    assert not torch.allclose(part[..., :4, :4], full[..., cy:cy + 4, cx:cx + 4], atol=1e-5)
+
+
+def _chain_on_crop(model: MultiScaleDenoiser, pyr: list[torch.Tensor], box: tuple[int, int, int, int]) -> torch.Tensor:
+    """Coarse-to-fine chain run only on windows around ``box`` = (y0, y1, x0, x1) of layer 1.
+
+    Window of scale s: what scale s-1 needs (its window halved), grown by the halo, start
+    rounded down to the alignment; clipped to the layer (image borders are exact anyway).
+    """
+    a, halo = model.alignment, model.halo
+    windows, need = [], box
+    for s in range(1, model.n_scales + 1):
+        h, w = pyr[s - 1].shape[-2:]
+        y0, y1, x0, x1 = need
+        win = (max(0, (y0 - halo) // a * a), min(h, y1 + halo), max(0, (x0 - halo) // a * a), min(w, x1 + halo))
+        windows.append(win)
+        need = (win[0] // 2, math.ceil(win[1] / 2), win[2] // 2, math.ceil(win[3] / 2))
+    result = None
+    for s in range(model.n_scales, 0, -1):
+        y0, y1, x0, x1 = windows[s - 1]
+        coarse = None
+        if result is not None:
+            cy0, _, cx0, _ = windows[s]
+            coarse = result[..., y0 // 2 - cy0:math.ceil(y1 / 2) - cy0, x0 // 2 - cx0:math.ceil(x1 / 2) - cx0]
+        result = model.run_scale(s, pyr[s - 1][..., y0:y1, x0:x1], coarse).result
+    y0, y1, x0, x1 = box
+    return result[..., y0 - windows[0][0]:y1 - windows[0][0], x0 - windows[0][2]:x1 - windows[0][2]]
+
+
+@pytest.mark.parametrize("config", [TINY, NetworkConfig()], ids=["tiny", "default"])
+def test_coarse_to_fine_chain_on_crops_equals_full_run(config):
+    model = _model(config)
+    pyr = _pyramid(256, 240, seed=2)
+    box = (120, 136, 104, 124)
+    with torch.no_grad():
+        full = model(pyr)[0].result[..., box[0]:box[1], box[2]:box[3]]
+        part = _chain_on_crop(model, pyr, box)
+    assert torch.allclose(part, full, atol=1e-5, rtol=1e-5), float((part - full).abs().max())
+
+
+def test_gradient_reaches_every_parameter():
+    model = MultiScaleDenoiser(NetworkConfig()).train()
+    frames = [FrameInputs.from_full_frame(**{k: v for k, v in synthetic_frame(t, 32, 32).items() if k != "reference"},
+                                          reference=synthetic_frame(t, 32, 32)["reference"]) for t in range(4)]
+    clip = {"reference": torch.stack([f.reference for f in frames], 1),
+            "motion": torch.stack([f.motion for f in frames], 1)}
+    loss = clip_loss(unroll(model, frames), clip, LossConfig()).total
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert float(p.grad.abs().sum()) > 0, f"no gradient reaches {name}"
+
+
+def test_checkpoint_round_trip(tmp_path):
+    model = _model(TINY, seed=3)
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, model, meta={"step": 7})
+    loaded, payload = load_checkpoint(path)
+    assert loaded.config == TINY and payload["meta"]["step"] == 7
+    pyr = _pyramid(24, 24)
+    with torch.no_grad():
+        assert torch.equal(model(pyr)[0].result, loaded(pyr)[0].result)
+
+
+def test_checkpoint_errors_are_clear(tmp_path):
+    model = _model(TINY)
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, model)
+    payload = torch.load(good, weights_only=False)
+
+    wrong_config = dict(payload, config=dict(payload["config"], widths=[16, 24, 32]))
+    torch.save(wrong_config, tmp_path / "config.pt")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_checkpoint(tmp_path / "config.pt")
+
+    torch.save(dict(payload, format_version=CHECKPOINT_VERSION + 1), tmp_path / "version.pt")
+    with pytest.raises(CheckpointError, match="version"):
+        load_checkpoint(tmp_path / "version.pt")
+
+    torch.save({"state_dict": payload["state_dict"]}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a fovden weights file"):
+        load_checkpoint(tmp_path / "foreign.pt")
+
+    (tmp_path / "text.pt").write_text("hello")
+    with pytest.raises(CheckpointError, match="text.pt"):
+        load_checkpoint(tmp_path / "text.pt")
+
+    torch.save(dict(payload, config=dict(payload["config"], colour="blue")), tmp_path / "field.pt")
+    with pytest.raises(CheckpointError, match="colour"):
+        load_checkpoint(tmp_path / "field.pt")
+
+    with pytest.raises(CheckpointError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_shipped_weights_load_without_a_path():
+    path = default_weights_path()
+    assert path.is_file(), f"{path} is missing: run scripts/validate_weights.py --export-from RUN/checkpoint.pt"
+    model, payload = load_checkpoint(path)
+    assert isinstance(model, MultiScaleDenoiser) and payload["meta"].get("step", 0) > 0
+    assert path.stat().st_size < 8e6

@@ -1,0 +1,257 @@
+"""Training (fovden.train): augmentation, data errors, losses, the recurrent unroll, the trainer."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+import torch
+
+from fovden.cli import main as cli_main
+from fovden.errors import FovdenError, SequenceError
+from fovden.model import MultiScaleDenoiser, NetworkConfig
+from fovden.model import channels as ch
+from fovden.train.data import Augmentation, SequenceClips, find_sequences
+from fovden.train.losses import relative_l2, temporal_l2
+from fovden.train.synthetic import write_synthetic_sequence
+from fovden.train.trainer import TrainConfig, epoch_indices, train, train_step, DistContext
+from fovden.train.unroll import FrameInputs, denoise_step, unroll
+from fovden.warp import backward_warp, validity_mask
+
+TINY = NetworkConfig(widths=(8, 12), convs_per_level=1)
+ALL_AUGS = [Augmentation(flip=f, rot=r) for f in (False, True) for r in range(4)]
+
+
+# ----------------------------------------------------------------------------- augmentation
+
+@pytest.mark.parametrize("aug", ALL_AUGS, ids=str)
+def test_augmented_motion_still_warps_previous_onto_current(aug):
+    h, w, (mx, my) = 20, 26, (2, -1)             # non-square, so a missed H/W swap shows
+    prev = torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(0))
+    cur = torch.roll(prev, shifts=(-my, -mx), dims=(-2, -1))   # cur(p) = prev(p + m)
+    motion = torch.tensor([float(mx), float(my)]).view(1, 2, 1, 1).expand(1, 2, h, w)
+    warped = backward_warp(aug.image(prev), aug.motion(motion))
+    target = aug.image(cur)
+    inner = (slice(None), slice(None), slice(3, -3), slice(3, -3))
+    assert torch.allclose(warped[inner], target[inner], atol=1e-5)
+
+
+def _sphere_normals(h: int, w: int) -> torch.Tensor:
+    """Normals of a large sphere centred on the image, camera space (+Y up, image y down)."""
+    ys, xs = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+    r = 2.0 * max(h, w)
+    nx, ny = (xs - w / 2) / r, -(ys - h / 2) / r
+    return torch.stack((nx, ny, torch.sqrt(1 - nx**2 - ny**2)))[None]
+
+
+@pytest.mark.parametrize("aug", ALL_AUGS, ids=str)
+def test_augmented_normals_are_the_normals_of_the_augmented_image(aug):
+    n = _sphere_normals(10, 16)
+    out = aug.normal(n)
+    assert torch.allclose(out, _sphere_normals(*out.shape[-2:]), atol=1e-6)
+
+
+def test_dataset_clips_are_augmented_consistently(tmp_path):
+    write_synthetic_sequence(tmp_path / "s", 32, 24, frames=6, seed=1)
+    ds = SequenceClips([tmp_path / "s"], frames=3, crop=20, random=True)
+    torch.manual_seed(0)
+    for _ in range(8):                                  # 8 random draws of crop + augmentation
+        clip = ds[0]
+        assert clip["color"].shape == (3, 3, 20, 20) and clip["depth_scale"].shape == (3, 1, 1, 1)
+        for t in (1, 2):
+            a = {k: clip[k][t:t + 1] for k in ("albedo", "motion", "depth", "normal")}
+            p = {k: clip[k][t - 1:t] for k in ("albedo", "depth", "normal")}
+            valid = validity_mask(a["motion"], a["depth"], a["normal"], p["depth"], p["normal"])
+            err = ((backward_warp(p["albedo"], a["motion"]) - a["albedo"]).abs() * valid).sum() / (3 * valid.sum())
+            assert valid.mean() > 0.4 and err < 0.02, (t, float(err))
+    assert torch.allclose(clip["depth_scale"].flatten(), torch.full((3,), clip["depth_scale"].flatten()[0]), rtol=0.2)
+
+
+def test_depth_scale_comes_from_the_whole_frame(tmp_path):
+    write_synthetic_sequence(tmp_path / "s", 32, 32, frames=3)
+    ds = SequenceClips([tmp_path / "s"], frames=2, crop=8, random=False)
+    full = SequenceClips([tmp_path / "s"], frames=2, crop=0, random=False)
+    assert torch.allclose(ds[0]["depth_scale"], full[0]["depth_scale"])
+    centre_only = ds[0]["depth"][0][ds[0]["depth"][0] > 0].mean()       # the crop sees the near square
+    assert not torch.isclose(ds[0]["depth_scale"][0].flatten()[0], centre_only)
+
+
+# ----------------------------------------------------------------------------- data errors
+
+def test_data_errors_are_clear(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SequenceError, match="no sequences found"):
+        find_sequences(tmp_path / "empty")
+    write_synthetic_sequence(tmp_path / "noref", 32, 32, frames=3, reference=False)
+    with pytest.raises(SequenceError, match="no reference"):
+        SequenceClips([tmp_path / "noref"], frames=2, crop=16)
+    write_synthetic_sequence(tmp_path / "small", 32, 32, frames=3)
+    with pytest.raises(SequenceError, match="smaller than the crop"):
+        SequenceClips([tmp_path / "small"], frames=2, crop=64)
+    with pytest.raises(SequenceError, match="fewer than the clip length"):
+        SequenceClips([tmp_path / "small"], frames=6, crop=16)
+    assert find_sequences(tmp_path / "small") == [tmp_path / "small"]
+
+
+def test_cli_reports_an_empty_data_folder_in_one_line(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    rc = cli_main(["train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run"), "--steps", "1"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "no sequences found" in err and len(err.splitlines()) == 1
+
+
+# ----------------------------------------------------------------------------- losses
+
+def test_relative_l2_by_hand_and_its_gradient():
+    x = torch.tensor([1.0]).view(1, 1, 1, 1).requires_grad_()
+    r = torch.tensor([3.0]).view(1, 1, 1, 1)
+    loss = relative_l2(x, r)
+    loss.backward()
+    assert math.isclose(float(loss), 4 / 1.01, rel_tol=1e-6)
+    assert math.isclose(float(x.grad), 2 * (1 - 3) / 1.01, rel_tol=1e-6)   # denominator is not differentiated
+
+
+def test_relative_l2_is_unbiased_with_noisy_targets():
+    """The expected gradient with a zero-mean noisy target equals the one with the clean target."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.full((1, 3, 64, 64), 0.8, requires_grad=True)
+    clean = torch.full((1, 3, 64, 64), 1.0)
+    grads = []
+    for target in (clean, clean * torch.distributions.Gamma(4.0, 4.0).sample((1, 3, 64, 64)).squeeze(-1)):
+        x.grad = None
+        relative_l2(x, target).backward()
+        grads.append(float(x.grad.sum()))
+    assert math.isclose(grads[0], grads[1], rel_tol=0.03)
+    _ = g
+
+
+def test_temporal_loss_is_zero_for_motion_consistent_output_and_positive_for_flicker():
+    h, w = 16, 16
+    motion = torch.zeros(1, 2, h, w)
+    motion[:, 0] = -1.0
+    prev = torch.rand(1, 3, h, w) + 0.5
+    cur = backward_warp(prev, motion)
+    valid = torch.ones(1, 1, h, w)
+    assert float(temporal_l2(cur, prev, cur, prev, motion, valid)) < 1e-10
+    flicker = cur * 1.3
+    assert float(temporal_l2(flicker, prev, cur, prev, motion, valid)) > 0.01
+    assert float(temporal_l2(flicker, prev, cur, prev, motion, torch.zeros_like(valid))) == 0.0
+
+
+# ----------------------------------------------------------------------------- the recurrent unroll
+
+def _frames(tmp_path, n=3, size=32):
+    from fovden.sequence import open_sequence
+
+    seq = open_sequence(write_synthetic_sequence(tmp_path / "u", size, size, frames=n))
+    out = []
+    for i in range(n):
+        f = seq.read_frame(i)
+        out.append(FrameInputs.from_full_frame(f.color, f.albedo, f.normal, f.depth, f.motion, f.reference))
+    return out
+
+
+def test_unroll_feeds_each_frame_the_warped_previous_output(tmp_path):
+    torch.manual_seed(0)
+    model = MultiScaleDenoiser(TINY)
+    seen = []
+    model.register_forward_pre_hook(lambda m, args: seen.append(args[0][0].detach().clone()))
+    frames = _frames(tmp_path)
+    records = unroll(model, frames)
+    assert torch.all(seen[0][:, ch.HISTORY] == 0) and torch.all(seen[0][:, ch.VALID] == 0)
+    for t in (1, 2):
+        want_hist = backward_warp(records[t - 1].radiance, frames[t].motion)
+        want_valid = validity_mask(frames[t].motion, frames[t].depth, frames[t].normal,
+                                   frames[t - 1].depth, frames[t - 1].normal)
+        assert torch.allclose(records[t].state.history, want_hist)
+        assert torch.equal(records[t].state.valid, want_valid) and want_valid.mean() > 0.5
+        d = records[t].state.d
+        assert torch.allclose(seen[t][:, ch.HISTORY], torch.log1p(want_hist / d), atol=1e-6)
+        assert torch.equal(seen[t][:, ch.VALID], want_valid)
+    # the output of frame 2 depends on frame 1's output through the history
+    rad1 = records[1].radiance
+    grad = torch.autograd.grad(records[2].radiance.sum(), rad1, retain_graph=True)[0]
+    assert float(grad.abs().sum()) > 0
+    # and denoise_step with a different previous state gives a different output
+    other = records[1].state.detached()
+    other.radiance = other.radiance * 2
+    assert not torch.allclose(denoise_step(model, frames[2], other)[0], records[2].radiance)
+
+
+# ----------------------------------------------------------------------------- trainer
+
+def test_epoch_indices_shard_like_a_distributed_sampler():
+    shards = [epoch_indices(10, 3, 0, r, 2, 2) for r in range(2)]
+    assert all(len(s) == 4 for s in shards) and not set(shards[0]) & set(shards[1])
+    assert epoch_indices(10, 3, 0, 0, 2, 2) == shards[0] and epoch_indices(10, 4, 0, 0, 2, 2) != shards[0]
+    assert len(epoch_indices(1, 0, 0, 1, 2, 3)) == 3        # tiny data sets repeat
+
+
+def _config(tmp_path, **kw) -> TrainConfig:
+    base = dict(data=str(tmp_path / "data"), out=str(tmp_path / "run"), steps=4, batch_size=1, crop=32, frames=4,
+                lr=3e-3, warmup_steps=2, ckpt_every=2, log_every=1, val_every=0, threads=2, network=TINY)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _log(tmp_path) -> list[dict]:
+    with open(tmp_path / "run" / "log.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_overfit_lowers_the_loss_clearly(tmp_path):
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    result = train(_config(tmp_path, steps=40, lr=1e-2, warmup_steps=5, ckpt_every=40), progress=False)
+    losses = [float(r["loss"]) for r in _log(tmp_path) if r["loss"]]
+    first, last = sum(losses[:4]) / 4, sum(losses[-4:]) / 4
+    assert result.step == 40 and last < 0.25 * first, (first, last)
+
+
+def test_checkpoint_resume_and_run_folder(tmp_path):
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    write_synthetic_sequence(tmp_path / "val" / "v", 32, 32, frames=5, seed=5)
+    train(_config(tmp_path, steps=2, val=str(tmp_path / "val")), progress=False)
+    run = tmp_path / "run"
+    assert (run / "checkpoint.pt").is_file() and (run / "config.json").is_file()
+    with pytest.raises(FovdenError, match="--resume"):
+        train(_config(tmp_path, steps=3), progress=False)
+    payload = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert payload["step"] == 2 and "optimizer" in payload and "rng" in payload and "scheduler" in payload
+    result = train(_config(tmp_path, steps=3, val=str(tmp_path / "val")), resume=True, progress=False)
+    assert result.step == 3 and result.val_loss is not None and math.isfinite(result.val_loss)
+    steps = [int(r["step"]) for r in _log(tmp_path) if r["loss"]]
+    assert steps == [1, 2, 3]
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 3
+
+
+class _NaNLoss(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.ones(()))
+
+    def forward(self, clip):
+        v = self.w * float("nan")
+        return v, v.detach(), v.detach()
+
+
+def test_non_finite_loss_names_the_step(tmp_path):
+    module = _NaNLoss()
+    opt = torch.optim.Adam(module.parameters())
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    scaler = torch.amp.GradScaler("cpu", enabled=False)
+    ctx = DistContext(0, 1, 0, torch.device("cpu"))
+    with pytest.raises(FovdenError, match="step 5: the loss is not finite"):
+        train_step(module, {"x": torch.zeros(1)}, opt, sched, scaler, ctx, _config(tmp_path), 4, list(module.parameters()))
+
+
+def test_validation_table_on_a_synthetic_sequence(tmp_path):
+    from fovden.train.validate import evaluate, markdown_table
+
+    write_synthetic_sequence(tmp_path / "val" / "v", 32, 32, frames=3, seed=2)
+    torch.manual_seed(0)
+    table = evaluate(find_sequences(tmp_path / "val"), MultiScaleDenoiser(TINY).eval(), progress=False)
+    noisy, oidn = table.mean("noisy", "relmse"), table.mean("oidn", "relmse")
+    assert oidn < noisy and table.mean("oidn", "psnr") > table.mean("noisy", "psnr")
+    assert all(math.isfinite(table.mean(m, k)) for m in ("noisy", "ours", "oidn") for k in ("relmse", "ssim", "temporal"))
+    assert "OIDN" in markdown_table(table)
