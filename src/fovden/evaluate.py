@@ -40,7 +40,7 @@ import torch
 from tqdm import tqdm
 
 from . import metrics
-from .denoise import GazeSource, resolve_gaze
+from .denoise import resolve_gaze
 from .errors import SequenceError
 from .foveation import Display, FoveationLayout, make_layout
 from .infer import DenoiseResult
