@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 
 import numpy as np
@@ -203,3 +202,23 @@ def test_cli_scene_file_and_errors(tmp_path, capsys):
     assert f.depth[0, 0, 8, 8].item() == pytest.approx(3.0, abs=0.05)   # sphere front at z = 1
     assert float(f.motion.abs().max()) > 0.5                              # orbiting camera
     assert xml.read_text().startswith("<scene")                           # input untouched
+
+
+def test_scalar_variant_matches_llvm(tmp_path):
+    """The slow scalar fallback produces the same G-buffer and motion (object + camera motion)."""
+    import mitsuba as mi
+
+    if "scalar_rgb" not in mi.variants():
+        pytest.skip("no scalar_rgb variant")
+    spec = cornell_scene(12, camera_motion="truck", camera_speed=2.0, object_speed=3.0, textured=True)
+    cfg = RenderConfig(12, 12, 2, 1, 0)
+    main_variant = mi.variant()
+    try:
+        render_sequence(spec, tmp_path / "s", RenderConfig(12, 12, 2, 1, 0, variant="scalar_rgb"), progress=False)
+    finally:
+        select_variant(main_variant)
+    render_sequence(spec, tmp_path / "j", cfg, progress=False)
+    a, b = open_sequence(tmp_path / "s").read_frame(1), open_sequence(tmp_path / "j").read_frame(1)
+    assert float(b.motion.abs().max()) > 1.0
+    for layer in ("motion", "depth", "normal", "albedo"):
+        assert torch.allclose(a.layers[layer], b.layers[layer], atol=1e-3), layer

@@ -108,13 +108,13 @@ def test_relative_l2_by_hand_and_its_gradient():
     r = torch.tensor([3.0]).view(1, 1, 1, 1)
     loss = relative_l2(x, r)
     loss.backward()
-    assert math.isclose(float(loss), 4 / 1.01, rel_tol=1e-6)
+    assert math.isclose(float(loss.detach()), 4 / 1.01, rel_tol=1e-6)
     assert math.isclose(float(x.grad), 2 * (1 - 3) / 1.01, rel_tol=1e-6)   # denominator is not differentiated
 
 
 def test_relative_l2_is_unbiased_with_noisy_targets():
     """The expected gradient with a zero-mean noisy target equals the one with the clean target."""
-    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
     x = torch.full((1, 3, 64, 64), 0.8, requires_grad=True)
     clean = torch.full((1, 3, 64, 64), 1.0)
     grads = []
@@ -123,7 +123,6 @@ def test_relative_l2_is_unbiased_with_noisy_targets():
         relative_l2(x, target).backward()
         grads.append(float(x.grad.sum()))
     assert math.isclose(grads[0], grads[1], rel_tol=0.03)
-    _ = g
 
 
 def test_temporal_loss_is_zero_for_motion_consistent_output_and_positive_for_flicker():
@@ -190,7 +189,7 @@ def test_epoch_indices_shard_like_a_distributed_sampler():
 
 def _config(tmp_path, **kw) -> TrainConfig:
     base = dict(data=str(tmp_path / "data"), out=str(tmp_path / "run"), steps=4, batch_size=1, crop=32, frames=4,
-                lr=3e-3, warmup_steps=2, ckpt_every=2, log_every=1, val_every=0, threads=2, network=TINY)
+                lr=3e-3, warmup_steps=2, ckpt_every=2, log_every=1, val_every=0, val_crop=0, threads=2, network=TINY)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -202,10 +201,12 @@ def _log(tmp_path) -> list[dict]:
 
 def test_tiny_overfit_lowers_the_loss_clearly(tmp_path):
     write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
-    result = train(_config(tmp_path, steps=40, lr=1e-2, warmup_steps=5, ckpt_every=40), progress=False)
+    result = train(_config(tmp_path, steps=24, frames=3, lr=1e-2, warmup_steps=3, ckpt_every=24), progress=False)
     losses = [float(r["loss"]) for r in _log(tmp_path) if r["loss"]]
-    first, last = sum(losses[:4]) / 4, sum(losses[-4:]) / 4
-    assert result.step == 40 and last < 0.25 * first, (first, last)
+    first, last = sum(losses[:3]) / 3, sum(losses[-3:]) / 3
+    clip = SequenceClips([tmp_path / "data"], frames=3, crop=0, random=False)[0]
+    identity = float(relative_l2(clip["color"], clip["reference"]))     # the loss of returning the input
+    assert result.step == 24 and last < 0.1 * first and last < 0.2 * identity, (first, last, identity)
 
 
 def test_checkpoint_resume_and_run_folder(tmp_path):

@@ -305,10 +305,10 @@ def machine_info(device: torch.device) -> dict[str, Any]:
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
     try:
-        import pyoidn
+        from importlib.metadata import PackageNotFoundError, version
 
-        info["pyoidn"] = getattr(pyoidn, "__version__", "unknown")
-    except ImportError:
+        info["pyoidn"] = version("pyoidn")
+    except PackageNotFoundError:
         info["pyoidn"] = None
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
@@ -401,7 +401,7 @@ def format_report(res: BenchResult) -> str:
              f"weights: {res.weights}; median of {cfg.frames} frames after {cfg.warmup} warm-up; "
              f"load average (1/5/15 min) before {_load(res.machine.get('load_average'))}, "
              f"after {_load(res.machine.get('load_average_after'))}", ""]
-    lines += ["| mode | median ms | min ms | max ms | speed-up vs full | vs OIDN fast | "
+    lines += ["| mode | median ms | min ms | max ms | speed-up vs full | OIDN fast / mode | "
               "pixel bound (halos) | pixel bound (no halos) | peak mem MB |",
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     full, fast = m.get("full"), m.get("oidn-fast")
@@ -416,8 +416,8 @@ def format_report(res: BenchResult) -> str:
     stage_modes = [r for r in m.values() if r.stages_ms]
     if stage_modes:
         cols = list(STAGES) + ["other"]
-        lines += ["", "Median ms per stage (share of the denoiser's total); 'other' = total - named stages "
-                  "(history warp, validity, full-resolution features):", "",
+        lines += ["", "Median ms per stage of the denoiser's own timings_ms (share of its total); "
+                  "'other' = total minus the named stages:", "",
                   "| mode | " + " | ".join(cols) + " | total |", "|---|" + "---:|" * (len(cols) + 1)]
         for r in stage_modes:
             tot = r.stages_ms["total"]

@@ -78,12 +78,13 @@ def run(args: argparse.Namespace) -> int:
     variant = select_variant(args.variant)
     make_spec = _spec_factory(args, args.width)
     protect = [args.scene_file] if args.scene_file else []
-    results = render_many(make_spec, args.out, config, seed=args.seed, count=args.count, shard=shard,
-                          progress=not args.quiet, protect=protect)
-    for r in results:
+    def report(r) -> None:
         n = len(r.rendered)
         per = r.seconds / n if n else 0.0
         print(f"{r.out_dir}: {n} frames rendered ({per:.2f} s/frame), {len(r.skipped)} already done "
-              f"[{r.scene}, seed {r.seed}, {variant}]", file=sys.stderr)
+              f"[{r.scene}, seed {r.seed}, {variant}]", file=sys.stderr, flush=True)
+
+    results = render_many(make_spec, args.out, config, seed=args.seed, count=args.count, shard=shard,
+                          progress=not args.quiet, protect=protect, on_result=report)
     write_json(args.json, {"variant": variant, "config": config.__dict__, "sequences": [r.to_json() for r in results]})
     return 0

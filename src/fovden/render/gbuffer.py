@@ -81,17 +81,32 @@ def render_raw(scene, sensor, integrator) -> RawGBuffer:
                       shape_id=np.rint(img[..., 9]).astype(np.int64), hit=hit)
 
 
-def shape_ids(scene) -> dict[str, int]:
-    """Map each shape's name (its dict key / XML id) to the id the ``shape_index`` AOV reports."""
+def shape_ids(scene, raw: RawGBuffer | None = None, camera: PinholeCamera | None = None) -> dict[str, int]:
+    """Map each shape's name (its dict key / XML id) to the id the ``shape_index`` AOV reports.
+
+    JIT variants: the AOV is the shape's Dr.Jit registry id, read from ``scene.shapes_dr()``.
+    Scalar variants have no such array; there one pixel-centre ray per distinct id of ``raw`` is
+    traced with ``scene.ray_intersect`` to see which shape it hits.
+    """
     import drjit as dr
     import mitsuba as mi
 
     shapes = scene.shapes()
-    try:
+    if mi.variant().startswith(("llvm", "cuda")):
         ids = np.array(dr.reinterpret_array(mi.UInt32, scene.shapes_dr()), dtype=np.int64)
-    except Exception:  # scalar variants: the AOV reports the position in scene.shapes()
-        ids = np.arange(len(shapes), dtype=np.int64)
-    return {s.id(): int(i) for s, i in zip(shapes, ids)}
+        return {s.id(): int(i) for s, i in zip(shapes, ids)}
+    if raw is None or camera is None:
+        raise ValueError("scalar variants need the raw G-buffer and camera to identify shapes")
+    out: dict[str, int] = {}
+    dirs = camera.pixel_directions()
+    o = camera.origin
+    for sid in np.unique(raw.shape_id[raw.hit]):
+        j, i = np.argwhere(raw.hit & (raw.shape_id == sid))[0]
+        ray = mi.Ray3f(mi.Point3f(*map(float, o)), mi.Vector3f(*map(float, dirs[j, i])))
+        si = scene.ray_intersect(ray)
+        if si.is_valid() and si.shape is not None:
+            out[si.shape.id()] = int(sid)
+    return out
 
 
 def _lookup(ids: np.ndarray, table: dict[int, np.ndarray], default: np.ndarray) -> np.ndarray:

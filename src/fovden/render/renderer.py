@@ -144,12 +144,17 @@ def _albedo_overrides(spec: SceneSpec, scene, ids: dict[str, int]) -> dict[int, 
 
 def _relative_motion(spec: SceneSpec, ids: dict[str, int], frame: int) -> dict[int, np.ndarray]:
     """Shape id -> ``M(t-1) @ inv(M(t))`` of every moving object (see :func:`motion_vectors`)."""
+    import mitsuba as mi
+
+    strict = not mi.variant().startswith("scalar")   # scalar variants list only the shapes in view
     rel = {}
     for o in spec.objects:
         if o.motion.is_static:
             continue
         if o.name not in ids:
-            raise RenderError(f"scene {spec.name!r}: moving object {o.name!r} is missing from the built scene")
+            if strict:
+                raise RenderError(f"scene {spec.name!r}: moving object {o.name!r} is missing from the built scene")
+            continue
         rel[ids[o.name]] = o.transform(frame - 1) @ np.linalg.inv(o.transform(frame))
     return rel
 
@@ -167,7 +172,6 @@ def render_frame(spec: SceneSpec, scene, frame: int, cams: list[PinholeCamera], 
 
     cam = cams[frame]
     pixels = config.width * config.height
-    ids = shape_ids(scene)
     sensor = mi.load_dict(sensor_dict(cam, {"type": "independent", "sample_count": config.spp}))
 
     t0 = time.perf_counter()
@@ -175,6 +179,7 @@ def render_frame(spec: SceneSpec, scene, frame: int, cams: list[PinholeCamera], 
                       config.samples_per_pass, pixels)
     t1 = time.perf_counter()
     raw = render_raw(scene, gbuffer_sensor(cam), aov)
+    ids = shape_ids(scene, raw, cam)
     layers = finish_gbuffer(raw, cam, _albedo_overrides(spec, scene, ids))
     if frame == 0:
         layers["motion"] = np.zeros((config.height, config.width, 2), np.float32)
@@ -293,8 +298,12 @@ def sequence_plan(out_dir: str | os.PathLike, seed: int, count: int, shard: tupl
 
 def render_many(make_spec: Callable[[int], SceneSpec], out_dir: str | os.PathLike, config: RenderConfig, *,
                 seed: int = 0, count: int = 1, shard: tuple[int, int] = (0, 1), progress: bool = True,
-                protect: Iterable[str | os.PathLike] = ()) -> list[SequenceResult]:
-    """Render the sequences of :func:`sequence_plan`; ``make_spec(seed)`` builds each one's scene."""
+                protect: Iterable[str | os.PathLike] = (),
+                on_result: Callable[[SequenceResult], None] | None = None) -> list[SequenceResult]:
+    """Render the sequences of :func:`sequence_plan`; ``make_spec(seed)`` builds each one's scene.
+
+    ``on_result`` is called with each sequence's :class:`SequenceResult` as soon as it is done.
+    """
     from tqdm import tqdm
 
     plan = sequence_plan(out_dir, seed, count, shard)
@@ -303,4 +312,6 @@ def render_many(make_spec: Callable[[int], SceneSpec], out_dir: str | os.PathLik
     for s, path in outer:
         results.append(render_sequence(make_spec(s), path, config, seed=s, progress=progress, protect=protect))
         outer.set_postfix_str(f"seed {s}: {results[-1].seconds:.1f} s")
+        if on_result is not None:
+            on_result(results[-1])
     return results

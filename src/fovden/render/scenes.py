@@ -109,12 +109,15 @@ def _mi_transform(m: np.ndarray):
 
 
 def _resolve(value: Any) -> Any:
-    """Replace :class:`TextureSpec` leaves of a BSDF dict by Mitsuba bitmap textures (recursively)."""
+    """Replace :class:`TextureSpec` leaves of a plugin dict by Mitsuba bitmap textures and 4x4 arrays by
+    transforms (recursively)."""
     import mitsuba as mi
 
     if isinstance(value, TextureSpec):
         return {"type": "bitmap", "bitmap": mi.Bitmap(value.image), "raw": True, "filter_type": "bilinear",
                 "wrap_mode": "repeat", "to_uv": mi.ScalarTransform4f().scale([value.scale, value.scale, 1.0])}
+    if isinstance(value, np.ndarray) and value.shape == (4, 4):
+        return _mi_transform(value)
     if isinstance(value, dict):
         return {k: _resolve(v) for k, v in value.items()}
     return value
@@ -301,9 +304,10 @@ def _environment(rng, cfg: ProceduralConfig) -> tuple[dict, str]:
     if rng.random() < cfg.sunsky_probability:
         elev, azim = math.radians(rng.uniform(12, 70)), rng.uniform(0, 2 * math.pi)
         sun = [math.cos(elev) * math.cos(azim), math.sin(elev), math.cos(elev) * math.sin(azim)]
+        # Mitsuba's sunsky has its zenith on local +Z; to_world turns it to world +Y (sun_direction is world space)
         return ({"type": "sunsky", "sun_direction": sun, "turbidity": float(rng.uniform(2.0, 6.0)),
-                 "sun_scale": float(rng.uniform(0.02, 0.08)), "sky_scale": float(rng.uniform(0.1, 0.4))},
-                "sunsky")
+                 "sun_scale": float(rng.uniform(0.3, 1.0)), "sky_scale": float(rng.uniform(0.5, 1.5)),
+                 "to_world": rotation([1, 0, 0], -math.pi / 2)}, "sunsky")
     color = random_color(rng, 0.2, 1.0) * rng.uniform(0.1, 0.8)
     return {"type": "constant", "radiance": _rgb(color)}, "constant"
 

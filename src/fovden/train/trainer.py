@@ -80,6 +80,7 @@ class TrainConfig:
     threads: int | None = None         # torch intra-op threads (None = torch's default)
     cache_frames: int = 2000           # decoded frames cached per process (about 4 MB each at 256^2)
     detach_history: bool = False       # truncate back-propagation through the recurrent history
+    channels_last: bool = True         # NHWC weights: 2-3x faster small convolutions with oneDNN on CPU
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
@@ -436,6 +437,8 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
             raise CheckpointError(f"{ckpt}: was trained with network {saved}, not the requested {config.network}")
         config.network = saved
     model = MultiScaleDenoiser(config.network).to(ctx.device)
+    if config.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     net: nn.Module = torch.compile(model) if config.compile else model
     module: nn.Module = TrainingUnroll(net, config.loss, config.detach_history)
     if ctx.distributed:
@@ -530,18 +533,18 @@ def _train(config: TrainConfig, ctx: DistContext, resume: bool, progress: bool) 
                 run.checkpoint()
             if run.step >= config.steps:
                 break
-        epoch, skip = epoch + 1, 0
+        if run.step < config.steps:
+            epoch, skip = epoch + 1, 0
     bar.close()
     val = run.validate()
     if ctx.is_main:
-        _log_row(run, acc, epoch, time.time() - t_log, val, force=True)
+        _log_row(run, acc, epoch, time.time() - t_log, val)
     run.checkpoint()
     return TrainResult(run.step, run.wall_s, run.last_loss, run.last_val, run.out / CHECKPOINT_NAME, run.model)
 
 
-def _log_row(run: _Run, acc: list[dict[str, float]], epoch: int, seconds: float, val: float | None,
-             force: bool = False) -> None:
-    if run.log is None or (not acc and val is None and not force):
+def _log_row(run: _Run, acc: list[dict[str, float]], epoch: int, seconds: float, val: float | None) -> None:
+    if run.log is None or (not acc and val is None):
         return
     mean = {k: sum(a[k] for a in acc) / len(acc) for k in acc[0]} if acc else {}
     run.log.write({"step": run.step, "epoch": epoch, "wall_s": run.wall_s, "lr": run.scheduler.get_last_lr()[0],

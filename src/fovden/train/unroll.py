@@ -69,6 +69,13 @@ class FrameInputs:
         return cls(clip["color"][:, t], clip["albedo"][:, t], clip["normal"][:, t], clip["depth"][:, t],
                    clip["motion"][:, t], clip["depth_scale"][:, t], None if ref is None else ref[:, t])
 
+    def contiguous(self, memory_format: torch.memory_format = torch.contiguous_format) -> "FrameInputs":
+        """The same buffers laid out in ``memory_format`` (``torch.channels_last`` is much faster
+        for the small convolutions of the UNets on CPU with oneDNN)."""
+        lay = (lambda x: None if x is None else x.contiguous(memory_format=memory_format))
+        return FrameInputs(*(lay(getattr(self, f)) for f in
+                             ("color", "albedo", "normal", "depth", "motion", "depth_scale", "reference")))
+
     def to(self, device: torch.device | str) -> "FrameInputs":
         move = (lambda x: None if x is None else x.to(device, non_blocking=True))
         return FrameInputs(*(move(getattr(self, f)) for f in
