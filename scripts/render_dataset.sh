@@ -5,7 +5,7 @@
 #   SHARD=0/4 scripts/render_dataset.sh       # one of 4 processes/machines (same folder tree)
 #
 # validation: seeds 1..4,        8 frames, 256x256, 1 spp color, 256 spp reference -> $DATA/val/seq_XXXX
-# training:   seeds 1000..1127,  8 frames, 128x128, 1 spp color,  64 spp reference -> $DATA/train/seq_XXXX
+# training:   seeds 1000..1191,  8 frames, 128x128, 1 spp color,  64 spp reference -> $DATA/train/seq_XXXX
 # Seeds are disjoint, so no validation scene is ever trained on. Re-running resumes (finished
 # frames are skipped). Validation renders first so training can be evaluated early.
 set -euo pipefail
@@ -15,7 +15,7 @@ DATA="${DATA:-/work/data}"
 FOVDEN="${FOVDEN:-$HERE/.venv/bin/fovden}"
 SHARD="${SHARD:-0/1}"
 VAL_COUNT="${VAL_COUNT:-4}"
-TRAIN_COUNT="${TRAIN_COUNT:-128}"
+TRAIN_COUNT="${TRAIN_COUNT:-192}"
 export DRJIT_LIBLLVM_PATH="${DRJIT_LIBLLVM_PATH:-/usr/lib/x86_64-linux-gnu/libLLVM-19.so}"
 mkdir -p "$DATA"
 

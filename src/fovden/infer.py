@@ -35,7 +35,7 @@ from .errors import FovdenError
 from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout
 from .model.features import feature_pyramid, frame_depth_scale, linear_features, compress, to_radiance
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
-from .pyramid import build_pyramid
+from .pyramid import build_pyramid, downsample_to_layer
 from .warp import reproject
 
 Box = tuple[int, int, int, int]
@@ -49,18 +49,27 @@ class LayerResult:
     Attributes:
         scale: layer index, 1 (finest) .. 4.
         log_illum: (1, 3, h, w) denoised log-illumination over ``box``.
-        radiance: (1, 3, h, w) the same re-modulated by the layer's downsampled albedo.
         box: the exact (core) region of this layer that ``log_illum`` covers, layer pixels.
         computed: the region the UNet actually ran on (box + halo, clipped), layer pixels.
         size: ``(width, height)`` of the whole layer.
+        demod: (1, 3, H, W) the frame's full-resolution demodulation factor (for :attr:`radiance`).
     """
 
     scale: int
     log_illum: torch.Tensor
-    radiance: torch.Tensor
     box: Box
     computed: Box
     size: tuple[int, int]
+    demod: torch.Tensor = field(repr=False, default=None)
+
+    @property
+    def radiance(self) -> torch.Tensor:
+        """(1, 3, h, w) the layer's output re-modulated by its downsampled albedo (computed on access)."""
+        s = layer_scale(self.scale)
+        x0, y0, x1, y1 = self.box
+        h, w = self.demod.shape[-2:]
+        d = downsample_to_layer(self.demod[..., y0 * s:min(h, y1 * s), x0 * s:min(w, x1 * s)], self.scale)
+        return to_radiance(self.log_illum.float(), d).contiguous()
 
 
 @dataclass
@@ -224,16 +233,14 @@ class FoveatedDenoiser:
         lin, d = self._linear_features(f)
         timings = {"prepare": self._clock() - t0}
         if full:
-            radiance, layers = self._run_full(lin, d, timings)
+            radiance, layers = self._run_full(lin, d, f, timings)
             layout = None
         else:
             gx, gy = gaze if gaze is not None else (w / 2.0, h / 2.0)
             layout = self.layout(w, h, (float(gx), float(gy)))
-            radiance, layers = self._run_foveated(lin, d, layout, timings)
-        # history for the next frame, packed for one-pass reprojection: [radiance, depth, normal]
-        self._state = torch.cat((radiance, f["depth"], f["normal"]), dim=1)
+            radiance, layers = self._run_foveated(lin, d, f, layout, timings)
         timings["total"] = self._clock() - t0
-        return DenoiseResult(radiance.float(), layers, layout, timings)
+        return DenoiseResult(radiance, layers, layout, timings)
 
     # ----------------------------------------------------------------------------- internals
     def _clock(self) -> float:
@@ -279,10 +286,9 @@ class FoveatedDenoiser:
             return out.result.float()
         return self.model.run_scale(scale, self._prep(feats), coarse).result
 
-    def _run_full(self, lin: torch.Tensor, d: torch.Tensor, timings: dict[str, float]):
+    def _run_full(self, lin: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor], timings: dict[str, float]):
         t = self._clock()
-        pyr = feature_pyramid(lin, self.model.n_scales)
-        ds = build_pyramid(d, self.model.n_scales)
+        pyr = feature_pyramid(self._prep(lin), self.model.n_scales)
         timings["prepare"] += self._clock() - t
         layers: dict[int, LayerResult] = {}
         coarse = None
@@ -292,20 +298,19 @@ class FoveatedDenoiser:
             timings[f"layer{i}"] = self._clock() - t
             hh, ww = res.shape[-2:]
             whole = (0, 0, ww, hh)
-            layers[i] = LayerResult(i, res, to_radiance(res, ds[i - 1]), whole, whole, (ww, hh))
+            layers[i] = LayerResult(i, res, whole, whole, (ww, hh), d)
             coarse = res
         t = self._clock()
-        radiance = to_radiance(layers[1].log_illum, d)
+        radiance = self._finish(layers[1].log_illum, d, f)
         timings["composite"] = self._clock() - t
         return radiance, layers
 
-    def _run_foveated(self, lin: torch.Tensor, d: torch.Tensor, layout: FoveationLayout,
-                      timings: dict[str, float]):
+    def _run_foveated(self, lin: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor],
+                      layout: FoveationLayout, timings: dict[str, float]):
         n = self.model.n_scales
         regions = self.regions(layout)
         t = self._clock()
         lin_pyr = build_pyramid(lin, n)   # linear features; log-compressed per computed crop below
-        ds = build_pyramid(d, n)
         timings["prepare"] += self._clock() - t
 
         layers: dict[int, LayerResult] = {}
@@ -327,15 +332,28 @@ class FoveatedDenoiser:
             res = self._run_scale(i, feats, coarse)       # (1, 3, h_c, w_c) over `computed`
             timings[f"layer{i}"] = self._clock() - t
             log_exact = crop(res, sub_box(exact, computed))
-            layers[i] = LayerResult(i, log_exact, to_radiance(log_exact, crop(ds[i - 1], exact)), exact,
-                                    computed, layer_size(layout.width, layout.height, i))
+            layers[i] = LayerResult(i, log_exact, exact, computed, layer_size(layout.width, layout.height, i), d)
             coarse_full, coarse_box = res, computed
 
         t = self._clock()
-        log_out = self._composite(layers, layout)
-        radiance = to_radiance(log_out, d)
+        radiance = self._finish(self._composite(layers, layout), d, f)
         timings["composite"] = self._clock() - t
         return radiance, layers
+
+    def _finish(self, log_out: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Re-modulate the final log-illumination and keep it, packed, as the next frame's history.
+
+        The state is ``[radiance (3), depth (1), normal (3)]`` for one-pass reprojection
+        (:func:`fovden.warp.reproject`); the returned radiance is a view of it (a new buffer
+        every frame, so results handed out are never overwritten).
+        """
+        n, _, h, w = d.shape
+        state = d.new_empty(n, 7, h, w)
+        torch.mul(torch.expm1(log_out.float()).clamp_min_(0.0), d, out=state[:, 0:3])
+        state[:, 3:4] = f["depth"]
+        state[:, 4:7] = f["normal"]
+        self._state = state
+        return state[:, 0:3]
 
     def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout) -> torch.Tensor:
         """Coarse-to-fine alpha blend at full resolution, region-wise (paper Sec. 2.1)."""
@@ -364,6 +382,6 @@ def _upsample_to(x: torch.Tensor, s: int, size: tuple[int, int] | None) -> torch
         y = x
     else:
         y = F.interpolate(x, scale_factor=float(s), mode="bilinear", align_corners=False)
-    if size is not None:
-        y = y[..., : size[0], : size[1]]
-    return y.contiguous()
+    if size is not None and tuple(y.shape[-2:]) != tuple(size):
+        y = y[..., : size[0], : size[1]].contiguous()
+    return y

@@ -26,34 +26,31 @@ NORMAL_COS_TOL = 0.8
 _GRID_CACHE: dict = {}
 
 
-def _pixel_centres(h: int, w: int, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cached (H, W) pixel-centre coordinates x + 0.5 and y + 0.5 (row-major)."""
+def _base_grid(h: int, w: int, device, dtype) -> torch.Tensor:
+    """Cached (1, H, W, 2) normalised ``grid_sample`` coordinates of the pixel centres."""
     key = (h, w, str(device), dtype)
     if key not in _GRID_CACHE:
         if len(_GRID_CACHE) > 8:
             _GRID_CACHE.clear()
-        ys = torch.arange(h, device=device, dtype=dtype) + 0.5
-        xs = torch.arange(w, device=device, dtype=dtype) + 0.5
-        _GRID_CACHE[key] = (xs.view(1, w).expand(h, w), ys.view(h, 1).expand(h, w))
+        xs = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (2.0 / w) - 1.0
+        ys = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (2.0 / h) - 1.0
+        grid = torch.stack((xs.view(1, w).expand(h, w), ys.view(h, 1).expand(h, w)), dim=-1)
+        scale = torch.tensor([2.0 / w, 2.0 / h], device=device, dtype=dtype)
+        _GRID_CACHE[key] = (grid[None].contiguous(), scale)
     return _GRID_CACHE[key]
 
 
-def _previous_positions(motion: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Continuous previous-frame positions (N, H, W) x and y of every pixel centre."""
-    _, _, h, w = motion.shape
-    cx, cy = _pixel_centres(h, w, motion.device, motion.dtype)
-    return cx + motion[:, 0], cy + motion[:, 1]
-
-
 def _sample_grid(motion: torch.Tensor) -> torch.Tensor:
-    """Normalised ``grid_sample`` grid (N, H, W, 2) for the previous-frame positions.
+    """Normalised ``grid_sample`` grid (N, H, W, 2) of the previous-frame positions.
+
+    ``g = 2 (p + motion) / size - 1`` with ``p`` the pixel centre (x + 0.5, y + 0.5).
 
     Args:
         motion: (N, 2, H, W) backward motion in pixels.
     """
     _, _, h, w = motion.shape
-    px, py = _previous_positions(motion)
-    return torch.stack((px * (2.0 / w) - 1.0, py * (2.0 / h) - 1.0), dim=-1)
+    base, scale = _base_grid(h, w, motion.device, motion.dtype)
+    return torch.addcmul(base, motion.permute(0, 2, 3, 1), scale)
 
 
 def backward_warp(image: torch.Tensor, motion: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
@@ -74,11 +71,14 @@ def backward_warp(image: torch.Tensor, motion: torch.Tensor, mode: str = "biline
     return F.grid_sample(image, grid, mode=mode, padding_mode="border", align_corners=False)
 
 
-def in_bounds_mask(motion: torch.Tensor) -> torch.Tensor:
-    """(N, 1, H, W) float mask: 1 where the previous position lies inside the previous frame."""
-    _, _, h, w = motion.shape
-    px, py = _previous_positions(motion)
-    ok = (px >= 0) & (px <= w) & (py >= 0) & (py <= h)
+def in_bounds_mask(motion: torch.Tensor, grid: torch.Tensor | None = None) -> torch.Tensor:
+    """(N, 1, H, W) float mask: 1 where the previous position lies inside the previous frame.
+
+    ``grid`` (from :func:`_sample_grid`) may be passed to avoid recomputing it.
+    """
+    if grid is None:
+        grid = _sample_grid(motion)
+    ok = (grid.abs() <= 1.0).all(dim=-1)
     return ok.unsqueeze(1).to(motion.dtype)
 
 
@@ -109,10 +109,12 @@ def reproject(prev: torch.Tensor, motion: torch.Tensor, depth: torch.Tensor, nor
     """
     depth_tol = DEPTH_REL_TOL if depth_tol is None else depth_tol
     normal_cos = NORMAL_COS_TOL if normal_cos is None else normal_cos
-    warped = backward_warp(prev, motion)
+    grid = _sample_grid(motion.to(prev.dtype))
+    warped = F.grid_sample(prev, grid, mode="bilinear", padding_mode="border", align_corners=False)
     c = prev.shape[1] - 4
     ok = _geometry_valid(warped[:, c:c + 1], warped[:, c + 1:], depth, normal, depth_tol, normal_cos)
-    valid = ok.to(depth.dtype) * in_bounds_mask(motion)
+    ok &= (grid.abs() <= 1.0).all(dim=-1).unsqueeze(1)
+    valid = ok.to(depth.dtype)
     return warped[:, :c], valid
 
 

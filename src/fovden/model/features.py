@@ -27,8 +27,8 @@ def demodulation_factor(albedo: torch.Tensor, depth: torch.Tensor, eps: float = 
     Returns:
         (N, 3, H, W) factor; radiance = illumination * d.
     """
-    escaped = depth <= 0
-    return torch.where(escaped, torch.ones_like(albedo), albedo) + eps
+    # albedo + eps, then 1 + eps where the ray escaped (one fused-ish pass; the mask broadcasts over RGB)
+    return albedo.add(eps).masked_fill_(depth <= 0, 1.0 + eps)
 
 
 def frame_depth_scale(depth: torch.Tensor) -> torch.Tensor:
@@ -71,9 +71,18 @@ def linear_features(
         demodulated but not yet log-compressed), and the (N, 3, H, W) demodulation factor.
     """
     d = demodulation_factor(albedo, depth, eps)
-    feats = torch.cat(
-        (color / d, normal[:, 0:2], depth / depth_scale, history / d, valid), dim=1
-    )
+    inputs = (color, albedo, normal, depth, history, valid, depth_scale)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+        feats = torch.cat((color / d, normal[:, 0:2], depth / depth_scale, history / d, valid), dim=1)
+        return feats, d
+    # inference: fill one buffer slice by slice, without temporaries or a concatenation
+    n, _, h, w = color.shape
+    feats = color.new_empty(n, len(ch.FEATURE_CHANNELS), h, w)
+    torch.div(color, d, out=feats[:, ch.ILLUM])
+    feats[:, ch.NORMAL] = normal[:, 0:2]
+    torch.div(depth, depth_scale, out=feats[:, ch.DEPTH])
+    torch.div(history, d, out=feats[:, ch.HISTORY])
+    feats[:, ch.VALID] = valid
     return feats, d
 
 

@@ -68,7 +68,7 @@ class TrainConfig:
     min_lr_ratio: float = 0.05         # cosine floor as a fraction of lr
     grad_clip: float = 1.0             # max global gradient L2 norm (fireflies give rare spikes)
     device: str | None = None          # "cpu" / "cuda"; None = cuda if available
-    workers: int = 0                   # DataLoader worker processes
+    workers: int = 0                   # DataLoader worker processes (0: the frame cache persists across epochs)
     val_every: int = 250               # validation every M steps (0 = only at the end)
     ckpt_every: int = 100              # checkpoint every K steps (and at the end)
     log_every: int = 10                # CSV row every this many steps
