@@ -42,34 +42,37 @@ Box = tuple[int, int, int, int]
 FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
 
 
-@dataclass
 class LayerResult:
     """One layer's own output for a frame.
 
     Attributes:
         scale: layer index, 1 (finest) .. 4.
         log_illum: (1, 3, h, w) denoised log-illumination over ``box``.
+        radiance: (1, 3, h, w) the same re-modulated by the layer's downsampled albedo; computed
+            on first access from ``demod`` (the frame's full-resolution demodulation factor)
+            unless given.
         box: the exact (core) region of this layer that ``log_illum`` covers, layer pixels.
         computed: the region the UNet actually ran on (box + halo, clipped), layer pixels.
         size: ``(width, height)`` of the whole layer.
-        demod: (1, 3, H, W) the frame's full-resolution demodulation factor (for :attr:`radiance`).
     """
 
-    scale: int
-    log_illum: torch.Tensor
-    box: Box
-    computed: Box
-    size: tuple[int, int]
-    demod: torch.Tensor = field(repr=False, default=None)
+    def __init__(self, scale: int, log_illum: torch.Tensor, radiance: torch.Tensor | None, box: Box,
+                 computed: Box, size: tuple[int, int], demod: torch.Tensor | None = None):
+        self.scale, self.log_illum, self.box, self.computed, self.size = scale, log_illum, box, computed, size
+        self._radiance, self._demod = radiance, demod
 
     @property
     def radiance(self) -> torch.Tensor:
-        """(1, 3, h, w) the layer's output re-modulated by its downsampled albedo (computed on access)."""
-        s = layer_scale(self.scale)
-        x0, y0, x1, y1 = self.box
-        h, w = self.demod.shape[-2:]
-        d = downsample_to_layer(self.demod[..., y0 * s:min(h, y1 * s), x0 * s:min(w, x1 * s)], self.scale)
-        return to_radiance(self.log_illum.float(), d).contiguous()
+        if self._radiance is None:
+            s = layer_scale(self.scale)
+            x0, y0, x1, y1 = self.box
+            h, w = self._demod.shape[-2:]
+            d = downsample_to_layer(self._demod[..., y0 * s:min(h, y1 * s), x0 * s:min(w, x1 * s)], self.scale)
+            self._radiance = to_radiance(self.log_illum.float(), d).contiguous()
+        return self._radiance
+
+    def __repr__(self) -> str:
+        return f"LayerResult(scale={self.scale}, box={self.box}, computed={self.computed}, size={self.size})"
 
 
 @dataclass
@@ -298,7 +301,7 @@ class FoveatedDenoiser:
             timings[f"layer{i}"] = self._clock() - t
             hh, ww = res.shape[-2:]
             whole = (0, 0, ww, hh)
-            layers[i] = LayerResult(i, res, whole, whole, (ww, hh), d)
+            layers[i] = LayerResult(i, res, None, whole, whole, (ww, hh), d)
             coarse = res
         t = self._clock()
         radiance = self._finish(layers[1].log_illum, d, f)
@@ -332,7 +335,7 @@ class FoveatedDenoiser:
             res = self._run_scale(i, feats, coarse)       # (1, 3, h_c, w_c) over `computed`
             timings[f"layer{i}"] = self._clock() - t
             log_exact = crop(res, sub_box(exact, computed))
-            layers[i] = LayerResult(i, log_exact, exact, computed, layer_size(layout.width, layout.height, i), d)
+            layers[i] = LayerResult(i, log_exact, None, exact, computed, layer_size(layout.width, layout.height, i), d)
             coarse_full, coarse_box = res, computed
 
         t = self._clock()

@@ -2,7 +2,8 @@
 
 Per frame, from the coarsest scale N to the finest scale 1, scale i's UNet sees the
 features of :mod:`fovden.model.channels` at its resolution (plus the upsampled result of
-scale i+1) and predicts an intermediate log-illumination ``f``, a compositor weight ``a``
+scale i+1) and predicts an intermediate log-illumination ``f`` (as a correction added to the
+scale's noisy input illumination), a compositor weight ``a``
 and a temporal weight ``alpha``. The scale's result is
 
     c = f - a * up(down(f)) + a * up(result_{i+1})        # Vogels et al. 2018, Sec. 5
@@ -34,7 +35,7 @@ from .unet import UNet
 
 #: Format of checkpoint files; bump when the layout of the network changes incompatibly.
 CHECKPOINT_FORMAT = "fovden-weights"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2   # 2: the intermediate output is a residual on the noisy input (residual_input)
 
 
 @dataclass
@@ -51,6 +52,8 @@ class NetworkConfig:
     widths: tuple[int, ...] = (16, 24, 32)  # UNet channels per level, finest first
     convs_per_level: int = 2               # 3x3 convolutions per UNet level
     demod_eps: float = 0.01                # see fovden.model.features.DEMOD_EPS
+    residual_input: bool = True            # f = illum_in + UNet: training starts from the noisy
+                                           # input instead of black (whose relative-L2 loss is huge)
     feature_channels: tuple[str, ...] = ch.FEATURE_CHANNELS
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] = ch.OUTPUT_CHANNELS
@@ -151,6 +154,8 @@ class MultiScaleDenoiser(nn.Module):
             x = F.pad(x, (0, pw, 0, ph), mode="replicate")
         raw = self.unets[scale - 1](x)[..., :h, :w]               # (N, 5, h, w)
         f = raw[:, ch.OUT_RGB]
+        if self.config.residual_input:
+            f = f + features[:, ch.ILLUM]                         # predict a correction of the noisy input
         if has_coarse:
             a = torch.sigmoid(raw[:, ch.OUT_A])
             composited = f - a * low_pass(f) + a * coarse_up      # Vogels et al. 2018, Sec. 5
