@@ -4,9 +4,9 @@
 #   mkdir -p /work/runs/default
 #   nohup scripts/train_default.sh > /work/runs/default/train.out 2>&1 &
 #
-# These are the settings of the run the shipped weights come from (/work/runs/v2: 800 steps,
-# about 8 min of 2-core CPU when the machine is otherwise idle). Run ONE training at a time on
-# a 2-core machine; with other jobs competing, THREADS=1 is much faster than 2 (measured:
+# These are the settings of the run the shipped weights come from (/work/runs/v2: 800 steps in
+# 779 s of wall time on the 2-core CPU, partly shared with another training). Run ONE training
+# at a time on a 2-core machine; with other jobs competing, THREADS=1 is much faster than 2 (measured:
 # 0.4 s vs 1.2-1.6 s per 64 px step while the renderer ran).
 #
 # Safe to relaunch after a kill: it always passes --resume, which continues from

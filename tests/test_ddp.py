@@ -22,8 +22,8 @@ DRIVER = textwrap.dedent("""
                          warmup_steps=1, ckpt_every=2, log_every=1, val_every=0, threads=1, device="cpu",
                          network=NetworkConfig(widths=(8, 12), convs_per_level=1))
     result = train(config, progress=False)
-    torch.save(result.model.state_dict(), os.path.join(sys.argv[2], "rank%s.pt" % os.environ["RANK"]))
-    print("rank", os.environ["RANK"], "of", os.environ["WORLD_SIZE"], "step", result.step)
+    torch.save({"state": result.model.state_dict(), "step": result.step, "world": os.environ["WORLD_SIZE"]},
+               os.path.join(sys.argv[2], "rank%s.pt" % os.environ["RANK"]))
 """)
 
 
@@ -38,10 +38,11 @@ def test_torchrun_two_processes_train_in_step(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "rank 0 of 2 step 3" in proc.stdout and "rank 1 of 2 step 3" in proc.stdout
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ckpt["step"] == 3 and ckpt["meta"]["train_config"]["batch_size"] == 1
-    rank0, rank1 = (torch.load(run / f"rank{r}.pt") for r in (0, 1))
+    ranks = [torch.load(run / f"rank{r}.pt") for r in (0, 1)]
+    assert [(r["step"], r["world"]) for r in ranks] == [(3, "2"), (3, "2")]
+    rank0, rank1 = (r["state"] for r in ranks)
     torch.manual_seed(0)
     init = MultiScaleDenoiser(NetworkConfig(widths=(8, 12), convs_per_level=1)).state_dict()
     changed = 0

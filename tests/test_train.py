@@ -13,9 +13,9 @@ from fovden.errors import FovdenError, SequenceError
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model import channels as ch
 from fovden.train.data import Augmentation, SequenceClips, find_sequences
-from fovden.train.losses import relative_l2, temporal_l2
+from fovden.train.losses import LossConfig, relative_l2, temporal_l2
 from fovden.train.synthetic import write_synthetic_sequence
-from fovden.train.trainer import TrainConfig, epoch_indices, train, train_step, DistContext
+from fovden.train.trainer import DistContext, TrainConfig, epoch_indices, train, train_step, validation_loss
 from fovden.train.unroll import FrameInputs, denoise_step, unroll
 from fovden.warp import backward_warp, validity_mask
 
@@ -189,7 +189,7 @@ def test_epoch_indices_shard_like_a_distributed_sampler():
 
 def _config(tmp_path, **kw) -> TrainConfig:
     base = dict(data=str(tmp_path / "data"), out=str(tmp_path / "run"), steps=4, batch_size=1, crop=32, frames=4,
-                lr=3e-3, warmup_steps=2, ckpt_every=2, log_every=1, val_every=0, val_crop=0, threads=2, network=TINY)
+                lr=3e-3, warmup_steps=2, ckpt_every=2, log_every=1, val_every=0, val_crop=0, threads=1, network=TINY)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -200,13 +200,15 @@ def _log(tmp_path) -> list[dict]:
 
 
 def test_tiny_overfit_lowers_the_loss_clearly(tmp_path):
-    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
-    result = train(_config(tmp_path, steps=24, frames=3, lr=1e-2, warmup_steps=3, ckpt_every=24), progress=False)
-    losses = [float(r["loss"]) for r in _log(tmp_path) if r["loss"]]
-    first, last = sum(losses[:3]) / 3, sum(losses[-3:]) / 3
-    clip = SequenceClips([tmp_path / "data"], frames=3, crop=0, random=False)[0]
-    identity = float(relative_l2(clip["color"], clip["reference"]))     # the loss of returning the input
-    assert result.step == 24 and last < 0.1 * first and last < 0.2 * identity, (first, last, identity)
+    data = write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    clips = SequenceClips([data], frames=3, crop=0, random=False)
+    torch.manual_seed(1)
+    before = validation_loss(MultiScaleDenoiser(TINY), clips, LossConfig(), torch.device("cpu"))
+    identity = float(relative_l2(clips[0]["color"], clips[0]["reference"]))   # the loss of returning the input
+    config = _config(tmp_path, steps=24, frames=3, lr=1e-2, warmup_steps=3, ckpt_every=24, val=str(data),
+                     loss=LossConfig(symmetric_steps=0))
+    after = train(config, progress=False).val_loss
+    assert after < 0.3 * before and after < 0.1 * identity, (before, after, identity)
 
 
 def test_checkpoint_resume_and_run_folder(tmp_path):

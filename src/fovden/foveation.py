@@ -479,8 +479,8 @@ def draw_layer_map(layout: FoveationLayout, background: np.ndarray | None = None
 def read_display_image(path: str) -> np.ndarray:
     """A background picture as ``(H, W, 3)`` sRGB-encoded float32 in [0, 1].
 
-    PNG/JPEG are used as stored; an OpenEXR file (linear HDR, channels R, G, B) is shown with a
-    Reinhard ``x / (1 + x)`` tone map and the sRGB transfer curve.
+    PNG/JPEG are used as stored; an OpenEXR file (linear HDR: ``R, G, B`` or a sequence frame's
+    ``color.*``) is shown with the project's tone map (:mod:`fovden.tonemap`).
     """
     if path.lower().endswith(".exr"):
         return _read_exr_display(path)
@@ -534,22 +534,23 @@ def _disc_rect_span(cx: float, cy: float, r: float, w: int, h: int):
 
 
 def _read_exr_display(path: str) -> np.ndarray:
-    """Read an EXR's R, G, B (or Y) as a tone-mapped sRGB float image (see read_display_image)."""
-    import OpenEXR
+    """Read an EXR's R, G, B (or Y, or a sequence frame's ``color.*``) tone-mapped to sRGB floats.
+
+    Uses the project's one EXR reader (:func:`fovden.sequence.read_exr`) and tone map
+    (:func:`fovden.tonemap.tonemap`).
+    """
+    from .errors import SequenceError
+    from .sequence import read_exr
+    from .tonemap import tonemap
 
     try:
-        with OpenEXR.File(path, separate_channels=True) as f:
-            channels = f.channels()
-            names = [n for n in ("R", "G", "B") if n in channels] or (["Y"] if "Y" in channels else [])
-            if not names:
-                raise FovdenError(f"{path}: no R, G, B or Y channel to draw (has {sorted(channels)})")
-            rgb = np.stack([np.asarray(channels[n].pixels, dtype=np.float32) for n in names], axis=-1)
-    except FovdenError:
-        raise
-    except Exception as exc:  # OpenEXR raises plain exceptions for unreadable files
-        raise FovdenError(f"{path}: cannot read background EXR ({exc})") from None
-    if rgb.shape[-1] == 1:
-        rgb = np.repeat(rgb, 3, axis=-1)
-    rgb = np.nan_to_num(np.maximum(rgb, 0.0), nan=0.0, posinf=0.0)
-    tm = rgb / (1.0 + rgb)  # Reinhard
-    return np.where(tm <= 0.0031308, 12.92 * tm, 1.055 * np.power(tm, 1 / 2.4) - 0.055).astype(np.float32)
+        channels, _ = read_exr(path)
+    except SequenceError as exc:
+        raise FovdenError(f"cannot read background EXR: {exc}") from None
+    for names in (("R", "G", "B"), ("color.R", "color.G", "color.B"), ("Y",) * 3):
+        if all(n in channels for n in names):
+            break
+    else:
+        raise FovdenError(f"{path}: no R, G, B, color.* or Y channel to draw (has {sorted(channels)})")
+    rgb = torch.from_numpy(np.stack([channels[n] for n in names]))
+    return tonemap(rgb).permute(1, 2, 0).numpy().astype(np.float32)

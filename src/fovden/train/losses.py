@@ -31,6 +31,13 @@ The spatial term covers every frame, the first one too (inference starts without
 the temporal term starts at frame ``t0 = temporal_start`` (default 2): frame 0 has no history
 and the pair (0, 1) compares against a history-less frame, a transient that every sequence
 has once and that should not dominate the flicker penalty.
+
+Warm-up (optional): a network that starts from black (``residual_input=False``) outputs
+x ~ 0, where Eq. 1 is ``r^2 / eps``, up to 1e6 on bright pixels, so the first steps are
+dominated by a few pixels. For the first
+``symmetric_steps`` optimizer steps the denominator is ``sg((x + r) / 2)^2 + eps`` instead
+(bounded by 4 at x = 0, SMAPE-like; slightly biased by the reference's noise), which brings
+the output into range; Eq. 1 - 2 as written hold afterwards and for every validation loss.
 """
 
 from __future__ import annotations
@@ -54,6 +61,8 @@ class LossConfig:
     coarse_weight: float = 0.25    # every coarser layer, each term (issue #4: "weighted lower")
     eps: float = 0.01              # Noise2Noise's HDR epsilon (Lehtinen et al. 2018, Sec. 3.4)
     temporal_start: int = 2        # first frame index of the temporal term (see module docstring)
+    symmetric_steps: int = 0       # warm-up steps with the bounded denominator (module docstring);
+                                   # 0: NetworkConfig.residual_input already starts near the input
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -95,7 +104,8 @@ def layer_motion(motion: torch.Tensor, layer: int) -> torch.Tensor:
 
 
 def temporal_l2(x_t: torch.Tensor, x_prev: torch.Tensor, r_t: torch.Tensor, r_prev: torch.Tensor,
-                motion: torch.Tensor, valid: torch.Tensor, eps: float = 0.01) -> torch.Tensor:
+                motion: torch.Tensor, valid: torch.Tensor, eps: float = 0.01,
+                scale: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 2: relative L2 of warped frame-to-frame differences, weighted by validity.
 
     Args:
@@ -103,19 +113,24 @@ def temporal_l2(x_t: torch.Tensor, x_prev: torch.Tensor, r_t: torch.Tensor, r_pr
         r_t, r_prev: the references of the same frames.
         motion: (N, 2, h, w) frame t's backward motion in pixels of this resolution.
         valid: (N, 1, h, w) frame t's reprojection validity in [0, 1].
+        scale: brightness for the denominator (default ``x_t``).
     """
     d_x = x_t - backward_warp(x_prev, motion)
     d_r = r_t - backward_warp(r_prev, motion)
-    return relative_l2(d_x, d_r, scale=x_t, weight=valid, eps=eps)
+    return relative_l2(d_x, d_r, scale=x_t if scale is None else scale, weight=valid, eps=eps)
 
 
-def clip_loss(records: Sequence[StepRecord], clip: Mapping[str, torch.Tensor], config: LossConfig) -> LossTerms:
+def clip_loss(records: Sequence[StepRecord], clip: Mapping[str, torch.Tensor], config: LossConfig,
+              step: int | None = None) -> LossTerms:
     """The loss of one unrolled clip batch (module docstring), every layer.
 
     Args:
         records: :func:`fovden.train.unroll.unroll` output for the T frames of ``clip``.
         clip: the batch, ``reference`` (N, T, 3, H, W) and ``motion`` (N, T, 2, H, W).
+        step: the optimizer step (0-based) during training, for the warm-up denominator;
+            None (validation) always uses Eq. 1 - 2.
     """
+    symmetric = step is not None and step < config.symmetric_steps
     t_count = len(records)
     n_layers = len(records[0].outs)
     spatial = records[0].radiance.new_zeros(())
@@ -129,12 +144,13 @@ def clip_loss(records: Sequence[StepRecord], clip: Mapping[str, torch.Tensor], c
             w = 1.0 if layer == 1 else config.coarse_weight
             r = downsample_to_layer(clip["reference"][:, t], layer)
             cur.append((xs[layer - 1], r))
-            spatial = spatial + w * relative_l2(xs[layer - 1], r, eps=config.eps) / t_count
+            scale = 0.5 * (xs[layer - 1] + r) if symmetric else None
+            spatial = spatial + w * relative_l2(xs[layer - 1], r, scale=scale, eps=config.eps) / t_count
             if prev is not None and t >= max(config.temporal_start, 1):
                 motion = layer_motion(clip["motion"][:, t], layer)
                 valid = downsample_to_layer(rec.state.valid, layer)
                 term = temporal_l2(xs[layer - 1], prev[layer - 1][0], r, prev[layer - 1][1],
-                                   motion, valid, config.eps)
+                                   motion, valid, config.eps, scale=scale)
                 temporal = temporal + w * term / (t_count - max(config.temporal_start, 1))
         prev = cur
     total = config.spatial_weight * spatial + config.temporal_weight * temporal

@@ -182,6 +182,8 @@ class TrainingUnroll(nn.Module):
 
     ``forward(clip)`` takes a collated batch of :class:`~fovden.train.data.SequenceClips`
     (each value (N, T, ...)) and returns ``(total, spatial, temporal)`` scalar losses.
+    :attr:`step` (set by :func:`train_step`) selects the loss warm-up
+    (:class:`~fovden.train.losses.LossConfig` ``symmetric_steps``).
     """
 
     def __init__(self, model: nn.Module, loss: LossConfig, detach_history: bool = False):
@@ -189,11 +191,12 @@ class TrainingUnroll(nn.Module):
         self.model = model
         self.loss = loss
         self.detach_history = detach_history
+        self.step: int | None = None
 
     def forward(self, clip: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         frames = [FrameInputs.from_clip(clip, t) for t in range(clip["color"].shape[1])]
         records = unroll(self.model, frames, detach_history=self.detach_history)
-        terms = clip_loss(records, clip, self.loss)
+        terms = clip_loss(records, clip, self.loss, self.step)
         return terms.total, terms.spatial, terms.temporal
 
 
@@ -239,9 +242,13 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def save_training_checkpoint(path: Path, model: MultiScaleDenoiser, optimizer, scheduler, scaler,
-                             step: int, wall_s: float, config: TrainConfig) -> None:
-    """Write everything needed to resume (atomic; see :func:`fovden.model.save_checkpoint`)."""
-    meta = {"step": step, "wall_s": wall_s, "train_config": config.to_dict()}
+                             step: int, wall_s: float, config: TrainConfig, data_log: list | None = None) -> None:
+    """Write everything needed to resume (atomic; see :func:`fovden.model.save_checkpoint`).
+
+    ``data_log``: one entry per (re)start of the run, ``{"step", "sequences", "clips", "frames"}``
+    of the training data it loaded (a resumed run re-scans ``--data``).
+    """
+    meta = {"step": step, "wall_s": wall_s, "train_config": config.to_dict(), "data_log": data_log or []}
     extra = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
              "scaler": scaler.state_dict(), "step": step, "rng": rng_state()}
     save_checkpoint(path, model, meta=meta, extra=extra)
@@ -332,6 +339,8 @@ def train_step(module: nn.Module, clip: dict[str, torch.Tensor], optimizer, sche
     Raises :class:`FovdenError` naming the step when the loss or the gradient is not finite.
     """
     clip = {k: v.to(ctx.device, non_blocking=True) for k, v in clip.items()}
+    inner = module.module if isinstance(module, nn.parallel.DistributedDataParallel) else module
+    inner.step = step
     optimizer.zero_grad(set_to_none=True)
     with autocast(config, ctx.device):
         total, spatial, temporal = module(clip)
@@ -399,6 +408,7 @@ class _Run:
     val_set: SequenceClips | None = None
     last_loss: float | None = None
     last_val: float | None = None
+    data_log: list = field(default_factory=list)
 
     @property
     def wall_s(self) -> float:
@@ -407,7 +417,7 @@ class _Run:
     def checkpoint(self) -> None:
         if self.ctx.is_main:
             save_training_checkpoint(self.out / CHECKPOINT_NAME, self.model, self.optimizer, self.scheduler,
-                                     self.scaler, self.step, self.wall_s, self.config)
+                                     self.scaler, self.step, self.wall_s, self.config, self.data_log)
 
     def validate(self) -> float | None:
         """Rank 0 computes the validation loss; the other ranks wait for it."""
@@ -439,21 +449,21 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
     model = MultiScaleDenoiser(config.network).to(ctx.device)
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
-    net: nn.Module = torch.compile(model) if config.compile else model
-    module: nn.Module = TrainingUnroll(net, config.loss, config.detach_history)
-    if ctx.distributed:
-        ids = [ctx.device.index] if ctx.device.type == "cuda" else None
-        module = nn.parallel.DistributedDataParallel(module, device_ids=ids)
     optimizer, scheduler = build_optimizer(model, config)
     scaler = torch.amp.GradScaler(ctx.device.type, enabled=config.amp == "fp16")
-    run = _Run(config, ctx, out, model, module, optimizer, scheduler, scaler)
+    step, wall_before = 0, 0.0
     if resuming:
-        run.step, run.wall_before, rng = load_training_checkpoint(ckpt, model, optimizer, scheduler, scaler)
+        step, wall_before, rng = load_training_checkpoint(ckpt, model, optimizer, scheduler, scaler)
         if ctx.is_main and rng:
             set_rng_state(rng)
         else:
-            torch.manual_seed(config.seed * 7919 + ctx.rank * 104729 + run.step)
-    return run
+            torch.manual_seed(config.seed * 7919 + ctx.rank * 104729 + step)
+    net: nn.Module = torch.compile(model) if config.compile else model
+    module: nn.Module = TrainingUnroll(net, config.loss, config.detach_history)
+    if ctx.distributed:                       # after loading: DDP broadcasts rank 0's weights
+        ids = [ctx.device.index] if ctx.device.type == "cuda" else None
+        module = nn.parallel.DistributedDataParallel(module, device_ids=ids)
+    return _Run(config, ctx, out, model, module, optimizer, scheduler, scaler, step=step, wall_before=wall_before)
 
 
 def _write_config(run: _Run) -> None:
@@ -501,6 +511,10 @@ def _train(config: TrainConfig, ctx: DistContext, resume: bool, progress: bool) 
     train_set = SequenceClips(find_sequences(config.data), config.frames, config.crop, random=True,
                               cache_frames=config.cache_frames)
     run = _build_run(config, ctx, resume)
+    if run.step > 0:
+        run.data_log = list(read_checkpoint(run.out / CHECKPOINT_NAME).get("meta", {}).get("data_log", []))
+    run.data_log.append({"step": run.step, "sequences": len(train_set.sequences), "clips": len(train_set),
+                         "frames": sum(len(q) for q in train_set.sequences)})
     if ctx.is_main:
         run.out.mkdir(parents=True, exist_ok=True)
         _write_config(run)

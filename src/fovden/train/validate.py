@@ -183,11 +183,22 @@ def per_sequence_table(table: ValidationTable) -> str:
     return "\n".join(lines)
 
 
-def data_recipe(train_dir: str | Path | None) -> str:
-    """Summary of the training sequences from their ``sequence.json`` files."""
+def data_recipe(train_dir: str | Path | None, before: float | None = None) -> str:
+    """Summary of the training sequences from their ``sequence.json`` files.
+
+    ``before``: a POSIX time; only sequences whose ``sequence.json`` is older count (those a
+    run started at that time can have loaded, as renderers write it last).
+    """
     if not train_dir:
         return "(training data folder not given)"
-    seqs = [open_sequence(p) for p in find_sequences(train_dir)]
+    paths = find_sequences(train_dir)
+    note = ""
+    if before is not None:
+        kept = [p for p in paths if (p / "sequence.json").stat().st_mtime < before]
+        note = (f" (those finished before the run started, {time.strftime('%H:%M:%S UTC', time.gmtime(before))}; "
+                f"the folder now holds {len(paths)})")
+        paths = kept or paths
+    seqs = [open_sequence(p) for p in paths]
     sizes = sorted({f"{s.width}x{s.height}" for s in seqs})
     frames = sum(len(s) for s in seqs)
     spp = sorted({str(s.info.spp) for s in seqs})
@@ -195,13 +206,21 @@ def data_recipe(train_dir: str | Path | None) -> str:
     scenes = sorted({str(s.info.scene) for s in seqs})
     extra = sorted({k for s in seqs for k in s.info.meta} - {"format", "version", "width", "height", "frame_count",
                                                                "frames", "fps", "spp", "reference_spp", "scene"})
-    out = [f"- {len(seqs)} sequences, {frames} frames in total, size {', '.join(sizes)}",
+    out = [f"- {len(seqs)} sequences{note}, {frames} frames in total, size {', '.join(sizes)}",
            f"- input spp {', '.join(spp)}; reference spp {', '.join(ref)}",
            f"- scenes: {', '.join(scenes[:12])}{' ...' if len(scenes) > 12 else ''}"]
-    if extra:
-        first = seqs[0].info.meta
-        out.append("- renderer metadata of the first sequence: " +
-                   ", ".join(f"{k}={json.dumps(first[k])}" for k in extra if k in first))
+    first = seqs[0].info.meta
+    if "renderer" in first:
+        out.append(f"- renderer (first sequence): {json.dumps(first['renderer'])}")
+    summaries = [s.info.meta.get("scene_summary") for s in seqs if isinstance(s.info.meta.get("scene_summary"), dict)]
+    if summaries:
+        motions = sorted({str(m.get("camera_motion")) for m in summaries})
+        envs = sorted({str(m.get("environment")) for m in summaries})
+        mats = sorted({o.get("material") for m in summaries for o in m.get("objects", []) if isinstance(o, dict)})
+        out.append(f"- camera motions: {', '.join(motions)}; environments: {', '.join(envs)}; "
+                   f"materials: {', '.join(str(m) for m in mats)}")
+    elif extra:
+        out.append("- other sequence.json keys: " + ", ".join(extra))
     return "\n".join(out)
 
 
@@ -210,7 +229,10 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
     meta = payload_meta or {}
     cfg = meta.get("train_config", {})
     lines = [f"- steps: {meta.get('step', 'n/a')}; training wall time: "
-             f"{_fmt(float(meta.get('wall_s', math.nan)) / 60, 3)} min (2-core CPU, shared with the renderer)"]
+             f"{_fmt(float(meta.get('wall_s', math.nan)) / 60, 3)} min (summed over resumes)"]
+    for entry in meta.get("data_log", []):
+        lines.append(f"- from step {entry['step']}: trained on {entry['sequences']} sequences "
+                     f"({entry['frames']} frames, {entry['clips']} clips)")
     if cfg:
         net = cfg.get("network", {})
         lines.append(f"- clips: batch {cfg.get('batch_size')} x T={cfg.get('frames')} frames, crop "
@@ -227,7 +249,8 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
         val_rows = [r for r in rows if r.get("val_loss")]
         if train_rows:
             tail = train_rows[-5:]
-            lines.append(f"- final training loss (mean of the last {len(tail)} log rows, step "
+            lines.append(f"- final training loss (noisy: a few bright pixels per clip dominate it; the validation "
+                         f"loss below is the comparable curve) (mean of the last {len(tail)} log rows, step "
                          f"{tail[-1]['step']}): {_fmt(_mean([float(r['loss']) for r in tail]))}; first logged: "
                          f"{_fmt(float(train_rows[0]['loss']))} (step {train_rows[0]['step']})")
             sps = [float(r["steps_per_s"]) for r in train_rows if r.get("steps_per_s")]
@@ -250,6 +273,12 @@ def verdict(table: ValidationTable) -> str:
             f"{_fmt(ratio, 3)}x OIDN's ({r_ok} the 1.5x goal).")
 
 
+def _run_start(run_dir) -> float | None:
+    """When the run (last) started: the time of ``RUN/config.json``, written at every start."""
+    cfg = Path(run_dir) / "config.json" if run_dir else None
+    return cfg.stat().st_mtime if cfg is not None and cfg.is_file() else None
+
+
 def training_record(table: ValidationTable, weights: Path, meta: dict[str, Any], run_dir, train_dir,
                     val_dir, seconds: float) -> str:
     """The Markdown of ``weights/TRAINING.md``."""
@@ -262,7 +291,7 @@ Generated by `scripts/validate_weights.py` (module `fovden.train.validate`); do 
 
 Training set (`{train_dir}`), from the sequences' `sequence.json`:
 
-{data_recipe(train_dir)}
+{data_recipe(train_dir, _run_start(run_dir))}
 
 Validation set (`{val_dir}`):
 
