@@ -4,8 +4,9 @@
 #   mkdir -p /work/runs/default
 #   nohup scripts/train_default.sh > /work/runs/default/train.out 2>&1 &
 #
-# These are the settings of the run the shipped weights come from (/work/runs/v2: 800 steps in
-# 779 s of wall time on the 2-core CPU, partly shared with another training). Run ONE training
+# These are the settings of the run the shipped weights come from (/work/runs/v3: 2000 steps of
+# 4 clips x 6 frames x 128 px, about 29 min on the 2-core CPU; see src/fovden/weights/TRAINING.md).
+# Run ONE training
 # at a time on a 2-core machine; with other jobs competing, THREADS=1 is much faster than 2 (measured:
 # 0.4 s vs 1.2-1.6 s per 64 px step while the renderer ran).
 #
@@ -17,10 +18,10 @@ cd "$(dirname "$0")/.."
 DATA=${DATA:-/work/data/train}
 VAL=${VAL:-/work/data/val}
 RUN=${RUN:-/work/runs/default}
-STEPS=${STEPS:-800}
+STEPS=${STEPS:-2000}
 THREADS=${THREADS:-2}
 mkdir -p "$RUN"
 export OMP_NUM_THREADS=$THREADS
 exec .venv/bin/fovden train --data "$DATA" --val "$VAL" --out "$RUN" --steps "$STEPS" --resume \
-    --batch-size 2 --crop 96 --frames 6 --lr 2e-3 --warmup 50 --threads "$THREADS" --workers 0 \
-    --val-every 200 --val-clips 4 --val-crop 128 --ckpt-every 50 --log-every 10 --seed 0
+    --batch-size 4 --crop 128 --frames 6 --lr 2e-3 --warmup 100 --threads "$THREADS" --workers 0 \
+    --val-every 500 --val-clips 4 --val-crop 128 --ckpt-every 100 --log-every 10 --seed 1 --coarse-weight 1.0

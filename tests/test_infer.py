@@ -104,3 +104,16 @@ def test_missing_buffer_is_a_clear_error(model):
     del frame["motion"]
     with pytest.raises(FovdenError, match="motion"):
         FoveatedDenoiser(model=model)(frame)
+
+
+def test_full_inference_feeds_the_network_exactly_like_training(model):
+    """The CLI/engine path (FoveatedDenoiser, full) and training's unroll agree frame by frame."""
+    from fovden.train.unroll import FrameInputs, unroll
+
+    frames = [_frame(seed=t, shift=1.0 if t else 0.0) for t in range(3)]
+    den = FoveatedDenoiser(model=model, full=True, channels_last=False)
+    ours = [den(f).radiance for f in frames]
+    with torch.no_grad():
+        records = unroll(model, [FrameInputs.from_full_frame(**f) for f in frames])
+    for t, (a, rec) in enumerate(zip(ours, records)):
+        assert torch.allclose(a, rec.radiance, rtol=1e-4, atol=1e-5), f"frame {t} differs from training's unroll"

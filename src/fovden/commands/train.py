@@ -46,11 +46,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--amp", choices=AMP_MODES, default="none", help="mixed precision on CUDA (unverified)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the network on CUDA (unverified)")
     parser.add_argument("--seed", type=int, default=d.seed, help=f"random seed (default {d.seed})")
+    parser.add_argument("--coarse-weight", type=float, default=d.loss.coarse_weight,
+                        help=f"loss weight of every coarser layer (default {d.loss.coarse_weight})")
+    parser.add_argument("--temporal-weight", type=float, default=d.loss.temporal_weight,
+                        help=f"weight of the temporal loss term (default {d.loss.temporal_weight})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from ..model.network import NetworkConfig
+    from ..train.losses import LossConfig
     from ..train.trainer import TrainConfig, train
 
     network = NetworkConfig(widths=tuple(args.config_widths)) if args.config_widths else NetworkConfig()
@@ -59,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         frames=args.frames, lr=args.lr, warmup_steps=args.warmup, device=args.device, workers=args.workers,
         threads=args.threads, val_every=args.val_every, val_clips=args.val_clips, val_crop=args.val_crop, ckpt_every=args.ckpt_every,
         log_every=args.log_every, amp=args.amp, compile=args.compile, seed=args.seed, network=network,
+        loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight),
     )
     result = train(config, resume=args.resume, progress=not args.no_progress)
     if int(os.environ.get("RANK", "0")) == 0:
