@@ -5,7 +5,7 @@ reference (:mod:`fovden.render`), give it a moving gaze path (``gaze.csv``), den
 with the shipped weights in foveated and full mode (:mod:`fovden.denoise`), then write
 
 * ``demo.mp4``: noisy input | foveated output with gaze marker and layer outlines | layer map;
-* ``comparison.png``: one frame, noisy | foveated | full | reference (+ zoom on the gaze);
+* ``comparison.png``: one frame, noisy | foveated | full | OIDN high | reference (+ zoom on the gaze);
 * ``report.md``: median timings (foveated vs full) and quality against the reference.
 """
 
@@ -151,13 +151,17 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
         ch, _ = read_exr(folder / f"frame_{t:04d}.exr")
         return torch.from_numpy(np.stack([ch["R"], ch["G"], ch["B"]]))[None]
 
-    quality = {"noisy": [], "foveated": [], "full": []}
+    from .baselines.oidn import OIDNDenoiser
+
+    oidn = OIDNDenoiser(quality="high")
+    quality = {"noisy": [], "foveated": [], "full": [], "oidn": []}
     video = VideoWriter(out / "demo.mp4", fps=seq.info.fps)
     still = cfg.still_frame if cfg.still_frame is not None else len(seq) - 1
     for t in range(len(seq)):
-        frame = seq.read_frame(t, layers=("color", "reference"))
+        frame = seq.read_frame(t, layers=("color", "albedo", "normal", "reference"))
         ref = frame.reference
-        images = {"noisy": frame.color, "foveated": load(out / "foveated", t), "full": load(out / "full", t)}
+        images = {"noisy": frame.color, "foveated": load(out / "foveated", t), "full": load(out / "full", t),
+                  "oidn": oidn(frame.color, frame.albedo, frame.normal)}
         for k, img in images.items():
             quality[k].append((relmse(img, ref), psnr(tonemap(img), tonemap(ref))))
         layout = make_layout(cfg.width, cfg.height, gaze[t], den_fov.display)
@@ -169,11 +173,12 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
             row = [_label(to_srgb8(images["noisy"]), "noisy 1 spp"),
                    _label(overlay(to_srgb8(images["foveated"]), layout, layers=False), "foveated"),
                    _label(to_srgb8(images["full"]), "full (no foveation)"),
+                   _label(to_srgb8(images["oidn"]), "OIDN 2 high"),
                    _label(to_srgb8(ref), f"reference {cfg.reference_spp} spp")]
             size = max(32, cfg.height // 3)
             zoom = [_label(_zoom(to_srgb8(x), gaze[t], size), f"gaze zoom: {k}")
                     for k, x in (("noisy", images["noisy"]), ("foveated", images["foveated"]),
-                                 ("full", images["full"]), ("reference", ref))]
+                                 ("full", images["full"]), ("oidn", images["oidn"]), ("reference", ref))]
             zoom = [np.pad(z, ((0, max(0, cfg.height - z.shape[0])), (0, max(0, cfg.width - z.shape[1])), (0, 0)))
                     [:cfg.height, :cfg.width] for z in zoom]
             comp = np.concatenate([np.concatenate(row, 1), np.concatenate(zoom, 1)], 0)
@@ -183,6 +188,7 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
             imageio.imwrite(tmp, comp)
             tmp.replace(out / "comparison.png")
     video.close()
+    oidn.close()
 
     summary = {
         "out_dir": str(out), "frames": len(seq), "size": [cfg.width, cfg.height],
@@ -218,7 +224,8 @@ def _write_report(path: Path, s: dict, cfg: DemoConfig) -> None:
     for k, q in s["quality"].items():
         lines.append(f"| {k} | {q['relmse']:.4f} | {q['psnr_db']:.2f} |")
     lines += ["", "Foveated quality is measured over the whole frame, so it includes the periphery that "
-              "is deliberately reconstructed from coarser layers."]
+              "is deliberately reconstructed from coarser layers. OIDN: Intel Open Image Denoise 2, "
+              "quality high, albedo + normal, cleanAux (per frame, no temporal input)."]
     tmp = path.with_suffix(".tmp")
     tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(path)
