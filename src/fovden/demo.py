@@ -107,14 +107,14 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
-def _zoom(img: np.ndarray, centre: XY, size: int) -> np.ndarray:
-    """Nearest-neighbour 2x zoom of a ``size`` square around ``centre``, padded at borders."""
+def _zoom(img: np.ndarray, centre: XY) -> np.ndarray:
+    """Nearest-neighbour 2x zoom of the half-size window around ``centre`` (same size as ``img``)."""
     h, w = img.shape[:2]
-    half = size // 2
-    x0 = int(min(max(0, centre[0] - half), max(0, w - size)))
-    y0 = int(min(max(0, centre[1] - half), max(0, h - size)))
-    patch = img[y0:y0 + size, x0:x0 + size]
-    return patch.repeat(2, 0).repeat(2, 1)
+    ch, cw = h // 2, w // 2
+    x0 = int(min(max(0, centre[0] - cw / 2), w - cw))
+    y0 = int(min(max(0, centre[1] - ch / 2), h - ch))
+    zoom = img[y0:y0 + ch, x0:x0 + cw].repeat(2, 0).repeat(2, 1)
+    return np.pad(zoom, ((0, h - zoom.shape[0]), (0, w - zoom.shape[1]), (0, 0)), mode="edge")
 
 
 def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None, weights: str | Path | None = None,
@@ -175,12 +175,9 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
                    _label(to_srgb8(images["full"]), "full (no foveation)"),
                    _label(to_srgb8(images["oidn"]), "OIDN 2 high"),
                    _label(to_srgb8(ref), f"reference {cfg.reference_spp} spp")]
-            size = max(32, cfg.height // 3)
-            zoom = [_label(_zoom(to_srgb8(x), gaze[t], size), f"gaze zoom: {k}")
+            zoom = [_label(_zoom(to_srgb8(x), gaze[t]), f"2x zoom at the gaze: {k}")
                     for k, x in (("noisy", images["noisy"]), ("foveated", images["foveated"]),
                                  ("full", images["full"]), ("oidn", images["oidn"]), ("reference", ref))]
-            zoom = [np.pad(z, ((0, max(0, cfg.height - z.shape[0])), (0, max(0, cfg.width - z.shape[1])), (0, 0)))
-                    [:cfg.height, :cfg.width] for z in zoom]
             comp = np.concatenate([np.concatenate(row, 1), np.concatenate(zoom, 1)], 0)
             import imageio.v2 as imageio
 
