@@ -303,7 +303,8 @@ Validation set (`{val_dir}`):
 
 Loss: Noise2Noise-style relative L2 on linear radiance, `(x - r)^2 / (sg(x)^2 + 0.01)`
 (Lehtinen et al. 2018, Sec. 3.4) + the same on warped frame-to-frame differences (temporal),
-on the final output and at 0.25 weight on every coarser layer (`fovden/train/losses.py`).
+on the final output and, with the run's `coarse_weight` (listed above), on every coarser layer
+(`fovden/train/losses.py`).
 
 ## Validation
 
