@@ -298,12 +298,12 @@ class FoveationLayout:
     def coverage(self, i: int, align: int = 1, margin: int = 0) -> float:
         """Fraction of layer i's pixels inside its core box (0 when there is none)."""
         wi, hi = self.layer_size(i)
-        return _box_area(self.core_box(i, align, margin)) / (wi * hi)
+        return box_area(self.core_box(i, align, margin)) / (wi * hi)
 
     def speedup_bound(self, align: int = 1, margin: int = 0) -> float:
         """Pixel-count bound on the foveation speed-up: all layers' pixels / core-box pixels."""
         full = sum(math.prod(self.layer_size(i)) for i in range(1, self.n_layers + 1))
-        core = sum(_box_area(self.core_box(i, align, margin)) for i in range(1, self.n_layers + 1))
+        core = sum(box_area(self.core_box(i, align, margin)) for i in range(1, self.n_layers + 1))
         return full / core
 
     # ---- helpers ----------------------------------------------------------------------------
@@ -390,7 +390,7 @@ def foveation_report(layout: FoveationLayout, display: Display, align: int = 1) 
             "size": list(layout.layer_size(i)),
             "core_box": None if box is None else list(box),
             "core_box_frame": None if box is None else list(layout.core_box_frame(i, align)),
-            "core_pixels": _box_area(box),
+            "core_pixels": box_area(box),
             "coverage": layout.coverage(i, align),
         })
     full = sum(math.prod(layer["size"]) for layer in layers)
@@ -514,7 +514,8 @@ def _check_layers(n_layers: int) -> None:
         raise FovdenError(f"foveation needs at least 2 layers, got {n_layers}")
 
 
-def _box_area(box: Box | None) -> int:
+def box_area(box: Box | None) -> int:
+    """Pixel count of a half-open ``(x0, y0, x1, y1)`` box (0 for None)."""
     return 0 if box is None else (box[2] - box[0]) * (box[3] - box[1])
 
 

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from .errors import FovdenError
-from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout
+from .foveation import Display, FoveationLayout, box_area, layer_scale, layer_size, make_layout  # noqa: F401 (box_area re-exported)
 from .model.features import feature_pyramid, frame_depth_scale, linear_features, compress, to_radiance
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
@@ -93,11 +93,6 @@ class DenoiseResult:
 
 
 # ------------------------------------------------------------------------------- box helpers
-
-def box_area(box: Box | None) -> int:
-    """Pixel count of a half-open box (0 for None)."""
-    return 0 if box is None else max(0, box[2] - box[0]) * max(0, box[3] - box[1])
-
 
 def expand_box(box: Box, margin: int, size: tuple[int, int], align: int = 1) -> Box:
     """Grow ``box`` by ``margin`` on every side, snap outward to multiples of ``align``, clip to ``size=(w, h)``."""

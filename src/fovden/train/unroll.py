@@ -27,7 +27,7 @@ import torch
 from ..model.features import feature_pyramid, frame_depth_scale, linear_features, to_radiance
 from ..model.network import ScaleOutput
 from ..pyramid import downsample_to_layer
-from ..warp import backward_warp, validity_mask
+from ..warp import reproject
 
 
 @dataclass
@@ -115,9 +115,9 @@ def warped_history(frame: FrameInputs, prev: RecurrentState | None) -> tuple[tor
     """
     if prev is None:
         return torch.zeros_like(frame.color), torch.zeros_like(frame.depth)
-    history = backward_warp(prev.radiance, frame.motion)
-    valid = validity_mask(frame.motion, frame.depth, frame.normal, prev.depth, prev.normal)
-    return history, valid
+    # the same one-pass reprojection as inference (fovden.infer): [radiance, depth, normal] packed
+    packed = torch.cat((prev.radiance, prev.depth, prev.normal), dim=1)
+    return reproject(packed, frame.motion, frame.depth, frame.normal)
 
 
 def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None
