@@ -35,14 +35,9 @@ from typing import Any, Sequence as Seq
 
 import torch
 
-from .. import metrics
 from ..errors import FovdenError
-from ..pyramid import downsample_to_layer
 from ..sequence import Sequence, open_sequence
-from ..tonemap import tonemap
-from ..warp import validity_mask
 from .data import find_sequences
-from .unroll import FrameInputs, denoise_step, layer_radiances
 
 METHODS = ("noisy", "ours", "oidn")
 METHOD_LABELS = {"noisy": "noisy input", "ours": "ours (fovden)", "oidn": "OIDN 2 high, albedo+normal, cleanAux"}
@@ -61,11 +56,6 @@ class SequenceScores:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def _frame_scores(x: torch.Tensor, ref: torch.Tensor) -> dict[str, float]:
-    x_tm, r_tm = tonemap(x), tonemap(ref)
-    return {"relmse": metrics.relmse(x, ref), "psnr": metrics.psnr(x_tm, r_tm), "ssim": metrics.ssim(x_tm, r_tm)}
-
-
 def _mean(values: Seq[float]) -> float:
     finite = [v for v in values if math.isfinite(v)]
     return sum(finite) / len(finite) if finite else math.nan
@@ -73,45 +63,33 @@ def _mean(values: Seq[float]) -> float:
 
 @torch.no_grad()
 def evaluate_sequence(seq: Sequence, model, oidn, max_frames: int | None = None) -> SequenceScores:
-    """Score noisy / ours / OIDN on one sequence (whole frames, CPU)."""
+    """Score noisy / ours / OIDN on one sequence (whole frames, CPU).
+
+    A thin view of :func:`fovden.evaluate.evaluate_sequence` (the ``fovden eval`` code path, so
+    the training record and the eval report measure the same way); "ours" is the full-mode
+    network, FovVideoVDP is skipped.
+    """
+    from ..evaluate import EvalConfig
+    from ..evaluate import evaluate_sequence as eval_sequence
+    from ..infer import FoveatedDenoiser
+
     if not seq.has_reference:
         raise FovdenError(f"{seq.path}: has no reference.R/G/B; validation needs references")
-    n = len(seq) if max_frames is None else min(len(seq), max_frames)
-    outs: dict[str, list[torch.Tensor]] = {m: [] for m in METHODS}
-    per_frame: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS}
-    refs, motions, valids = [], [], []
-    layers: list[list[float]] = [[] for _ in range(model.config.n_scales)]
-    layers_full: list[list[float]] = [[] for _ in range(model.config.n_scales)]
-    seconds = {"ours": 0.0, "oidn": 0.0}
-    state, prev = None, None
-    for i in range(n):
-        f = seq.read_frame(i)
-        frame = FrameInputs.from_full_frame(f.color, f.albedo, f.normal, f.depth, f.motion)
-        t0 = time.perf_counter()
-        radiance, scale_outs, state = denoise_step(model, frame, state)
-        seconds["ours"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        denoised = oidn(f.color, f.albedo, f.normal)
-        seconds["oidn"] += time.perf_counter() - t0
-        for m, x in (("noisy", f.color), ("ours", radiance), ("oidn", denoised)):
-            outs[m].append(x)
-            per_frame[m].append(_frame_scores(x, f.reference))
-        for li, x in enumerate(layer_radiances(scale_outs, state.d), start=1):
-            r = downsample_to_layer(f.reference, li)
-            layers[li - 1].append(metrics.relmse(x, r))
-            layers_full[li - 1].append(metrics.relmse(downsample_to_layer(radiance, li), r))
-        valids.append(torch.zeros_like(f.depth) if prev is None else
-                      validity_mask(f.motion, f.depth, f.normal, prev.depth, prev.normal))
-        refs.append(f.reference)
-        motions.append(f.motion)
-        prev = f
-    result = SequenceScores(seq.path.name, n, (seq.width, seq.height), seconds=seconds)
-    for m in METHODS:
-        s = {k: _mean([p[k] for p in per_frame[m]]) for k in ("relmse", "psnr", "ssim")}
-        s["temporal"] = metrics.temporal_error(outs[m], refs, motions, valids) if n >= 2 else math.nan
-        result.scores[m] = s
-    result.layer_relmse = [_mean(v) for v in layers]
-    result.layer_relmse_from_full = [_mean(v) for v in layers_full]
+    full = FoveatedDenoiser(model=model, full=True)
+    fov = FoveatedDenoiser(model=model)
+    res = eval_sequence(seq.path, full=full, foveated=fov, oidn=oidn,
+                        config=EvalConfig(frames=max_frames, fvvdp=False), progress=False, log=lambda *a: None)
+    n = res["frames"]
+    result = SequenceScores(seq.path.name, n, (seq.width, seq.height))
+    for ours_name, eval_name in (("noisy", "noisy"), ("ours", "full"), ("oidn", "oidn")):
+        row = res["metrics"][eval_name]
+        result.scores[ours_name] = {k: (math.nan if row.get(k) is None else row[k])
+                                    for k in ("relmse", "psnr", "ssim", "temporal")}
+    for name, eval_name in (("ours", "full"), ("oidn", "oidn")):
+        result.seconds[name] = res["median_ms"].get(eval_name, math.nan) * n / 1000.0
+    layers = sorted(res["per_layer"], key=int)
+    result.layer_relmse = [res["per_layer"][k]["test1"] for k in layers]
+    result.layer_relmse_from_full = [res["per_layer"][k]["test2"] for k in layers]
     return result
 
 
