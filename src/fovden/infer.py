@@ -379,7 +379,9 @@ def _upsample_to(x: torch.Tensor, s: int, size: tuple[int, int] | None) -> torch
     if s == 1:
         y = x
     else:
-        y = F.interpolate(x, scale_factor=float(s), mode="bilinear", align_corners=False)
+        # NCHW: bilinear upsampling of a channels-last tensor is 3-4x slower on CPU (measured:
+        # 135x240 -> 1080p, 22 ms channels-last vs 6 ms NCHW, 2 threads)
+        y = F.interpolate(x.contiguous(), scale_factor=float(s), mode="bilinear", align_corners=False)
     if size is not None and tuple(y.shape[-2:]) != tuple(size):
         y = y[..., : size[0], : size[1]].contiguous()
     return y
