@@ -27,6 +27,13 @@ def downsample2x(x: torch.Tensor) -> torch.Tensor:
     h, w = x.shape[-2:]
     if h % 2 or w % 2:
         x = F.pad(x, (0, w % 2, 0, h % 2), mode="replicate")
+        h, w = h + h % 2, w + w % 2
+    if x.is_contiguous():
+        # Bilinear sampling at exactly half the size (align_corners=False) reads each output at
+        # the centre of its 2x2 block with weights 1/4: the same box average (to 1 ulp), and on
+        # CPU ~3x faster than avg_pool2d for NCHW tensors (measured: 10 x 1080p channels, 6.8 vs
+        # 20.2 ms, 2 threads). Channels-last tensors keep avg_pool2d, which is fast for them.
+        return F.interpolate(x, size=(h // 2, w // 2), mode="bilinear", align_corners=False)
     return F.avg_pool2d(x, 2)
 
 
