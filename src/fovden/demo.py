@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FovdenError
 
 XY = tuple[float, float]
 
@@ -124,10 +123,10 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
 
     from .denoise import denoise_sequence
     from .foveation import make_layout
-    from .infer import FoveatedDenoiser
+    from .evaluate import make_denoisers
     from .metrics import psnr, relmse
     from .sequence import open_sequence, read_exr
-    from .tonemap import save_png, to_srgb8, tonemap
+    from .tonemap import to_srgb8, tonemap
     from .video import VideoWriter, layer_map, overlay
 
     cfg = cfg or DemoConfig()
@@ -135,9 +134,7 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
     out.mkdir(parents=True, exist_ok=True)
     log(f"[demo] 1/4 rendering {cfg.frames} frames {cfg.width}x{cfg.height} (1 spp + {cfg.reference_spp} spp reference)")
     seq_dir = render_demo_sequence(out / "sequence", cfg, progress)
-    den_fov = FoveatedDenoiser(weights=weights, device=device)
-    den_full = FoveatedDenoiser(weights=weights, device=device, full=True)
-    den_full.model = den_fov.model
+    den_full, den_fov = make_denoisers(weights, device)   # one network, loaded once
     log("[demo] 2/4 denoising, foveated (gaze from gaze.csv)")
     fov = denoise_sequence(seq_dir, out / "foveated", denoiser=den_fov, progress=progress, log=lambda *a: None)
     log("[demo] 3/4 denoising, full (no foveation)")

@@ -22,7 +22,6 @@ Boxes are ``(x0, y0, x1, y1)``, half-open, in the pixels of the layer they belon
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
