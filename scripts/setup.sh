@@ -23,5 +23,8 @@ if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
 fi
 "$VENV/bin/python" -m pip install -q -e ".[all]"
+# Build the fused CPU kernels once (30-60 s; cached under ~/.cache/torch_extensions). A failure
+# is not fatal: inference then runs on the PyTorch path and says so.
+"$VENV/bin/python" -c "from fovden import kernels; print('[setup] fused CPU kernels:', kernels.status())" || true
 touch "$VENV/.installed"
 echo "[setup] ready: $VENV"

@@ -29,6 +29,7 @@ import torch
 from .errors import FovdenError
 from .foveation import layer_size
 from .infer import DenoiseResult, FoveatedDenoiser, box_area
+from .runtime import allocator_status
 
 #: Issue #6's targets (1920x1080, this machine's CPU).
 TARGET_SPEEDUP_CENTRE = 6.0    # full / foveated, gaze at the centre (paper's worst case; paper: 4.8x)
@@ -53,6 +54,8 @@ class BenchConfig:
         threads: intra-op threads for torch and OIDN; None = library defaults.
         oidn: also time OIDN at every quality.
         seed: seed of the synthetic sequence and of a random network.
+        fused: use the fused CPU kernels (:mod:`fovden.kernels`) for the per-frame fixed work;
+            False times the PyTorch reference path.
     """
 
     width: int = 1920
@@ -64,6 +67,7 @@ class BenchConfig:
     threads: int | None = None
     oidn: bool = True
     seed: int = 0
+    fused: bool = True
 
     def __post_init__(self) -> None:
         if self.width < 16 or self.height < 16:
@@ -282,14 +286,14 @@ def make_denoiser(cfg: BenchConfig, device: torch.device, log: Callable[[str], N
     from .model.network import default_weights_path
 
     if cfg.weights is not None:
-        return FoveatedDenoiser(weights=cfg.weights, device=device), str(cfg.weights)
+        return FoveatedDenoiser(weights=cfg.weights, device=device, fused=cfg.fused), str(cfg.weights)
     path = default_weights_path()
     if path.is_file():
-        return FoveatedDenoiser(device=device), f"shipped ({path.name})"
+        return FoveatedDenoiser(device=device, fused=cfg.fused), f"shipped ({path.name})"
     log(f"note: no shipped weights at {path}; timing a randomly initialised MultiScaleDenoiser "
         "(frame time does not depend on weight values)")
     torch.manual_seed(cfg.seed)
-    return FoveatedDenoiser(model=MultiScaleDenoiser(), device=device), "random init (no shipped weights)"
+    return FoveatedDenoiser(model=MultiScaleDenoiser(), device=device, fused=cfg.fused), "random init (no shipped weights)"
 
 
 def machine_info(device: torch.device) -> dict[str, Any]:
@@ -303,6 +307,7 @@ def machine_info(device: torch.device) -> dict[str, Any]:
         "torch_threads": torch.get_num_threads(),
         "python": platform.python_version(),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "allocator": allocator_status(),
     }
     try:
         from importlib.metadata import PackageNotFoundError, version
@@ -369,6 +374,15 @@ def run_bench(cfg: BenchConfig, log: Callable[[str], None] = print) -> BenchResu
 def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None]) -> BenchResult:
     machine = machine_info(device)            # load average before the run
     den, weights = make_denoiser(cfg, device, log)
+    from . import kernels
+    if device.type != "cpu":
+        machine["fused_kernels"] = "n/a (CPU only; PyTorch ops on this device)"
+    elif cfg.fused:
+        machine["fused_kernels"] = kernels.status()
+    else:
+        machine["fused_kernels"] = "off (--no-fused: PyTorch reference path)"
+    if cfg.fused and not den.fused and device.type == "cpu":
+        log(f"note: fused kernels {kernels.status()}; timing the PyTorch reference path")
     w, h = cfg.width, cfg.height
     plan = [("full", None, True), ("foveated-centre", (w / 2.0, h / 2.0), False),
             ("foveated-corner", (0.0, 0.0), False)]
@@ -398,7 +412,9 @@ def format_report(res: BenchResult) -> str:
     lines = [f"fovden bench: {cfg.width}x{cfg.height} on {cfg.device} ({res.machine['cpu']}"
              + (f", {res.machine['gpu']}" if "gpu" in res.machine else "")
              + f"), torch {res.machine['torch']}, {res.machine['torch_threads']} threads, "
-             f"weights: {res.weights}; median of {cfg.frames} frames after {cfg.warmup} warm-up; "
+             f"weights: {res.weights}; fused CPU kernels: {res.machine.get('fused_kernels', 'n/a')}; "
+             f"allocator: {res.machine.get('allocator', 'n/a')}; "
+             f"median of {cfg.frames} frames after {cfg.warmup} warm-up; "
              f"load average (1/5/15 min) before {_load(res.machine.get('load_average'))}, "
              f"after {_load(res.machine.get('load_average_after'))}", ""]
     lines += ["| mode | median ms | min ms | max ms | speed-up vs full | OIDN fast / mode | "

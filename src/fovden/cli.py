@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = os.environ.get("FOVDEN_DEBUG") == "1"
+    from .runtime import keep_freed_memory
+    keep_freed_memory()   # large per-frame tensors are reused instead of re-faulted (see fovden.runtime)
     try:
         return int(args._run(args) or 0)
     except FovdenError as exc:

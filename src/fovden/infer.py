@@ -32,10 +32,11 @@ import torch.nn.functional as F
 
 from .errors import FovdenError
 from .foveation import Display, FoveationLayout, box_area, layer_scale, layer_size, make_layout  # noqa: F401 (box_area re-exported)
-from .model.features import feature_pyramid, frame_depth_scale, linear_features, compress, to_radiance
+from . import kernels
+from .model.features import compress, demodulation_factor, frame_depth_scale, linear_features, to_radiance
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
-from .warp import reproject
+from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject
 
 Box = tuple[int, int, int, int]
 FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
@@ -48,8 +49,8 @@ class LayerResult:
         scale: layer index, 1 (finest) .. 4.
         log_illum: (1, 3, h, w) denoised log-illumination over ``box``.
         radiance: (1, 3, h, w) the same re-modulated by the layer's downsampled albedo; computed
-            on first access from ``demod`` (the frame's full-resolution demodulation factor)
-            unless given.
+            on first access from ``demod`` (the frame's full-resolution demodulation factor, or
+            a callable returning it) unless given.
         box: the exact (core) region of this layer that ``log_illum`` covers, layer pixels.
         computed: the region the UNet actually ran on (box + halo, clipped), layer pixels.
         size: ``(width, height)`` of the whole layer.
@@ -65,8 +66,9 @@ class LayerResult:
         if self._radiance is None:
             s = layer_scale(self.scale)
             x0, y0, x1, y1 = self.box
-            h, w = self._demod.shape[-2:]
-            d = downsample_to_layer(self._demod[..., y0 * s:min(h, y1 * s), x0 * s:min(w, x1 * s)], self.scale)
+            demod = self._demod() if callable(self._demod) else self._demod
+            h, w = demod.shape[-2:]
+            d = downsample_to_layer(demod[..., y0 * s:min(h, y1 * s), x0 * s:min(w, x1 * s)], self.scale)
             self._radiance = to_radiance(self.log_illum.float(), d).contiguous()
         return self._radiance
 
@@ -139,6 +141,9 @@ class FoveatedDenoiser:
         band: smoothstep fade width in frame pixels (None: the foveation model's default).
         channels_last: run the UNets in channels-last memory format (faster on CPU and GPU).
         half: run the UNets under fp16 autocast (CUDA only).
+        fused: on CPU, run the per-frame fixed work (reprojection, features, pyramid, compositing,
+            re-modulation) in the fused kernels of :mod:`fovden.kernels` (same values as the
+            PyTorch path, to float rounding); falls back to PyTorch ops if they cannot be built.
 
     Example::
 
@@ -150,7 +155,8 @@ class FoveatedDenoiser:
 
     def __init__(self, weights: str | Path | None = None, display: Display | None = None,
                  device: str | torch.device = "cpu", full: bool = False, band: float | None = None,
-                 channels_last: bool = True, half: bool = False, model: MultiScaleDenoiser | None = None):
+                 channels_last: bool = True, half: bool = False, model: MultiScaleDenoiser | None = None,
+                 fused: bool = True):
         self.device = torch.device(device)
         if model is None:
             path = Path(weights) if weights is not None else default_weights_path()
@@ -168,6 +174,7 @@ class FoveatedDenoiser:
         self.full = full
         self.band = band
         self._state: torch.Tensor | None = None   # (1, 7, H, W) previous [radiance, depth, normal]
+        self._fused = kernels.load() if fused and self.device.type == "cpu" else None
 
     # ------------------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -227,17 +234,25 @@ class FoveatedDenoiser:
         f = self._frame_to_device(frame)
         _, _, h, w = f["color"].shape
         full = self.full if full is None else full
-        lin, d = self._linear_features(f)
-        timings = {"prepare": self._clock() - t0}
-        if full:
-            radiance, layers = self._run_full(lin, d, f, timings)
-            layout = None
-        else:
+        layout = None
+        if not full:
             gx, gy = gaze if gaze is not None else (w / 2.0, h / 2.0)
             layout = self.layout(w, h, (float(gx), float(gy)))
-            radiance, layers = self._run_foveated(lin, d, f, layout, timings)
+        regions = self._whole_regions(w, h) if full else self.regions(layout)
+        fused = self._use_fused(f)
+        pyr, demod = (self._features_fused if fused else self._features_reference)(f, regions)
+        timings = {"prepare": self._clock() - t0}
+        layers = self._run_layers(pyr, regions, (w, h), demod, timings)
+        t = self._clock()
+        radiance = (self._finish_fused if fused else self._finish_reference)(layers, layout, f, demod)
+        timings["composite"] = self._clock() - t
         timings["total"] = self._clock() - t0
         return DenoiseResult(radiance, layers, layout, timings)
+
+    @property
+    def fused(self) -> bool:
+        """Whether CPU frames of batch 1 run the fused kernels (:mod:`fovden.kernels`)."""
+        return self._fused is not None
 
     # ----------------------------------------------------------------------------- internals
     def _clock(self) -> float:
@@ -260,21 +275,65 @@ class FoveatedDenoiser:
                 raise FovdenError(f"frame buffer '{name}' is {tuple(t.shape[-2:])}, color is {tuple(shape)}")
         return out
 
-    def _linear_features(self, f: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Warp history, test validity, stack linear full-resolution features (N, 10, H, W)."""
+    def _whole_regions(self, w: int, h: int) -> dict[int, tuple[Box, Box]]:
+        """Full mode: every layer exact and computed over its whole size."""
+        out = {}
+        for i in range(1, self.model.n_scales + 1):
+            size = layer_size(w, h, i)
+            out[i] = ((0, 0) + size, (0, 0) + size)
+        return out
+
+    def _history(self, f: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """The packed previous state, or None on the first frame / after a size change (a cut)."""
         state = self._state
         if state is not None and state.shape[-2:] != f["color"].shape[-2:]:
-            state = None  # frame size changed: treat as a cut
+            return None
+        return state
+
+    def _use_fused(self, f: dict[str, torch.Tensor]) -> bool:
+        return self._fused is not None and f["color"].shape[0] == 1
+
+    # --- features: reference (PyTorch ops) and fused (one C++ pass) paths, same values
+    def _features_reference(self, f: dict[str, torch.Tensor], regions):
+        """Warp, validity, linear features, pyramid, then log compression of each computed crop.
+
+        Returns ``({scale: (1, 10, h, w) features over its computed box, or None}, d)`` with ``d``
+        the (1, 3, H, W) demodulation factor.
+        """
+        state = self._history(f)
         if state is None:
             history = torch.zeros_like(f["color"])
             valid = torch.zeros_like(f["depth"])
         else:
             history, valid = reproject(state, f["motion"], f["depth"], f["normal"])
-        return linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
-                               frame_depth_scale(f["depth"]), eps=self.model.config.demod_eps)
+        lin, d = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
+                                 frame_depth_scale(f["depth"]), eps=self.model.config.demod_eps)
+        lin_pyr = build_pyramid(lin, self.model.n_scales)
+        pyr = {i: None if computed is None else compress(crop(lin_pyr[i - 1], computed))
+               for i, (_, computed) in regions.items()}
+        return pyr, d
 
+    def _features_fused(self, f: dict[str, torch.Tensor], regions):
+        """As :meth:`_features_reference` in one pass of ``fused.prepare``; ``d`` is computed lazily."""
+        eps = self.model.config.demod_eps
+        n = self.model.n_scales
+        boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
+        c = {k: f[k].contiguous() for k in FRAME_LAYERS}
+        scale = float(frame_depth_scale(c["depth"]))
+        outs = self._fused.prepare(c["color"], c["albedo"], c["normal"], c["depth"], c["motion"],
+                                   self._history(f), scale, eps, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
+        pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
+        cache: list[torch.Tensor] = []
+
+        def demod() -> torch.Tensor:
+            if not cache:
+                cache.append(demodulation_factor(c["albedo"], c["depth"], eps))
+            return cache[0]
+        return pyr, demod
+
+    # --- the UNets, coarse to fine, each over its computed region
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
-        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x.contiguous()
 
     def _run_scale(self, scale: int, feats: torch.Tensor, coarse: torch.Tensor | None):
         if self.half:
@@ -283,33 +342,13 @@ class FoveatedDenoiser:
             return out.result.float()
         return self.model.run_scale(scale, self._prep(feats), coarse).result
 
-    def _run_full(self, lin: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor], timings: dict[str, float]):
-        t = self._clock()
-        pyr = feature_pyramid(self._prep(lin), self.model.n_scales)
-        timings["prepare"] += self._clock() - t
-        layers: dict[int, LayerResult] = {}
-        coarse = None
-        for i in range(self.model.n_scales, 0, -1):
-            t = self._clock()
-            res = self._run_scale(i, pyr[i - 1], coarse)
-            timings[f"layer{i}"] = self._clock() - t
-            hh, ww = res.shape[-2:]
-            whole = (0, 0, ww, hh)
-            layers[i] = LayerResult(i, res, None, whole, whole, (ww, hh), d)
-            coarse = res
-        t = self._clock()
-        radiance = self._finish(layers[1].log_illum, d, f)
-        timings["composite"] = self._clock() - t
-        return radiance, layers
+    def _run_layers(self, pyr, regions, size: tuple[int, int], demod, timings: dict[str, float]):
+        """Layer N over the whole frame, then N-1 .. 1 over their computed boxes.
 
-    def _run_foveated(self, lin: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor],
-                      layout: FoveationLayout, timings: dict[str, float]):
+        Each layer reads the next coarser result over the coarse crop under its computed box.
+        Returns ``{scale: LayerResult}`` (skipped layers absent).
+        """
         n = self.model.n_scales
-        regions = self.regions(layout)
-        t = self._clock()
-        lin_pyr = build_pyramid(lin, n)   # linear features; log-compressed per computed crop below
-        timings["prepare"] += self._clock() - t
-
         layers: dict[int, LayerResult] = {}
         coarse_full: torch.Tensor | None = None   # previous (coarser) layer's result over its computed box
         coarse_box: Box | None = None
@@ -319,23 +358,55 @@ class FoveatedDenoiser:
                 coarse_full, coarse_box = None, None
                 continue
             t = self._clock()
-            feats = compress(crop(lin_pyr[i - 1], computed))
             coarse = None
             if i < n:
                 if coarse_full is None:
                     raise RuntimeError(f"layer {i} needs layer {i + 1}, which was not computed")
-                size_c = layer_size(layout.width, layout.height, i + 1)
+                size_c = layer_size(size[0], size[1], i + 1)
                 coarse = crop(coarse_full, sub_box(coarser_box(computed, size_c), coarse_box))
-            res = self._run_scale(i, feats, coarse)       # (1, 3, h_c, w_c) over `computed`
+            res = self._run_scale(i, pyr[i], coarse)       # (1, 3, h_c, w_c) over `computed`
             timings[f"layer{i}"] = self._clock() - t
             log_exact = crop(res, sub_box(exact, computed))
-            layers[i] = LayerResult(i, log_exact, None, exact, computed, layer_size(layout.width, layout.height, i), d)
+            layers[i] = LayerResult(i, log_exact, None, exact, computed, layer_size(size[0], size[1], i), demod)
             coarse_full, coarse_box = res, computed
+        return layers
 
-        t = self._clock()
-        radiance = self._finish(self._composite(layers, layout), d, f)
-        timings["composite"] = self._clock() - t
-        return radiance, layers
+    # --- composite + re-modulation: reference and fused paths
+    def _finish_reference(self, layers, layout, f, d: torch.Tensor) -> torch.Tensor:
+        log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
+        return self._finish(log_out, d, f)
+
+    def _finish_fused(self, layers, layout, f, demod) -> torch.Tensor:
+        """Composite, ``expm1``, re-modulation and history packing in one ``fused.composite_finish`` pass."""
+        n = self.model.n_scales
+        _, _, h, w = f["color"].shape
+        state = f["color"].new_empty(1, 7, h, w)
+        finer, boxes, scales, regions, radii, bands = [], [], [], [], [], []
+        if layout is None:
+            base, base_scale, gaze = layers[1].log_illum, 1, (0.0, 0.0)
+        else:
+            base, base_scale, gaze = layers[n].log_illum, layer_scale(n), layout.gaze
+            for i in range(n - 1, 0, -1):
+                region = layout.core_box_frame(i)
+                if i not in layers or region is None:
+                    continue
+                lr, s = layers[i], layer_scale(i)
+                inside = (lr.box[0] * s <= region[0] and lr.box[1] * s <= region[1]
+                          and region[2] <= lr.box[2] * s and region[3] <= lr.box[3] * s)
+                if not inside:
+                    raise RuntimeError(f"layer {i}: blend region {region} is not covered by its box {lr.box}")
+                finer.append(lr.log_illum.float())
+                boxes.append(list(lr.box))
+                scales.append(s)
+                regions.append(list(region))
+                radii.append(layout.radii[i - 1])
+                bands.append(layout.bands[i - 1])
+        c = {k: f[k].contiguous() for k in ("albedo", "normal", "depth")}
+        self._fused.composite_finish(state, base.float(), base_scale, finer, boxes, scales, regions, radii, bands,
+                                     float(gaze[0]), float(gaze[1]), c["albedo"], c["normal"], c["depth"],
+                                     self.model.config.demod_eps)
+        self._state = state
+        return state[:, 0:3]
 
     def _finish(self, log_out: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor]) -> torch.Tensor:
         """Re-modulate the final log-illumination and keep it, packed, as the next frame's history.

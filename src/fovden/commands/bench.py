@@ -19,6 +19,8 @@ def add_arguments(p) -> None:
     p.add_argument("--threads", type=int, default=None, help="intra-op threads for torch and OIDN "
                    "(default: library defaults)")
     p.add_argument("--no-oidn", action="store_true", help="skip the OIDN baselines")
+    p.add_argument("--no-fused", action="store_true", help="time the PyTorch reference path instead of the "
+                   "fused CPU kernels (fovden.kernels) for warp, features, pyramid and compositing")
     common.add_json(p)
 
 
@@ -27,7 +29,8 @@ def run(args) -> int:
 
     device = common.resolve_device(args.device)
     cfg = BenchConfig(width=args.width, height=args.height, device=device.type, frames=args.frames,
-                      warmup=args.warmup, weights=args.weights, threads=args.threads, oidn=not args.no_oidn)
+                      warmup=args.warmup, weights=args.weights, threads=args.threads, oidn=not args.no_oidn,
+                      fused=not args.no_fused)
     quiet = args.json == "-"
     result = run_bench(cfg, log=(lambda *a: None) if quiet else print)
     if not quiet:

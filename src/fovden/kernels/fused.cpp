@@ -1,0 +1,568 @@
+// Fused CPU kernels of fovden's per-frame fixed work (issue #6: "fused or compiled graphs where
+// they help"). Each replaces a chain of full-resolution PyTorch ops that read and write the whole
+// frame several times with one pass over it, threaded with at::parallel_for (PyTorch's own
+// thread pool: no second OpenMP runtime competing for the cores).
+//
+// They compute exactly what the PyTorch reference path computes (fovden.warp.reproject,
+// fovden.model.features.linear_features, fovden.pyramid.build_pyramid, the log compression,
+// FoveatedDenoiser._composite and _finish), with the same arithmetic in the same order where it
+// matters (grid_sample's unnormalisation, bilinear weights, torch.lerp), so results agree to
+// float rounding; tests/test_fused.py checks every output against the reference path.
+//
+// Conventions: tensors are float32, batch 1. Inputs are NCHW contiguous planes; layer results may
+// have any strides. Boxes are (x0, y0, x1, y1), half-open, in the pixels of their layer.
+// Feature channel order is fovden.model.channels.FEATURE_CHANNELS:
+//   illum.RGB (0-2), normal.XY (3-4), depth.Z (5), history.RGB (6-8), history.valid (9).
+
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+namespace {
+
+constexpr int kFeat = 10;   // len(FEATURE_CHANNELS)
+
+// ------------------------------------------------------------------------------------ prepare
+
+// Everything one full-resolution feature row needs (pointers to NCHW planes).
+struct FrameInputs {
+  int W = 0, H = 0;
+  const float* color[3];
+  const float* albedo[3];
+  const float* normal[3];
+  const float* depth = nullptr;
+  const float* motion[2];
+  const float* prev = nullptr;   // (7, H, W): radiance RGB, depth, normal XYZ; null = no history
+  float depth_scale = 1.f;
+  float eps = 0.01f;
+  float escaped_factor = 1.01f;  // float(1 + eps)
+  float depth_tol = 0.1f;
+  float normal_cos = 0.8f;
+  std::vector<float> base_x, base_y;   // grid_sample coordinates of pixel centres (warp._base_grid)
+  float step_x = 0.f, step_y = 0.f;    // 2 / W, 2 / H
+};
+
+// ---- vectorisable transcendental functions (the compiler turns their loops into SIMD code)
+
+inline float bits_to_float(int32_t i) { float f; std::memcpy(&f, &i, 4); return f; }
+inline int32_t float_to_bits(float f) { int32_t i; std::memcpy(&i, &f, 4); return i; }
+
+// log1p(x) for x >= 0: u = 1 + x = m 2^e with m in [sqrt(1/2), sqrt(2)), log(m) by Cephes' logf
+// polynomial (Moshier 1989, logf.c, |error| < 1 ulp on that interval), plus the classic correction
+// (x - (u - 1)) / u for the rounding of u (Goldberg 1991, Theorem 4). About 1-2 ulp; exact at 0.
+inline float log1p_pos(float x) {
+  const float u = 1.f + x;
+  const int32_t bits = float_to_bits(u);
+  int32_t e = ((bits >> 23) & 0xff) - 127;
+  float m = bits_to_float((bits & 0x007fffff) | 0x3f800000);   // [1, 2)
+  const bool big = m > 1.41421356f;
+  m = big ? 0.5f * m : m;
+  e = big ? e + 1 : e;
+  const float f = m - 1.f, z = f * f, fe = static_cast<float>(e);
+  float p = 7.0376836292E-2f;
+  p = p * f - 1.1514610310E-1f;
+  p = p * f + 1.1676998740E-1f;
+  p = p * f - 1.2420140846E-1f;
+  p = p * f + 1.4249322787E-1f;
+  p = p * f - 1.6668057665E-1f;
+  p = p * f + 2.0000714765E-1f;
+  p = p * f - 2.4999993993E-1f;
+  p = p * f + 3.3333331174E-1f;
+  float y = f * z * p;
+  y += -2.12194440E-4f * fe;
+  y += -0.5f * z;
+  float r = f + y;
+  r += 0.693359375f * fe;
+  r += (x - (u - 1.f)) / u;
+  return u == INFINITY ? u : r;
+}
+
+// expm1(x): |x| < 0.5 by its Taylor series to x^9 (truncation < 3e-9 relative); otherwise
+// exp(x) - 1 with exp by Cephes' expf (range reduction by ln 2, degree-5 polynomial), which
+// loses at most 2 bits to the subtraction there. Saturates at -1 and +inf like expm1f.
+inline float expm1_(float x) {
+  // small |x|: Horner form of x + x^2/2! + ... + x^9/9!
+  float q = 1.f / 362880.f;
+  q = q * x + 1.f / 40320.f;
+  q = q * x + 1.f / 5040.f;
+  q = q * x + 1.f / 720.f;
+  q = q * x + 1.f / 120.f;
+  q = q * x + 1.f / 24.f;
+  q = q * x + 1.f / 6.f;
+  q = q * x + 0.5f;
+  const float small = x + x * x * q;
+  // large |x|: exp(x) = 2^k exp(r), r = x - k ln 2
+  const float xc = std::min(89.f, std::max(x, -88.f));   // exp overflows float from 88.72 on
+  // k = round(x / ln 2) by truncation of t +- 1/2 (SSE2 has no floor; any nearby integer works)
+  const float t = xc * 1.44269504088896341f;
+  const float k = static_cast<float>(static_cast<int32_t>(t + (t >= 0.f ? 0.5f : -0.5f)));
+  float r = xc - k * 0.693359375f;
+  r = r - k * -2.12194440e-4f;
+  const float r2 = r * r;
+  float pe = 1.9875691500E-4f;
+  pe = pe * r + 1.3981999507E-3f;
+  pe = pe * r + 8.3334519073E-3f;
+  pe = pe * r + 4.1665795894E-2f;
+  pe = pe * r + 1.6666665459E-1f;
+  pe = pe * r + 5.0000001201E-1f;
+  const float er = pe * r2 + r + 1.f;
+  // 2^k as two factors so k = 128 (x in (88.38, 89]) still overflows to inf only where exp does
+  const int32_t k1 = static_cast<int32_t>(k) >> 1, k2 = static_cast<int32_t>(k) - k1;
+  const float large = er * bits_to_float((k1 + 127) << 23) * bits_to_float((k2 + 127) << 23) - 1.f;
+  const float y = std::fabs(x) < 0.5f ? small : large;
+  return x > 89.f ? INFINITY : y;
+}
+
+// Per-thread workspace of one full-resolution row, structure of arrays (SIMD-friendly).
+struct RowWork {
+  explicit RowWork(int W) : idx(W), offx(W), offy(W), nw(W), ne(W), sw(W), se(W), inb(W), h(7 * static_cast<size_t>(W)) {}
+  std::vector<int32_t> idx, offx, offy;   // top-left tap (plane index), +1 column / +1 row offsets (0 off-frame)
+  std::vector<float> nw, ne, sw, se;      // bilinear tap weights
+  std::vector<uint8_t> inb;               // previous position on screen
+  std::vector<float> h;                   // (7, W) warped history planes
+};
+
+// Bilinear taps of every pixel of row y at its previous position, border padding, exactly as
+// ATen's vectorised grid_sampler_2d (GridSamplerKernel.cpp, align_corners=false): unnormalise
+// (g + 1) W/2 - 1/2, clip to [0, W-1], weights (1-w)(1-n), w(1-n), (1-w)n, wn; a tap beyond the
+// last row/column gets weight-0 treatment by pointing it at the clipped tap.
+void history_taps(const FrameInputs& in, int y, RowWork& r) {
+  const int W = in.W, H = in.H;
+  const int64_t row = static_cast<int64_t>(y) * W;
+  const float* mx = in.motion[0] + row;
+  const float* my = in.motion[1] + row;
+  const float by = in.base_y[y];
+  const float half_w = static_cast<float>(W) / 2, half_h = static_cast<float>(H) / 2;
+  const float max_x = static_cast<float>(W - 1), max_y = static_cast<float>(H - 1);
+  #pragma omp simd
+  for (int x = 0; x < W; ++x) {
+    const float gx = in.base_x[x] + mx[x] * in.step_x;   // warp._sample_grid
+    const float gy = by + my[x] * in.step_y;
+    r.inb[x] = (std::fabs(gx) <= 1.f) & (std::fabs(gy) <= 1.f);
+    float ix = (gx + 1.f) * half_w - 0.5f;
+    float iy = (gy + 1.f) * half_h - 0.5f;
+    ix = std::min(max_x, std::max(ix, 0.f));
+    iy = std::min(max_y, std::max(iy, 0.f));
+    // floor by truncation: ix, iy >= 0 after clipping (keeps the loop vectorisable on SSE2)
+    const int32_t x0 = static_cast<int32_t>(ix), y0 = static_cast<int32_t>(iy);
+    const float w = ix - static_cast<float>(x0), e = 1.f - w, n = iy - static_cast<float>(y0), s = 1.f - n;
+    const bool xok = x0 + 1 < W, yok = y0 + 1 < H;
+    r.nw[x] = s * e;
+    r.ne[x] = xok ? s * w : 0.f;
+    r.sw[x] = yok ? n * e : 0.f;
+    r.se[x] = (xok & yok) ? n * w : 0.f;
+    r.idx[x] = y0 * W + x0;
+    r.offx[x] = xok ? 1 : 0;
+    r.offy[x] = yok ? W : 0;
+  }
+  const int64_t plane = static_cast<int64_t>(W) * H;
+  for (int c = 0; c < 7; ++c) {
+    const float* p = in.prev + c * plane;
+    float* out = r.h.data() + static_cast<int64_t>(c) * W;
+    #pragma omp simd
+    for (int x = 0; x < W; ++x) {
+      const int32_t i = r.idx[x], ox = r.offx[x], oy = r.offy[x];
+      out[x] = p[i] * r.nw[x] + p[i + ox] * r.ne[x] + p[i + oy] * r.sw[x] + p[i + ox + oy] * r.se[x];
+    }
+  }
+}
+
+// One row of linear full-resolution features: dst is (W, 10), pixel-major.
+void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
+  const int W = in.W;
+  const int64_t row = static_cast<int64_t>(y) * W;
+  if (in.prev != nullptr) {
+    history_taps(in, y, r);
+  } else {   // first frame: zero history, nothing valid (what the reference path feeds)
+    std::fill(r.h.begin(), r.h.end(), 0.f);
+    std::fill(r.inb.begin(), r.inb.end(), 0);
+  }
+  const float* hs[7];
+  for (int c = 0; c < 7; ++c) hs[c] = r.h.data() + static_cast<int64_t>(c) * W;
+  const float *col0 = in.color[0] + row, *col1 = in.color[1] + row, *col2 = in.color[2] + row;
+  const float *alb0 = in.albedo[0] + row, *alb1 = in.albedo[1] + row, *alb2 = in.albedo[2] + row;
+  const float *n0 = in.normal[0] + row, *n1 = in.normal[1] + row, *n2 = in.normal[2] + row;
+  const float* dep = in.depth + row;
+  #pragma omp simd
+  for (int x = 0; x < W; ++x) {
+    float* f = dst + static_cast<int64_t>(x) * kFeat;
+    const float depth = dep[x];
+    const bool escaped = depth <= 0.f;
+    // features.demodulation_factor: albedo + eps, 1 + eps where the ray escaped
+    const float d0 = escaped ? in.escaped_factor : alb0[x] + in.eps;
+    const float d1 = escaped ? in.escaped_factor : alb1[x] + in.eps;
+    const float d2 = escaped ? in.escaped_factor : alb2[x] + in.eps;
+    f[0] = col0[x] / d0;
+    f[1] = col1[x] / d1;
+    f[2] = col2[x] / d2;
+    f[3] = n0[x];
+    f[4] = n1[x];
+    f[5] = depth / in.depth_scale;
+    // warp._geometry_valid, then the on-screen test
+    const float wd = hs[3][x];
+    const bool prev_escaped = wd <= 0.f;
+    const bool depth_ok = std::fabs(wd - depth) < in.depth_tol * depth;
+    const float dot = hs[4][x] * n0[x] + hs[5][x] * n1[x] + hs[6][x] * n2[x];
+    const bool surface_ok = !escaped & !prev_escaped & depth_ok & (dot > in.normal_cos);
+    const bool ok = (surface_ok | (escaped & prev_escaped)) & (r.inb[x] != 0);
+    f[6] = hs[0][x] / d0;
+    f[7] = hs[1][x] / d1;
+    f[8] = hs[2][x] / d2;
+    f[9] = ok ? 1.f : 0.f;
+  }
+}
+
+// One output level of the pyramid: its size, the box written out and where.
+struct LevelOut {
+  int W = 0, H = 0;
+  int x0 = 0, y0 = 0, x1 = 0, y1 = 0;   // empty when x1 <= x0
+  float* data = nullptr;                // (y1 - y0, x1 - x0, 10), contiguous
+  bool compress = true;
+};
+
+// Per-thread row buffers: two child rows per level above 1.
+struct Scratch {
+  explicit Scratch(int W) : work(W) {}
+  RowWork work;
+  std::vector<std::vector<float>> rows[2];
+};
+
+// log1p(max(x, 0)) on the illumination-like channels (features.compress).
+inline void store_row(const LevelOut& L, int y, const float* src) {
+  if (y < L.y0 || y >= L.y1 || L.x1 <= L.x0) return;
+  float* dst = L.data + static_cast<int64_t>(y - L.y0) * (L.x1 - L.x0) * kFeat;
+  const float* s = src + static_cast<int64_t>(L.x0) * kFeat;
+  const int64_t n = static_cast<int64_t>(L.x1 - L.x0) * kFeat;
+  std::copy(s, s + n, dst);
+  if (!L.compress) return;
+  const int64_t npx = L.x1 - L.x0;
+  for (int c : {0, 1, 2, 6, 7, 8}) {
+    float* q = dst + c;
+    #pragma omp simd
+    for (int64_t p = 0; p < npx; ++p) q[p * kFeat] = log1p_pos(std::max(q[p * kFeat], 0.f));
+  }
+}
+
+// Row y of level k (0-based) into dst (W_k x 10), computing the rows below it recursively.
+// Level k+1 pixel = mean of the 2x2 block (2x, 2y) .. (2x+1, 2y+1) of level k, the last row /
+// column replicated when level k's size is odd (pyramid.downsample2x).
+void level_row(const FrameInputs& in, const std::vector<LevelOut>& levels, Scratch& scratch,
+               int k, int y, float* dst, bool store) {
+  if (k == 0) {
+    feature_row(in, y, scratch.work, dst);
+  } else {
+    const LevelOut& fine = levels[k - 1];
+    float* a = scratch.rows[0][k - 1].data();
+    float* b = scratch.rows[1][k - 1].data();
+    const int ya = 2 * y, yb = std::min(2 * y + 1, fine.H - 1);
+    level_row(in, levels, scratch, k - 1, ya, a, true);
+    if (yb != ya) level_row(in, levels, scratch, k - 1, yb, b, 2 * y + 1 < fine.H);
+    else b = a;
+    const int Wk = levels[k].W;
+    for (int x = 0; x < Wk; ++x) {
+      const int xa = 2 * x, xb = std::min(2 * x + 1, fine.W - 1);
+      const float* a0 = a + static_cast<int64_t>(xa) * kFeat;
+      const float* a1 = a + static_cast<int64_t>(xb) * kFeat;
+      const float* b0 = b + static_cast<int64_t>(xa) * kFeat;
+      const float* b1 = b + static_cast<int64_t>(xb) * kFeat;
+      float* o = dst + static_cast<int64_t>(x) * kFeat;
+      // upsample_bilinear2d at exactly half size: 0.5 * (0.5 a0 + 0.5 a1) + 0.5 * (0.5 b0 + 0.5 b1)
+      for (int c = 0; c < kFeat; ++c) o[c] = 0.5f * (0.5f * a0[c] + 0.5f * a1[c]) + 0.5f * (0.5f * b0[c] + 0.5f * b1[c]);
+    }
+  }
+  if (store) store_row(levels[k], y, dst);
+}
+
+void check_plane(const torch::Tensor& t, const char* name, int64_t c, int64_t h, int64_t w) {
+  TORCH_CHECK(t.dtype() == torch::kFloat32, name, " must be float32");
+  TORCH_CHECK(t.dim() == 4 && t.size(0) == 1 && t.size(1) == c && t.size(2) == h && t.size(3) == w,
+              name, " must be (1, ", c, ", ", h, ", ", w, "), got ", t.sizes());
+  TORCH_CHECK(t.is_contiguous(), name, " must be contiguous NCHW");
+}
+
+}  // namespace
+
+// Warp the history, test validity, build the linear features and their pyramid, log-compress,
+// and write each level's box as a contiguous (1, h, w, 10) tensor, in one pass over the frame.
+//
+// boxes[k] = (x0, y0, x1, y1) of level k+1 in its pixels; an empty box (x1 <= x0) writes nothing
+// (the result is then a (1, 0, 0, 10) tensor). Returns one tensor per level.
+std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, torch::Tensor normal,
+                                   torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
+                                   double depth_scale, double eps, double depth_tol, double normal_cos,
+                                   std::vector<std::vector<int64_t>> boxes, bool compress) {
+  const int64_t H = color.size(2), W = color.size(3);
+  check_plane(color, "color", 3, H, W);
+  check_plane(albedo, "albedo", 3, H, W);
+  check_plane(normal, "normal", 3, H, W);
+  check_plane(depth, "depth", 1, H, W);
+  check_plane(motion, "motion", 2, H, W);
+  TORCH_CHECK(!boxes.empty(), "prepare needs at least one level");
+
+  FrameInputs in;
+  in.W = static_cast<int>(W);
+  in.H = static_cast<int>(H);
+  const int64_t plane = H * W;
+  for (int c = 0; c < 3; ++c) {
+    in.color[c] = color.data_ptr<float>() + c * plane;
+    in.albedo[c] = albedo.data_ptr<float>() + c * plane;
+    in.normal[c] = normal.data_ptr<float>() + c * plane;
+  }
+  in.depth = depth.data_ptr<float>();
+  in.motion[0] = motion.data_ptr<float>();
+  in.motion[1] = motion.data_ptr<float>() + plane;
+  if (prev.has_value() && prev->defined()) {
+    check_plane(*prev, "history", 7, H, W);
+    in.prev = prev->data_ptr<float>();
+  }
+  in.depth_scale = static_cast<float>(depth_scale);
+  in.eps = static_cast<float>(eps);
+  in.escaped_factor = static_cast<float>(1.0 + eps);
+  in.depth_tol = static_cast<float>(depth_tol);
+  in.normal_cos = static_cast<float>(normal_cos);
+  // warp._base_grid: (arange + 0.5) * (2 / size) - 1, in float32
+  in.step_x = static_cast<float>(2.0 / W);
+  in.step_y = static_cast<float>(2.0 / H);
+  in.base_x.resize(W);
+  in.base_y.resize(H);
+  for (int64_t x = 0; x < W; ++x) in.base_x[x] = (static_cast<float>(x) + 0.5f) * in.step_x - 1.f;
+  for (int64_t y = 0; y < H; ++y) in.base_y[y] = (static_cast<float>(y) + 0.5f) * in.step_y - 1.f;
+
+  const int n = static_cast<int>(boxes.size());
+  std::vector<LevelOut> levels(n);
+  std::vector<torch::Tensor> outputs;
+  int64_t h = H, w = W;
+  for (int k = 0; k < n; ++k) {
+    LevelOut& L = levels[k];
+    L.W = static_cast<int>(w);
+    L.H = static_cast<int>(h);
+    L.compress = compress;
+    const auto& b = boxes[k];
+    TORCH_CHECK(b.size() == 4, "box of level ", k + 1, " must be (x0, y0, x1, y1)");
+    if (b[2] > b[0] && b[3] > b[1]) {
+      TORCH_CHECK(b[0] >= 0 && b[1] >= 0 && b[2] <= w && b[3] <= h,
+                  "box of level ", k + 1, " lies outside the ", w, "x", h, " level");
+      L.x0 = static_cast<int>(b[0]); L.y0 = static_cast<int>(b[1]);
+      L.x1 = static_cast<int>(b[2]); L.y1 = static_cast<int>(b[3]);
+      outputs.push_back(torch::empty({1, b[3] - b[1], b[2] - b[0], kFeat}, color.options()));
+      L.data = outputs.back().data_ptr<float>();
+    } else {
+      outputs.push_back(torch::empty({1, 0, 0, kFeat}, color.options()));
+    }
+    h = (h + 1) / 2;
+    w = (w + 1) / 2;
+  }
+
+  const int top = n - 1;
+  at::parallel_for(0, levels[top].H, 1, [&](int64_t begin, int64_t end) {
+    Scratch scratch(in.W);
+    for (int s = 0; s < 2; ++s) {
+      scratch.rows[s].resize(n);
+      for (int k = 0; k < n; ++k) scratch.rows[s][k].resize(static_cast<size_t>(levels[k].W) * kFeat);
+    }
+    std::vector<float> row(static_cast<size_t>(levels[top].W) * kFeat);
+    for (int64_t y = begin; y < end; ++y) level_row(in, levels, scratch, top, static_cast<int>(y), row.data(), true);
+  });
+  return outputs;
+}
+
+// --------------------------------------------------------------------------------- composite
+
+namespace {
+
+// One layer's denoised log-illumination over its box, and how it blends in.
+struct Layer {
+  const float* data = nullptr;
+  int64_t sc = 0, sy = 0, sx = 0;   // strides of (C, H, W)
+  int h = 0, w = 0;                 // size of the box it covers (layer pixels)
+  int bx0 = 0, by0 = 0;             // box origin, layer pixels
+  int scale = 1;                    // frame pixels per layer pixel
+  float inv_scale = 1.f;            // float(1 / scale)
+  int rx0 = 0, ry0 = 0, rx1 = 0, ry1 = 0;   // frame region where its weight may be nonzero
+  double r = 0, b = 0;              // radius and band (frame pixels) of the smoothstep weight
+};
+
+// Bilinear upsampling of a layer by its integer scale, relative to the layer's box: ATen's
+// upsample_bilinear2d (align_corners=false, scale given), source index max(0, (dst + 0.5) / s
+// - 0.5), the second tap clamped to the box. One axis's taps, for frame coordinates from `from`:
+struct Taps {
+  std::vector<int32_t> off, step;   // first tap's element offset, offset to the second tap (0 at the edge)
+  std::vector<float> l0, l1;        // their weights
+};
+
+Taps axis_taps(int from, int to, int origin, int scale, float inv_scale, int size, int64_t stride) {
+  Taps t;
+  const int n = std::max(0, to - from);
+  t.off.resize(n); t.step.resize(n); t.l0.resize(n); t.l1.resize(n);
+  for (int j = 0; j < n; ++j) {
+    const int d = from + j - origin * scale;
+    const float src = scale == 1 ? static_cast<float>(d)
+                                 : std::max(inv_scale * (static_cast<float>(d) + 0.5f) - 0.5f, 0.f);
+    const int i0 = static_cast<int>(src);
+    const float l1 = src - static_cast<float>(i0);
+    t.off[j] = static_cast<int32_t>(i0 * stride);
+    t.step[j] = i0 < size - 1 ? static_cast<int32_t>(stride) : 0;
+    t.l1[j] = l1;
+    t.l0[j] = 1.f - l1;
+  }
+  return t;
+}
+
+// Upsample channel rows of L at frame row fy over the columns of `cols` into out[0..n):
+// h0 (l0 a + l1 b) + h1 (l0 c + l1 d), ATen's order of operations.
+inline void upsample_row(const Layer& L, const Taps& cols, const Taps& rows, int row_index, int c, float* out) {
+  const float* base = L.data + c * L.sc + rows.off[row_index];
+  const float* below = base + rows.step[row_index];
+  const float h0 = rows.l0[row_index], h1 = rows.l1[row_index];
+  const int n = static_cast<int>(cols.off.size());
+  #pragma omp simd
+  for (int j = 0; j < n; ++j) {
+    const int32_t o = cols.off[j], st = cols.step[j];
+    out[j] = h0 * (cols.l0[j] * base[o] + cols.l1[j] * base[o + st]) + h1 * (cols.l0[j] * below[o] + cols.l1[j] * below[o + st]);
+  }
+}
+
+// foveation.FoveationLayout.weight: 1 - smoothstep(r - b, r, |p + 0.5 - gaze|), in float32.
+inline float layer_weight(const Layer& L, float dxg, float dyg) {
+  const float d = std::sqrt(dyg * dyg + dxg * dxg);
+  const double e0 = L.r - L.b, e1 = L.r;
+  float s;
+  if (e1 <= e0) {
+    s = d >= static_cast<float>(e1) ? 1.f : 0.f;
+  } else {
+    float t = (d - static_cast<float>(e0)) / static_cast<float>(e1 - e0);
+    t = std::min(1.f, std::max(t, 0.f));
+    s = t * t * (3.f - 2.f * t);
+  }
+  return 1.f - s;
+}
+
+// torch.lerp(start, end, weight) for float (ATen's lerp: two forms for accuracy at both ends).
+inline float aten_lerp(float start, float end, float weight) {
+  return std::fabs(weight) < 0.5f ? start + weight * (end - start) : end - (end - start) * (1.f - weight);
+}
+
+Layer make_layer(const torch::Tensor& t, const std::vector<int64_t>& box, int64_t scale,
+                 const std::vector<int64_t>& region, double r, double b) {
+  TORCH_CHECK(t.dtype() == torch::kFloat32 && t.dim() == 4 && t.size(0) == 1 && t.size(1) == 3,
+              "layer result must be float32 (1, 3, h, w), got ", t.sizes());
+  TORCH_CHECK(box.size() == 4 && region.size() == 4, "boxes must be (x0, y0, x1, y1)");
+  Layer L;
+  L.data = t.data_ptr<float>();
+  L.sc = t.stride(1); L.sy = t.stride(2); L.sx = t.stride(3);
+  L.h = static_cast<int>(t.size(2)); L.w = static_cast<int>(t.size(3));
+  TORCH_CHECK(box[2] - box[0] == L.w && box[3] - box[1] == L.h, "layer result does not match its box");
+  L.bx0 = static_cast<int>(box[0]); L.by0 = static_cast<int>(box[1]);
+  L.scale = static_cast<int>(scale);
+  L.inv_scale = static_cast<float>(1.0 / static_cast<double>(scale));
+  L.rx0 = static_cast<int>(region[0]); L.ry0 = static_cast<int>(region[1]);
+  L.rx1 = static_cast<int>(region[2]); L.ry1 = static_cast<int>(region[3]);
+  L.r = r; L.b = b;
+  return L;
+}
+
+}  // namespace
+
+// Composite the layers coarse to fine in log-illumination, invert the compression, re-modulate,
+// and write the packed history state, in one pass (FoveatedDenoiser._composite + _finish).
+//
+// base: the coarsest layer (whole, scale base_scale); finer[j] = (result, box, scale, region, r,
+// b) from coarse to fine. state (1, 7, H, W) receives max(expm1(composite), 0) * d in channels
+// 0-2 (d = albedo + eps, 1 + eps where the ray escaped), then depth and normal in 3-6.
+void composite_finish(torch::Tensor state, torch::Tensor base, int64_t base_scale,
+                      std::vector<torch::Tensor> finer, std::vector<std::vector<int64_t>> boxes,
+                      std::vector<int64_t> scales, std::vector<std::vector<int64_t>> regions,
+                      std::vector<double> radii, std::vector<double> bands, double gaze_x, double gaze_y,
+                      torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps) {
+  const int64_t H = state.size(2), W = state.size(3);
+  check_plane(state, "state", 7, H, W);
+  check_plane(albedo, "albedo", 3, H, W);
+  check_plane(normal, "normal", 3, H, W);
+  check_plane(depth, "depth", 1, H, W);
+  TORCH_CHECK(finer.size() == boxes.size() && finer.size() == scales.size() && finer.size() == regions.size()
+              && finer.size() == radii.size() && finer.size() == bands.size(), "composite: layer lists differ in length");
+  const Layer B = make_layer(base, {0, 0, base.size(3), base.size(2)}, base_scale, {0, 0, W, H}, 0, 0);
+  std::vector<Layer> layers;
+  for (size_t j = 0; j < finer.size(); ++j)
+    layers.push_back(make_layer(finer[j], boxes[j], scales[j], regions[j], radii[j], bands[j]));
+  const float gx = static_cast<float>(gaze_x), gy = static_cast<float>(gaze_y);
+  const float e = static_cast<float>(eps), esc = static_cast<float>(1.0 + eps);
+  // tap tables: base over the whole frame, finer layers over their regions
+  const Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, B.sx);
+  const Taps brows = axis_taps(0, static_cast<int>(H), 0, B.scale, B.inv_scale, B.h, B.sy);
+  std::vector<Taps> lcols, lrows;
+  for (const Layer& L : layers) {
+    lcols.push_back(axis_taps(L.rx0, L.rx1, L.bx0, L.scale, L.inv_scale, L.w, L.sx));
+    lrows.push_back(axis_taps(L.ry0, L.ry1, L.by0, L.scale, L.inv_scale, L.h, L.sy));
+  }
+  float* out = state.data_ptr<float>();
+  const float* alb = albedo.data_ptr<float>();
+  const float* nrm = normal.data_ptr<float>();
+  const float* dep = depth.data_ptr<float>();
+  const int64_t plane = H * W;
+  at::parallel_for(0, H, 4, [&](int64_t begin, int64_t end) {
+    std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination of one row
+    std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W));
+    for (int64_t y = begin; y < end; ++y) {
+      for (int c = 0; c < 3; ++c) upsample_row(B, bcols, brows, static_cast<int>(y), c, v.data() + c * W);
+      const float dyg = static_cast<float>(y) + 0.5f - gy;
+      for (size_t j = 0; j < layers.size(); ++j) {
+        const Layer& L = layers[j];
+        if (y < L.ry0 || y >= L.ry1) continue;
+        const int n = L.rx1 - L.rx0;
+        #pragma omp simd
+        for (int k = 0; k < n; ++k) wgt[k] = layer_weight(L, static_cast<float>(L.rx0 + k) + 0.5f - gx, dyg);
+        for (int c = 0; c < 3; ++c) {
+          upsample_row(L, lcols[j], lrows[j], static_cast<int>(y - L.ry0), c, u.data());
+          float* vc = v.data() + c * W + L.rx0;
+          #pragma omp simd
+          for (int k = 0; k < n; ++k) vc[k] = aten_lerp(vc[k], u[k], wgt[k]);
+        }
+      }
+      const int64_t row = y * W;
+      const float* dr = dep + row;
+      for (int c = 0; c < 3; ++c) {
+        const float* a = alb + c * plane + row;
+        float* o = out + c * plane + row;
+        const float* vc = v.data() + c * W;
+        #pragma omp simd
+        for (int64_t x = 0; x < W; ++x) {
+          const float d = dr[x] <= 0.f ? esc : a[x] + e;
+          o[x] = std::max(expm1_(vc[x]), 0.f) * d;
+        }
+      }
+      std::copy(dr, dr + W, out + 3 * plane + row);
+      for (int c = 0; c < 3; ++c) std::copy(nrm + c * plane + row, nrm + c * plane + row + W, out + (4 + c) * plane + row);
+    }
+  });
+}
+
+// Element-wise kernels exposed for tests against torch.log1p / torch.expm1.
+torch::Tensor log1p_pos_tensor(torch::Tensor x) {
+  auto y = x.contiguous().clone();
+  float* p = y.data_ptr<float>();
+  const int64_t n = y.numel();
+  for (int64_t i = 0; i < n; ++i) p[i] = log1p_pos(std::max(p[i], 0.f));
+  return y;
+}
+
+torch::Tensor expm1_tensor(torch::Tensor x) {
+  auto y = x.contiguous().clone();
+  float* p = y.data_ptr<float>();
+  const int64_t n = y.numel();
+  for (int64_t i = 0; i < n; ++i) p[i] = expm1_(p[i]);
+  return y;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "fovden fused CPU kernels (see fused.cpp)";
+  m.def("prepare", &prepare, "warp + validity + features + pyramid + log compression, one pass");
+  m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
+  m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");
+  m.def("expm1", &expm1_tensor, "expm1(x) as the kernels compute it");
+}

@@ -1,0 +1,112 @@
+"""The fused CPU kernels (fovden.kernels) against the PyTorch reference path they replace."""
+
+import shutil
+
+import pytest
+import torch
+
+from fovden import kernels
+from fovden.infer import FoveatedDenoiser, crop
+from fovden.model import MultiScaleDenoiser
+from fovden.model.features import compress, frame_depth_scale, linear_features
+from fovden.pyramid import build_pyramid
+from fovden.warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject
+
+
+@pytest.fixture(scope="module")
+def fused():
+    if shutil.which("c++") is None and shutil.which("g++") is None:
+        pytest.skip("no C++ compiler: inference uses the PyTorch path")
+    m = kernels.load()
+    assert m is not None, f"fused kernels failed to build: {kernels.status()}"
+    return m
+
+
+def _frame(h, w, seed=0, shift=(0.0, 0.0)):
+    g = torch.Generator().manual_seed(seed)
+    n = torch.randn(1, 3, h, w, generator=g)
+    n[:, 2] = n[:, 2].abs() + 0.5
+    depth = torch.rand(1, 1, h, w, generator=g) + 1.0
+    depth[..., : h // 5, : w // 4] = 0.0                      # escaped rays (sky)
+    motion = torch.randn(1, 2, h, w, generator=g) * 0.3
+    motion[:, 0] += shift[0]
+    motion[:, 1] += shift[1]
+    return {
+        "color": torch.rand(1, 3, h, w, generator=g) * 3,
+        "albedo": torch.rand(1, 3, h, w, generator=g),
+        "normal": torch.nn.functional.normalize(n, dim=1),
+        "depth": depth,
+        "motion": motion,
+    }
+
+
+def test_log1p_and_expm1_match_torch_to_float_rounding(fused):
+    x = torch.cat([torch.rand(20000) * 1e-6, torch.rand(20000) * 1e-2, torch.rand(20000) * 10,
+                   torch.rand(20000) * 1e4, torch.tensor([0.0, 1e-30, 3e38, -1.0])])
+    ref = torch.log1p(x.double().clamp_min(0))
+    rel = (fused.log1p_pos(x).double() - ref).abs() / ref.clamp_min(1e-38)
+    assert rel.max() < 5e-7
+    y = torch.cat([torch.randn(20000) * 0.3, torch.randn(20000) * 5, torch.linspace(-100, 88, 2001),
+                   torch.tensor([0.0, 1e-30, -1e-30, 0.5, -0.5, 88.7])])
+    ref = torch.expm1(y.double())
+    rel = (fused.expm1(y).double() - ref).abs() / ref.abs().clamp_min(1e-38)
+    assert rel.max() < 5e-7
+    assert torch.isinf(fused.expm1(torch.tensor([100.0])))[0]
+
+
+@pytest.mark.parametrize("size", [(64, 96), (77, 101)])        # even, and odd (replicated edges)
+@pytest.mark.parametrize("history", [False, True])
+def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, history):
+    h, w = size
+    f = _frame(h, w, seed=1, shift=(2.3, -1.1))
+    prev = None
+    if history:
+        prev = torch.cat([torch.rand(1, 3, h, w) * 2, _frame(h, w, seed=2)["depth"] * 1.02,
+                          _frame(h, w, seed=1)["normal"]], dim=1)
+    scale = frame_depth_scale(f["depth"])
+    if prev is None:
+        hist, valid = torch.zeros_like(f["color"]), torch.zeros_like(f["depth"])
+    else:
+        hist, valid = reproject(prev, f["motion"], f["depth"], f["normal"])
+        assert 0 < valid.mean() < 1   # both valid and rejected pixels are exercised
+    lin, _ = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], hist, valid, scale)
+    pyr = build_pyramid(lin, 4)
+    sizes = [tuple(p.shape[-2:]) for p in pyr]
+    boxes = [[3, 5, w - 7, h - 2], [0, 0, 0, 0], [1, 0, sizes[2][1], sizes[2][0] - 1], [0, 0, sizes[3][1], sizes[3][0]]]
+    outs = fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"], prev, float(scale),
+                         0.01, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
+    assert outs[1].numel() == 0                                 # empty box: nothing written
+    for k in (0, 2, 3):
+        x0, y0, x1, y1 = boxes[k]
+        ref = compress(crop(pyr[k], (x0, y0, x1, y1)))
+        got = outs[k].permute(0, 3, 1, 2)
+        assert got.shape == ref.shape
+        # validity decisions must agree exactly; values to float rounding (the reference's own
+        # grid_sample round trip through normalised coordinates moves taps by ~W * 1e-7 px)
+        assert torch.equal(got[:, 9], ref[:, 9]), f"level {k + 1}: validity differs"
+        assert torch.allclose(got, ref, rtol=1e-4, atol=1e-5), f"level {k + 1}: max diff {(got - ref).abs().max()}"
+
+
+@pytest.mark.parametrize("full,gaze", [(False, (150.3, 100.7)), (False, (0.0, 0.0)), (True, None)])
+def test_denoiser_fused_equals_reference_over_frames(fused, full, gaze):
+    torch.manual_seed(0)
+    model = MultiScaleDenoiser().eval()
+    a = FoveatedDenoiser(model=model, full=full)
+    b = FoveatedDenoiser(model=model, full=full, fused=False)
+    assert a.fused and not b.fused
+    for t in range(3):
+        f = _frame(216, 384, seed=t, shift=(1.3, 0.4) if t else (0.0, 0.0))
+        ra, rb = a(f, gaze=gaze), b(f, gaze=gaze)
+        assert set(ra.layers) == set(rb.layers)
+        for i in ra.layers:
+            assert torch.allclose(ra.layers[i].log_illum, rb.layers[i].log_illum, atol=1e-5), f"frame {t} layer {i}"
+            assert torch.allclose(ra.layers[i].radiance, rb.layers[i].radiance, rtol=1e-4, atol=1e-5)
+        assert torch.allclose(ra.radiance, rb.radiance, rtol=1e-4, atol=1e-5), f"frame {t}"
+        assert torch.allclose(a._state, b._state, rtol=1e-4, atol=1e-5)   # history packed the same
+
+
+def test_fovden_fused_0_selects_the_reference_path(monkeypatch):
+    monkeypatch.setenv("FOVDEN_FUSED", "0")
+    assert kernels.load() is None
+    assert kernels.status().startswith("off")
+    assert not FoveatedDenoiser(model=MultiScaleDenoiser()).fused
