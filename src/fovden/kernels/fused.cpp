@@ -47,10 +47,16 @@ struct FrameInputs {
   float step_x = 0.f, step_y = 0.f;    // 2 / W, 2 / H
 };
 
-// ---- vectorisable transcendental functions (the compiler turns their loops into SIMD code)
+// std::max / std::min by value: the same results, but if-convertible (std::max returns a
+// reference, which keeps GCC from vectorising loops around it)
+template <typename T> inline T vmax(T a, T b) { return a < b ? b : a; }
+template <typename T> inline T vmin(T a, T b) { return b < a ? b : a; }
 
 inline float bits_to_float(int32_t i) { float f; std::memcpy(&f, &i, 4); return f; }
 inline int32_t float_to_bits(float f) { int32_t i; std::memcpy(&i, &f, 4); return i; }
+
+// ---- vectorisable transcendental functions (the compiler turns their loops into SIMD code)
+
 
 // log1p(x) for x >= 0: u = 1 + x = m 2^e with m in [sqrt(1/2), sqrt(2)), log(m) by Cephes' logf
 // polynomial (Moshier 1989, logf.c, |error| < 1 ulp on that interval), plus the classic correction
@@ -97,8 +103,8 @@ inline float expm1_(float x) {
   q = q * x + 0.5f;
   const float small = x + x * x * q;
   // large |x|: exp(x) = 2^k exp(r), r = x - k ln 2
-  const float xc = std::min(89.f, std::max(x, -88.f));   // exp overflows float from 88.72 on
-  // k = round(x / ln 2) by truncation of t +- 1/2 (SSE2 has no floor; any nearby integer works)
+  const float xc = vmin(89.f, vmax(x, -88.f));   // exp overflows float from 88.72 on
+  // k = round(x / ln 2) by truncation of t +- 1/2 (any nearby integer works)
   const float t = xc * 1.44269504088896341f;
   const float k = static_cast<float>(static_cast<int32_t>(t + (t >= 0.f ? 0.5f : -0.5f)));
   float r = xc - k * 0.693359375f;
@@ -146,8 +152,8 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
     r.inb[x] = (std::fabs(gx) <= 1.f) & (std::fabs(gy) <= 1.f);
     float ix = (gx + 1.f) * half_w - 0.5f;
     float iy = (gy + 1.f) * half_h - 0.5f;
-    ix = std::min(max_x, std::max(ix, 0.f));
-    iy = std::min(max_y, std::max(iy, 0.f));
+    ix = vmin(max_x, vmax(ix, 0.f));
+    iy = vmin(max_y, vmax(iy, 0.f));
     // floor by truncation: ix, iy >= 0 after clipping (keeps the loop vectorisable on SSE2)
     const int32_t x0 = static_cast<int32_t>(ix), y0 = static_cast<int32_t>(iy);
     const float w = ix - static_cast<float>(x0), e = 1.f - w, n = iy - static_cast<float>(y0), s = 1.f - n;
@@ -244,7 +250,7 @@ inline void store_row(const LevelOut& L, int y, const float* src) {
   for (int c : {0, 1, 2, 6, 7, 8}) {
     float* q = dst + c;
     #pragma omp simd
-    for (int64_t p = 0; p < npx; ++p) q[p * kFeat] = log1p_pos(std::max(q[p * kFeat], 0.f));
+    for (int64_t p = 0; p < npx; ++p) q[p * kFeat] = log1p_pos(vmax(q[p * kFeat], 0.f));
   }
 }
 
@@ -259,13 +265,13 @@ void level_row(const FrameInputs& in, const std::vector<LevelOut>& levels, Scrat
     const LevelOut& fine = levels[k - 1];
     float* a = scratch.rows[0][k - 1].data();
     float* b = scratch.rows[1][k - 1].data();
-    const int ya = 2 * y, yb = std::min(2 * y + 1, fine.H - 1);
+    const int ya = 2 * y, yb = vmin(2 * y + 1, fine.H - 1);
     level_row(in, levels, scratch, k - 1, ya, a, true);
     if (yb != ya) level_row(in, levels, scratch, k - 1, yb, b, 2 * y + 1 < fine.H);
     else b = a;
     const int Wk = levels[k].W;
     for (int x = 0; x < Wk; ++x) {
-      const int xa = 2 * x, xb = std::min(2 * x + 1, fine.W - 1);
+      const int xa = 2 * x, xb = vmin(2 * x + 1, fine.W - 1);
       const float* a0 = a + static_cast<int64_t>(xa) * kFeat;
       const float* a1 = a + static_cast<int64_t>(xb) * kFeat;
       const float* b0 = b + static_cast<int64_t>(xa) * kFeat;
@@ -397,12 +403,12 @@ struct Taps {
 
 Taps axis_taps(int from, int to, int origin, int scale, float inv_scale, int size, int64_t stride) {
   Taps t;
-  const int n = std::max(0, to - from);
+  const int n = vmax(0, to - from);
   t.off.resize(n); t.step.resize(n); t.l0.resize(n); t.l1.resize(n);
   for (int j = 0; j < n; ++j) {
     const int d = from + j - origin * scale;
     const float src = scale == 1 ? static_cast<float>(d)
-                                 : std::max(inv_scale * (static_cast<float>(d) + 0.5f) - 0.5f, 0.f);
+                                 : vmax(inv_scale * (static_cast<float>(d) + 0.5f) - 0.5f, 0.f);
     const int i0 = static_cast<int>(src);
     const float l1 = src - static_cast<float>(i0);
     t.off[j] = static_cast<int32_t>(i0 * stride);
@@ -436,7 +442,7 @@ inline float layer_weight(const Layer& L, float dxg, float dyg) {
     s = d >= static_cast<float>(e1) ? 1.f : 0.f;
   } else {
     float t = (d - static_cast<float>(e0)) / static_cast<float>(e1 - e0);
-    t = std::min(1.f, std::max(t, 0.f));
+    t = vmin(1.f, vmax(t, 0.f));
     s = t * t * (3.f - 2.f * t);
   }
   return 1.f - s;
@@ -532,8 +538,9 @@ void composite_finish(torch::Tensor state, torch::Tensor base, int64_t base_scal
         const float* vc = v.data() + c * W;
         #pragma omp simd
         for (int64_t x = 0; x < W; ++x) {
-          const float d = dr[x] <= 0.f ? esc : a[x] + e;
-          o[x] = std::max(expm1_(vc[x]), 0.f) * d;
+          const float ax = a[x];   // loaded unconditionally so the select is if-convertible
+          const float d = dr[x] <= 0.f ? esc : ax + e;
+          o[x] = vmax(expm1_(vc[x]), 0.f) * d;
         }
       }
       std::copy(dr, dr + W, out + 3 * plane + row);
@@ -547,7 +554,7 @@ torch::Tensor log1p_pos_tensor(torch::Tensor x) {
   auto y = x.contiguous().clone();
   float* p = y.data_ptr<float>();
   const int64_t n = y.numel();
-  for (int64_t i = 0; i < n; ++i) p[i] = log1p_pos(std::max(p[i], 0.f));
+  for (int64_t i = 0; i < n; ++i) p[i] = log1p_pos(vmax(p[i], 0.f));
   return y;
 }
 
