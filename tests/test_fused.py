@@ -59,10 +59,11 @@ def test_log1p_and_expm1_match_torch_to_float_rounding(fused):
 def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, history):
     h, w = size
     f = _frame(h, w, seed=1, shift=(2.3, -1.1))
-    prev = None
+    prev = prev8 = None
     if history:
         prev = torch.cat([torch.rand(1, 3, h, w) * 2, _frame(h, w, seed=2)["depth"] * 1.02,
                           _frame(h, w, seed=1)["normal"]], dim=1)
+        prev8 = torch.cat([prev, torch.zeros(1, 1, h, w)], 1).permute(0, 2, 3, 1).contiguous()   # (1, H, W, 8)
     scale = frame_depth_scale(f["depth"])
     if prev is None:
         hist, valid = torch.zeros_like(f["color"]), torch.zeros_like(f["depth"])
@@ -73,7 +74,7 @@ def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, histor
     pyr = build_pyramid(lin, 4)
     sizes = [tuple(p.shape[-2:]) for p in pyr]
     boxes = [[3, 5, w - 7, h - 2], [0, 0, 0, 0], [1, 0, sizes[2][1], sizes[2][0] - 1], [0, 0, sizes[3][1], sizes[3][0]]]
-    outs = fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"], prev, float(scale),
+    outs = fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"], prev8, float(scale),
                          0.01, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
     assert outs[1].numel() == 0                                 # empty box: nothing written
     for k in (0, 2, 3):
@@ -102,7 +103,7 @@ def test_denoiser_fused_equals_reference_over_frames(fused, full, gaze):
             assert torch.allclose(ra.layers[i].log_illum, rb.layers[i].log_illum, atol=1e-5), f"frame {t} layer {i}"
             assert torch.allclose(ra.layers[i].radiance, rb.layers[i].radiance, rtol=1e-4, atol=1e-5)
         assert torch.allclose(ra.radiance, rb.radiance, rtol=1e-4, atol=1e-5), f"frame {t}"
-        assert torch.allclose(a._state, b._state, rtol=1e-4, atol=1e-5)   # history packed the same
+        assert torch.allclose(a.history_state(), b.history_state(), rtol=1e-4, atol=1e-5)   # same history
 
 
 def test_fovden_fused_0_selects_the_reference_path(monkeypatch):
@@ -110,3 +111,21 @@ def test_fovden_fused_0_selects_the_reference_path(monkeypatch):
     assert kernels.load() is None
     assert kernels.status().startswith("off")
     assert not FoveatedDenoiser(model=MultiScaleDenoiser()).fused
+
+
+def test_history_survives_a_switch_between_fused_and_reference_paths(fused):
+    """The fused path keeps its history pixel-interleaved; the reference path reads it converted."""
+    torch.manual_seed(0)
+    model = MultiScaleDenoiser().eval()
+    frames = [_frame(72, 128, seed=t, shift=(1.0, 0.5) if t else (0.0, 0.0)) for t in range(3)]
+    ref = FoveatedDenoiser(model=model, fused=False)
+    expected = [ref(f, gaze=(40.0, 30.0)).radiance for f in frames]
+    for switch_to_reference in (True, False):
+        den = FoveatedDenoiser(model=model, fused=switch_to_reference)
+        saved = den._fused
+        den._fused = saved if switch_to_reference else None
+        out = [den(frames[0], gaze=(40.0, 30.0)).radiance]
+        den._fused = None if switch_to_reference else fused   # switch paths mid-sequence
+        out += [den(f, gaze=(40.0, 30.0)).radiance for f in frames[1:]]
+        for t, (a, b) in enumerate(zip(out, expected)):
+            assert torch.allclose(a, b, rtol=1e-4, atol=1e-5), f"frame {t} after switch={switch_to_reference}"

@@ -141,6 +141,11 @@ class FoveatedDenoiser:
         band: smoothstep fade width in frame pixels (None: the foveation model's default).
         channels_last: run the UNets in channels-last memory format (faster on CPU and GPU).
         half: run the UNets under fp16 autocast (CUDA only).
+        halo: context pixels, at each layer's own resolution, computed around the exact box of
+            layers 1..N-1 (rounded up to the network's alignment). None = the network's receptive
+            radius (:attr:`MultiScaleDenoiser.halo`), with which the exact box equals the full
+            run; smaller halos trade that exactness near the box edges (where the blend weight
+            is small) for fewer pixels - BENCHMARKS.md measures both sides.
         fused: on CPU, run the per-frame fixed work (reprojection, features, pyramid, compositing,
             re-modulation) in the fused kernels of :mod:`fovden.kernels` (same values as the
             PyTorch path, to float rounding); falls back to PyTorch ops if they cannot be built.
@@ -156,7 +161,7 @@ class FoveatedDenoiser:
     def __init__(self, weights: str | Path | None = None, display: Display | None = None,
                  device: str | torch.device = "cpu", full: bool = False, band: float | None = None,
                  channels_last: bool = True, half: bool = False, model: MultiScaleDenoiser | None = None,
-                 fused: bool = True):
+                 fused: bool = True, halo: int | None = None):
         self.device = torch.device(device)
         if model is None:
             path = Path(weights) if weights is not None else default_weights_path()
@@ -173,8 +178,13 @@ class FoveatedDenoiser:
         self.display = display or Display()
         self.full = full
         self.band = band
-        self._state: torch.Tensor | None = None   # (1, 7, H, W) previous [radiance, depth, normal]
+        self._state: torch.Tensor | None = None   # previous [radiance, depth, normal], see _history
+        self._state_interleaved = False
         self._fused = kernels.load() if fused and self.device.type == "cpu" else None
+        if halo is not None and halo < 0:
+            raise FovdenError(f"--halo must be >= 0 pixels, got {halo}")
+        #: context pixels (at each layer's resolution) computed around a layer's exact box
+        self.halo = self.model.halo if halo is None else int(halo)
 
     # ------------------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -192,7 +202,7 @@ class FoveatedDenoiser:
         what the next finer layer reads from this one; the computed box adds the halo.
         """
         n, m = self.model.n_scales, self.model
-        align, halo = m.alignment, m.halo
+        align, halo = m.alignment, self.halo
         out: dict[int, tuple[Box | None, Box | None]] = {}
         need_from_finer: Box | None = None
         for i in range(1, n + 1):
@@ -283,12 +293,24 @@ class FoveatedDenoiser:
             out[i] = ((0, 0) + size, (0, 0) + size)
         return out
 
-    def _history(self, f: dict[str, torch.Tensor]) -> torch.Tensor | None:
-        """The packed previous state, or None on the first frame / after a size change (a cut)."""
-        state = self._state
-        if state is not None and state.shape[-2:] != f["color"].shape[-2:]:
+    def history_state(self) -> torch.Tensor | None:
+        """The history kept for the next frame as (1, 7, H, W) ``[radiance, depth, normal]``, or None."""
+        if self._state is None:
             return None
-        return state
+        return self._state if not self._state_interleaved else self._state[..., :7].permute(0, 3, 1, 2)
+
+    def _history(self, f: dict[str, torch.Tensor], interleaved: bool) -> torch.Tensor | None:
+        """The previous state in the layout a path reads, or None on the first frame / after a
+        size change (a cut). The fused path keeps it pixel-interleaved, (1, H, W, 8); the
+        reference path packed NCHW, (1, 7, H, W); a switch between them converts."""
+        state = self.history_state()
+        if state is None or state.shape[-2:] != f["color"].shape[-2:]:
+            return None
+        if not interleaved:
+            return state.contiguous()
+        if self._state_interleaved:
+            return self._state
+        return torch.cat((state, torch.zeros_like(state[:, :1])), 1).permute(0, 2, 3, 1).contiguous()
 
     def _use_fused(self, f: dict[str, torch.Tensor]) -> bool:
         return self._fused is not None and f["color"].shape[0] == 1
@@ -300,7 +322,7 @@ class FoveatedDenoiser:
         Returns ``({scale: (1, 10, h, w) features over its computed box, or None}, d)`` with ``d``
         the (1, 3, H, W) demodulation factor.
         """
-        state = self._history(f)
+        state = self._history(f, interleaved=False)
         if state is None:
             history = torch.zeros_like(f["color"])
             valid = torch.zeros_like(f["depth"])
@@ -321,7 +343,7 @@ class FoveatedDenoiser:
         c = {k: f[k].contiguous() for k in FRAME_LAYERS}
         scale = float(frame_depth_scale(c["depth"]))
         outs = self._fused.prepare(c["color"], c["albedo"], c["normal"], c["depth"], c["motion"],
-                                   self._history(f), scale, eps, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
+                                   self._history(f, interleaved=True), scale, eps, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
         cache: list[torch.Tensor] = []
 
@@ -380,7 +402,8 @@ class FoveatedDenoiser:
         """Composite, ``expm1``, re-modulation and history packing in one ``fused.composite_finish`` pass."""
         n = self.model.n_scales
         _, _, h, w = f["color"].shape
-        state = f["color"].new_empty(1, 7, h, w)
+        radiance = f["color"].new_empty(1, 3, h, w)
+        state = f["color"].new_empty(1, h, w, 8)
         finer, boxes, scales, regions, radii, bands = [], [], [], [], [], []
         if layout is None:
             base, base_scale, gaze = layers[1].log_illum, 1, (0.0, 0.0)
@@ -402,11 +425,11 @@ class FoveatedDenoiser:
                 radii.append(layout.radii[i - 1])
                 bands.append(layout.bands[i - 1])
         c = {k: f[k].contiguous() for k in ("albedo", "normal", "depth")}
-        self._fused.composite_finish(state, base.float(), base_scale, finer, boxes, scales, regions, radii, bands,
+        self._fused.composite_finish(radiance, state, base.float(), base_scale, finer, boxes, scales, regions, radii, bands,
                                      float(gaze[0]), float(gaze[1]), c["albedo"], c["normal"], c["depth"],
                                      self.model.config.demod_eps)
-        self._state = state
-        return state[:, 0:3]
+        self._state, self._state_interleaved = state, True
+        return radiance
 
     def _finish(self, log_out: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor]) -> torch.Tensor:
         """Re-modulate the final log-illumination and keep it, packed, as the next frame's history.
@@ -420,7 +443,7 @@ class FoveatedDenoiser:
         torch.mul(torch.expm1(log_out.float()).clamp_min_(0.0), d, out=state[:, 0:3])
         state[:, 3:4] = f["depth"]
         state[:, 4:7] = f["normal"]
-        self._state = state
+        self._state, self._state_interleaved = state, False
         return state[:, 0:3]
 
     def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout) -> torch.Tensor:

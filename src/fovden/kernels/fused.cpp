@@ -26,6 +26,7 @@
 namespace {
 
 constexpr int kFeat = 10;   // len(FEATURE_CHANNELS)
+constexpr int kState = 8;   // history state, pixel-interleaved: radiance RGB, depth, normal XYZ, 0
 
 // ------------------------------------------------------------------------------------ prepare
 
@@ -37,7 +38,7 @@ struct FrameInputs {
   const float* normal[3];
   const float* depth = nullptr;
   const float* motion[2];
-  const float* prev = nullptr;   // (7, H, W): radiance RGB, depth, normal XYZ; null = no history
+  const float* prev = nullptr;   // (H, W, 8): radiance RGB, depth, normal XYZ, unused; null = no history
   float depth_scale = 1.f;
   float eps = 0.01f;
   float escaped_factor = 1.01f;  // float(1 + eps)
@@ -104,9 +105,12 @@ inline float expm1_(float x) {
   const float small = x + x * x * q;
   // large |x|: exp(x) = 2^k exp(r), r = x - k ln 2
   const float xc = vmin(89.f, vmax(x, -88.f));   // exp overflows float from 88.72 on
-  // k = round(x / ln 2) by truncation of t +- 1/2 (any nearby integer works)
+  // k = round(x / ln 2), by adding 1.5 * 2^23: the integer lands in the low mantissa bits (no
+  // float -> int conversion, which keeps GCC from vectorising the loop)
   const float t = xc * 1.44269504088896341f;
-  const float k = static_cast<float>(static_cast<int32_t>(t + (t >= 0.f ? 0.5f : -0.5f)));
+  const float shifted = t + 12582912.f;
+  const int32_t ki = float_to_bits(shifted) - 0x4B400000;
+  const float k = shifted - 12582912.f;
   float r = xc - k * 0.693359375f;
   r = r - k * -2.12194440e-4f;
   const float r2 = r * r;
@@ -118,7 +122,7 @@ inline float expm1_(float x) {
   pe = pe * r + 5.0000001201E-1f;
   const float er = pe * r2 + r + 1.f;
   // 2^k as two factors so k = 128 (x in (88.38, 89]) still overflows to inf only where exp does
-  const int32_t k1 = static_cast<int32_t>(k) >> 1, k2 = static_cast<int32_t>(k) - k1;
+  const int32_t k1 = ki >> 1, k2 = ki - k1;
   const float large = er * bits_to_float((k1 + 127) << 23) * bits_to_float((k2 + 127) << 23) - 1.f;
   const float y = std::fabs(x) < 0.5f ? small : large;
   return x > 89.f ? INFINITY : y;
@@ -129,7 +133,7 @@ struct RowWork {
   explicit RowWork(int W) : idx(W), offx(W), offy(W), nw(W), ne(W), sw(W), se(W), inb(W), h(7 * static_cast<size_t>(W)) {}
   std::vector<int32_t> idx, offx, offy;   // top-left tap (plane index), +1 column / +1 row offsets (0 off-frame)
   std::vector<float> nw, ne, sw, se;      // bilinear tap weights
-  std::vector<uint8_t> inb;               // previous position on screen
+  std::vector<float> inb;                 // 1 where the previous position is on screen
   std::vector<float> h;                   // (7, W) warped history planes
 };
 
@@ -149,14 +153,20 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
   for (int x = 0; x < W; ++x) {
     const float gx = in.base_x[x] + mx[x] * in.step_x;   // warp._sample_grid
     const float gy = by + my[x] * in.step_y;
-    r.inb[x] = (std::fabs(gx) <= 1.f) & (std::fabs(gy) <= 1.f);
+    r.inb[x] = ((std::fabs(gx) <= 1.f) & (std::fabs(gy) <= 1.f)) ? 1.f : 0.f;
     float ix = (gx + 1.f) * half_w - 0.5f;
     float iy = (gy + 1.f) * half_h - 0.5f;
     ix = vmin(max_x, vmax(ix, 0.f));
     iy = vmin(max_y, vmax(iy, 0.f));
-    // floor by truncation: ix, iy >= 0 after clipping (keeps the loop vectorisable on SSE2)
-    const int32_t x0 = static_cast<int32_t>(ix), y0 = static_cast<int32_t>(iy);
-    const float w = ix - static_cast<float>(x0), e = 1.f - w, n = iy - static_cast<float>(y0), s = 1.f - n;
+    // floor of ix, iy in [0, 2^22) without float -> int conversion (see expm1_): round to an
+    // integer in the low mantissa bits, step back one where that rounded up
+    const float rx = ix + 12582912.f, ry = iy + 12582912.f;
+    const float fx = rx - 12582912.f, fy = ry - 12582912.f;
+    const bool upx = fx > ix, upy = fy > iy;
+    const int32_t x0 = float_to_bits(rx) - 0x4B400000 - (upx ? 1 : 0);
+    const int32_t y0 = float_to_bits(ry) - 0x4B400000 - (upy ? 1 : 0);
+    const float xw = upx ? fx - 1.f : fx, yn = upy ? fy - 1.f : fy;
+    const float w = ix - xw, e = 1.f - w, n = iy - yn, s = 1.f - n;
     const bool xok = x0 + 1 < W, yok = y0 + 1 < H;
     r.nw[x] = s * e;
     r.ne[x] = xok ? s * w : 0.f;
@@ -166,15 +176,20 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
     r.offx[x] = xok ? 1 : 0;
     r.offy[x] = yok ? W : 0;
   }
-  const int64_t plane = static_cast<int64_t>(W) * H;
-  for (int c = 0; c < 7; ++c) {
-    const float* p = in.prev + c * plane;
-    float* out = r.h.data() + static_cast<int64_t>(c) * W;
+  // the history is pixel-interleaved (8 floats a pixel): each tap is one contiguous load of all
+  // channels instead of 7 gathers from 7 planes
+  float* hp[7];
+  for (int c = 0; c < 7; ++c) hp[c] = r.h.data() + static_cast<int64_t>(c) * W;
+  for (int x = 0; x < W; ++x) {
+    const float* p00 = in.prev + static_cast<int64_t>(r.idx[x]) * kState;
+    const float* p01 = p00 + r.offx[x] * kState;
+    const float* p10 = p00 + static_cast<int64_t>(r.offy[x]) * kState;
+    const float* p11 = p10 + r.offx[x] * kState;
+    const float nw = r.nw[x], ne = r.ne[x], sw = r.sw[x], se = r.se[x];
+    float acc[kState];
     #pragma omp simd
-    for (int x = 0; x < W; ++x) {
-      const int32_t i = r.idx[x], ox = r.offx[x], oy = r.offy[x];
-      out[x] = p[i] * r.nw[x] + p[i + ox] * r.ne[x] + p[i + oy] * r.sw[x] + p[i + ox + oy] * r.se[x];
-    }
+    for (int c = 0; c < kState; ++c) acc[c] = p00[c] * nw + p01[c] * ne + p10[c] * sw + p11[c] * se;
+    for (int c = 0; c < 7; ++c) hp[c][x] = acc[c];
   }
 }
 
@@ -186,7 +201,7 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
     history_taps(in, y, r);
   } else {   // first frame: zero history, nothing valid (what the reference path feeds)
     std::fill(r.h.begin(), r.h.end(), 0.f);
-    std::fill(r.inb.begin(), r.inb.end(), 0);
+    std::fill(r.inb.begin(), r.inb.end(), 0.f);
   }
   const float* hs[7];
   for (int c = 0; c < 7; ++c) hs[c] = r.h.data() + static_cast<int64_t>(c) * W;
@@ -215,7 +230,7 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
     const bool depth_ok = std::fabs(wd - depth) < in.depth_tol * depth;
     const float dot = hs[4][x] * n0[x] + hs[5][x] * n1[x] + hs[6][x] * n2[x];
     const bool surface_ok = !escaped & !prev_escaped & depth_ok & (dot > in.normal_cos);
-    const bool ok = (surface_ok | (escaped & prev_escaped)) & (r.inb[x] != 0);
+    const bool ok = (surface_ok | (escaped & prev_escaped)) & (r.inb[x] != 0.f);
     f[6] = hs[0][x] / d0;
     f[7] = hs[1][x] / d1;
     f[8] = hs[2][x] / d2;
@@ -323,8 +338,11 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   in.motion[0] = motion.data_ptr<float>();
   in.motion[1] = motion.data_ptr<float>() + plane;
   if (prev.has_value() && prev->defined()) {
-    check_plane(*prev, "history", 7, H, W);
-    in.prev = prev->data_ptr<float>();
+    const auto& p = *prev;
+    TORCH_CHECK(p.dtype() == torch::kFloat32 && p.dim() == 4 && p.size(0) == 1 && p.size(1) == H
+                && p.size(2) == W && p.size(3) == kState && p.is_contiguous(),
+                "history must be a contiguous float32 (1, ", H, ", ", W, ", ", kState, ") state, got ", p.sizes());
+    in.prev = p.data_ptr<float>();
   }
   in.depth_scale = static_cast<float>(depth_scale);
   in.eps = static_cast<float>(eps);
@@ -478,15 +496,18 @@ Layer make_layer(const torch::Tensor& t, const std::vector<int64_t>& box, int64_
 // and write the packed history state, in one pass (FoveatedDenoiser._composite + _finish).
 //
 // base: the coarsest layer (whole, scale base_scale); finer[j] = (result, box, scale, region, r,
-// b) from coarse to fine. state (1, 7, H, W) receives max(expm1(composite), 0) * d in channels
-// 0-2 (d = albedo + eps, 1 + eps where the ray escaped), then depth and normal in 3-6.
-void composite_finish(torch::Tensor state, torch::Tensor base, int64_t base_scale,
+// b) from coarse to fine. radiance (1, 3, H, W) receives max(expm1(composite), 0) * d (d =
+// albedo + eps, 1 + eps where the ray escaped); state (1, H, W, 8) the next frame's history:
+// that radiance, depth, normal, 0 per pixel.
+void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor base, int64_t base_scale,
                       std::vector<torch::Tensor> finer, std::vector<std::vector<int64_t>> boxes,
                       std::vector<int64_t> scales, std::vector<std::vector<int64_t>> regions,
                       std::vector<double> radii, std::vector<double> bands, double gaze_x, double gaze_y,
                       torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps) {
-  const int64_t H = state.size(2), W = state.size(3);
-  check_plane(state, "state", 7, H, W);
+  const int64_t H = radiance.size(2), W = radiance.size(3);
+  check_plane(radiance, "radiance", 3, H, W);
+  TORCH_CHECK(state.dtype() == torch::kFloat32 && state.dim() == 4 && state.size(0) == 1 && state.size(1) == H
+              && state.size(2) == W && state.size(3) == kState && state.is_contiguous(), "state must be (1, H, W, 8)");
   check_plane(albedo, "albedo", 3, H, W);
   check_plane(normal, "normal", 3, H, W);
   check_plane(depth, "depth", 1, H, W);
@@ -506,7 +527,8 @@ void composite_finish(torch::Tensor state, torch::Tensor base, int64_t base_scal
     lcols.push_back(axis_taps(L.rx0, L.rx1, L.bx0, L.scale, L.inv_scale, L.w, L.sx));
     lrows.push_back(axis_taps(L.ry0, L.ry1, L.by0, L.scale, L.inv_scale, L.h, L.sy));
   }
-  float* out = state.data_ptr<float>();
+  float* out = radiance.data_ptr<float>();
+  float* st = state.data_ptr<float>();
   const float* alb = albedo.data_ptr<float>();
   const float* nrm = normal.data_ptr<float>();
   const float* dep = depth.data_ptr<float>();
@@ -543,8 +565,15 @@ void composite_finish(torch::Tensor state, torch::Tensor base, int64_t base_scal
           o[x] = vmax(expm1_(vc[x]), 0.f) * d;
         }
       }
-      std::copy(dr, dr + W, out + 3 * plane + row);
-      for (int c = 0; c < 3; ++c) std::copy(nrm + c * plane + row, nrm + c * plane + row + W, out + (4 + c) * plane + row);
+      // the next frame's history, pixel-interleaved
+      const float *o0 = out + row, *o1 = out + plane + row, *o2 = out + 2 * plane + row;
+      const float *n0 = nrm + row, *n1 = nrm + plane + row, *n2 = nrm + 2 * plane + row;
+      float* sr = st + row * kState;
+      for (int64_t x = 0; x < W; ++x) {
+        float* q = sr + x * kState;
+        q[0] = o0[x]; q[1] = o1[x]; q[2] = o2[x]; q[3] = dr[x];
+        q[4] = n0[x]; q[5] = n1[x]; q[6] = n2[x]; q[7] = 0.f;
+      }
     }
   });
 }
