@@ -34,7 +34,7 @@ def model():
 @pytest.mark.parametrize("gaze", [(150.3, 100.7), (W / 2, H / 2), (0.0, 0.0), (370.0, 10.0)])
 def test_foveated_equals_full_inside_layer_regions(model, gaze):
     frame = _frame()
-    fov = FoveatedDenoiser(model=model)(frame, gaze=gaze)
+    fov = FoveatedDenoiser(model=model, halo=model.halo)(frame, gaze=gaze)   # the exact halo
     full = FoveatedDenoiser(model=model, full=True)(frame)
     for i in (1, 2, 3):
         layer = fov.layers.get(i)
@@ -49,8 +49,10 @@ def test_foveated_equals_full_inside_layer_regions(model, gaze):
         assert diff.max() < 1e-4
 
 
-def test_computed_regions_are_core_box_plus_halo_and_nothing_else(model):
-    den = FoveatedDenoiser(model=model)
+@pytest.mark.parametrize("halo", [None, 12, 32])
+def test_computed_regions_are_core_box_plus_halo_and_nothing_else(model, halo):
+    den = FoveatedDenoiser(model=model, halo=halo)
+    assert den.halo == (0 if halo is None else halo)
     seen = []
     hooks = [u.register_forward_pre_hook(lambda mod, args, i=i: seen.append((i, tuple(args[0].shape[-2:]))))
              for i, u in enumerate(model.unets, start=1)]
@@ -67,7 +69,7 @@ def test_computed_regions_are_core_box_plus_halo_and_nothing_else(model):
             continue
         core = lay.core_box(i, align=model.alignment, margin=1)
         assert layer.box == core, f"layer {i}: exact region should be the foveation core box"
-        assert layer.computed == expand_box(core, model.halo, size, model.alignment)
+        assert layer.computed == expand_box(core, den.halo, size, model.alignment)
     # every UNet call ran on exactly the computed region (padded to the UNet alignment at most)
     for i, (h, w) in seen:
         c = out.layers[i].computed
@@ -117,3 +119,15 @@ def test_full_inference_feeds_the_network_exactly_like_training(model):
         records = unroll(model, [FrameInputs.from_full_frame(**f) for f in frames])
     for t, (a, rec) in enumerate(zip(ours, records)):
         assert torch.allclose(a, rec.radiance, rtol=1e-4, atol=1e-5), f"frame {t} differs from training's unroll"
+
+
+def test_default_halo_stays_close_to_the_exact_result(model):
+    """Without a halo the UNets zero-pad at the box edges; the composite barely moves."""
+    frames = [_frame(seed=t, shift=1.0 if t else 0.0) for t in range(2)]
+    exact = FoveatedDenoiser(model=model, halo=model.halo)
+    fast = FoveatedDenoiser(model=model)
+    for f in frames:
+        a, b = exact(f, gaze=(150.3, 100.7)), fast(f, gaze=(150.3, 100.7))
+        assert sum(box_area(l.computed) for l in b.layers.values()) < sum(box_area(l.computed) for l in a.layers.values())
+        rel = ((b.radiance - a.radiance) ** 2 / (a.radiance ** 2 + 0.01)).mean()
+        assert 0 < rel < 1e-6   # measured ~1e-10 (random network, 216x384)

@@ -56,6 +56,7 @@ class BenchConfig:
         seed: seed of the synthetic sequence and of a random network.
         fused: use the fused CPU kernels (:mod:`fovden.kernels`) for the per-frame fixed work;
             False times the PyTorch reference path.
+        halo: context pixels around the finer layers' regions (None: the network's, exact).
     """
 
     width: int = 1920
@@ -68,6 +69,7 @@ class BenchConfig:
     oidn: bool = True
     seed: int = 0
     fused: bool = True
+    halo: int | None = None
 
     def __post_init__(self) -> None:
         if self.width < 16 or self.height < 16:
@@ -286,14 +288,14 @@ def make_denoiser(cfg: BenchConfig, device: torch.device, log: Callable[[str], N
     from .model.network import default_weights_path
 
     if cfg.weights is not None:
-        return FoveatedDenoiser(weights=cfg.weights, device=device, fused=cfg.fused), str(cfg.weights)
+        return FoveatedDenoiser(weights=cfg.weights, device=device, fused=cfg.fused, halo=cfg.halo), str(cfg.weights)
     path = default_weights_path()
     if path.is_file():
-        return FoveatedDenoiser(device=device, fused=cfg.fused), f"shipped ({path.name})"
+        return FoveatedDenoiser(device=device, fused=cfg.fused, halo=cfg.halo), f"shipped ({path.name})"
     log(f"note: no shipped weights at {path}; timing a randomly initialised MultiScaleDenoiser "
         "(frame time does not depend on weight values)")
     torch.manual_seed(cfg.seed)
-    return FoveatedDenoiser(model=MultiScaleDenoiser(), device=device, fused=cfg.fused), "random init (no shipped weights)"
+    return FoveatedDenoiser(model=MultiScaleDenoiser(), device=device, fused=cfg.fused, halo=cfg.halo), "random init (no shipped weights)"
 
 
 def machine_info(device: torch.device) -> dict[str, Any]:
@@ -383,6 +385,7 @@ def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None
         machine["fused_kernels"] = "off (--no-fused: PyTorch reference path)"
     if cfg.fused and not den.fused and device.type == "cpu":
         log(f"note: fused kernels {kernels.status()}; timing the PyTorch reference path")
+    machine["halo"] = den.halo
     w, h = cfg.width, cfg.height
     plan = [("full", None, True), ("foveated-centre", (w / 2.0, h / 2.0), False),
             ("foveated-corner", (0.0, 0.0), False)]
@@ -413,7 +416,7 @@ def format_report(res: BenchResult) -> str:
              + (f", {res.machine['gpu']}" if "gpu" in res.machine else "")
              + f"), torch {res.machine['torch']}, {res.machine['torch_threads']} threads, "
              f"weights: {res.weights}; fused CPU kernels: {res.machine.get('fused_kernels', 'n/a')}; "
-             f"allocator: {res.machine.get('allocator', 'n/a')}; "
+             f"allocator: {res.machine.get('allocator', 'n/a')}; halo: {res.machine.get('halo', 'n/a')} px; "
              f"median of {cfg.frames} frames after {cfg.warmup} warm-up; "
              f"load average (1/5/15 min) before {_load(res.machine.get('load_average'))}, "
              f"after {_load(res.machine.get('load_average_after'))}", ""]

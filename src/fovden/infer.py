@@ -41,6 +41,15 @@ from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject
 Box = tuple[int, int, int, int]
 FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
 
+#: Default context (pixels at each layer's resolution) computed around layers 1..N-1's exact
+#: boxes: none, as in the paper (finer layers are computed "only within" their eccentricities).
+#: The network's receptive radius (``MultiScaleDenoiser.halo``, 32 px; ``halo=model.halo`` or
+#: ``--halo 32``) makes every exact box equal the full run; with 0 the UNets zero-pad at the box
+#: edges instead. Measured (BENCHMARKS.md, "Halo"): on the 4 validation scenes relMSE 0.05300 vs
+#: 0.05309 and FovVideoVDP 7.120 vs 7.120; at 1080p relMSE 2e-10 against the exact result (largest
+#: pixel deviation 0.7 %), for 8.38x instead of 6.33x fewer pixels at the centre.
+DEFAULT_HALO = 0
+
 
 class LayerResult:
     """One layer's own output for a frame.
@@ -142,10 +151,10 @@ class FoveatedDenoiser:
         channels_last: run the UNets in channels-last memory format (faster on CPU and GPU).
         half: run the UNets under fp16 autocast (CUDA only).
         halo: context pixels, at each layer's own resolution, computed around the exact box of
-            layers 1..N-1 (rounded up to the network's alignment). None = the network's receptive
-            radius (:attr:`MultiScaleDenoiser.halo`), with which the exact box equals the full
-            run; smaller halos trade that exactness near the box edges (where the blend weight
-            is small) for fewer pixels - BENCHMARKS.md measures both sides.
+            layers 1..N-1 (rounded up to the network's alignment). None = :data:`DEFAULT_HALO`
+            (0, the paper's layout); ``model.halo`` (the receptive radius) makes the exact box
+            equal the full run; smaller halos trade that exactness at the box edges, where the
+            blend weight is small, for fewer pixels (see :data:`DEFAULT_HALO` for the measured cost).
         fused: on CPU, run the per-frame fixed work (reprojection, features, pyramid, compositing,
             re-modulation) in the fused kernels of :mod:`fovden.kernels` (same values as the
             PyTorch path, to float rounding); falls back to PyTorch ops if they cannot be built.
@@ -184,7 +193,7 @@ class FoveatedDenoiser:
         if halo is not None and halo < 0:
             raise FovdenError(f"--halo must be >= 0 pixels, got {halo}")
         #: context pixels (at each layer's resolution) computed around a layer's exact box
-        self.halo = self.model.halo if halo is None else int(halo)
+        self.halo = DEFAULT_HALO if halo is None else int(halo)
 
     # ------------------------------------------------------------------------------ public
     def reset(self) -> None:

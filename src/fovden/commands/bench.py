@@ -21,6 +21,7 @@ def add_arguments(p) -> None:
     p.add_argument("--no-oidn", action="store_true", help="skip the OIDN baselines")
     p.add_argument("--no-fused", action="store_true", help="time the PyTorch reference path instead of the "
                    "fused CPU kernels (fovden.kernels) for warp, features, pyramid and compositing")
+    common.add_halo(p)
     common.add_json(p)
 
 
@@ -30,7 +31,7 @@ def run(args) -> int:
     device = common.resolve_device(args.device)
     cfg = BenchConfig(width=args.width, height=args.height, device=device.type, frames=args.frames,
                       warmup=args.warmup, weights=args.weights, threads=args.threads, oidn=not args.no_oidn,
-                      fused=not args.no_fused)
+                      fused=not args.no_fused, halo=args.halo)
     quiet = args.json == "-"
     result = run_bench(cfg, log=(lambda *a: None) if quiet else print)
     if not quiet:

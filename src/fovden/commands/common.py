@@ -74,6 +74,15 @@ def add_device(parser: argparse.ArgumentParser) -> None:
                         help="compute device (default: cuda if available, else cpu)")
 
 
+def add_halo(parser: argparse.ArgumentParser) -> None:
+    """Add ``--halo PX``: context computed around each finer layer's exact box."""
+    parser.add_argument("--halo", type=int, default=None, metavar="PX",
+                        help="context pixels (at each layer's resolution) computed around layers 1-3's "
+                             "regions; default 0 (the paper's layout); 32, the network's receptive radius, "
+                             "makes foveated equal the full run inside every region (BENCHMARKS.md "
+                             "measures the difference: relMSE 2e-10 at 1080p)")
+
+
 def resolve_device(name: str | None):
     """Turn a ``--device`` value into a ``torch.device``, with a clear error for missing CUDA."""
     import torch

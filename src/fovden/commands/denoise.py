@@ -23,6 +23,7 @@ def add_arguments(p) -> None:
     p.add_argument("--no-overlay", action="store_true", help="video without gaze marker / layer outlines")
     p.add_argument("--save-layers", action="store_true", help="write every layer's own output to layer{1..4}/")
     p.add_argument("--half", action="store_true", help="fp16 UNets (CUDA only)")
+    common.add_halo(p)
     common.add_json(p)
 
 
@@ -31,7 +32,8 @@ def run(args) -> int:
     from ..infer import FoveatedDenoiser
 
     device = common.resolve_device(args.device)
-    den = FoveatedDenoiser(weights=args.weights, device=device, full=args.full, band=args.band, half=args.half)
+    den = FoveatedDenoiser(weights=args.weights, device=device, full=args.full, band=args.band, half=args.half,
+                           halo=args.halo)
     gaze_xy = None
     if args.gaze is not None:
         from ..sequence import read_sequence_json
