@@ -129,3 +129,19 @@ def test_history_survives_a_switch_between_fused_and_reference_paths(fused):
         out += [den(f, gaze=(40.0, 30.0)).radiance for f in frames[1:]]
         for t, (a, b) in enumerate(zip(out, expected)):
             assert torch.allclose(a, b, rtol=1e-4, atol=1e-5), f"frame {t} after switch={switch_to_reference}"
+
+
+def test_a_failed_build_falls_back_to_the_reference_path(monkeypatch, tmp_path, capfd):
+    """No working compiler: one line on stderr, and inference still runs (on PyTorch ops)."""
+    monkeypatch.setattr(kernels, "_module", None)
+    monkeypatch.setattr(kernels, "_error", None)
+    monkeypatch.setattr(kernels, "_build_name", lambda: "fovden_fused_test_broken")
+    monkeypatch.setenv("CXX", "/bin/false")
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    assert kernels.load() is None
+    assert kernels.status().startswith("unavailable")
+    assert "fused CPU kernels unavailable" in capfd.readouterr().err
+    den = FoveatedDenoiser(model=MultiScaleDenoiser().eval())
+    assert not den.fused
+    out = den(_frame(32, 48), gaze=(10.0, 10.0))
+    assert out.radiance.shape == (1, 3, 32, 48) and torch.isfinite(out.radiance).all()
