@@ -4,8 +4,10 @@ What is timed (issue #6): one whole denoising step on in-memory tensors, as an e
 call it - :class:`fovden.infer.FoveatedDenoiser` ``__call__`` (warp of the history, features,
 pyramid, every UNet, compositing), without file I/O or input generation. The denoiser is
 called on consecutive frames of one synthetic sequence so the temporal (warp) path runs;
-its history is reset only between modes. OIDN (:class:`fovden.baselines.oidn.OIDNDenoiser`)
-is timed on the same frames, device and run, at qualities ``fast``, ``balanced``, ``high``.
+each mode (full, foveated centre, foveated corner) has its own history, and the modes are
+interleaved frame by frame so that drift in a shared machine's speed affects them alike. OIDN
+(:class:`fovden.baselines.oidn.OIDNDenoiser`) is timed on the same frames, device and run, at
+qualities ``fast``, ``balanced``, ``high``.
 
 Reported per mode: the median wall time per frame after ``warmup`` frames (and the median of
 each stage of :attr:`DenoiseResult.timings_ms`), the speed-ups, the pixel-count bound on the
@@ -239,35 +241,72 @@ def _time_mode(step: Callable[[dict[str, torch.Tensor]], Any], cfg: BenchConfig,
     return times
 
 
-def _fovden_mode(name: str, den: FoveatedDenoiser, gaze: tuple[float, float] | None, full: bool,
-                 cfg: BenchConfig, device: torch.device) -> ModeResult:
-    """Time the fovden denoiser in one mode; keep only the stats of each output (not the tensors)."""
-    den.reset()
+def _time_interleaved(steps: dict[str, Callable[[dict[str, torch.Tensor]], Any]], cfg: BenchConfig,
+                      device: torch.device) -> dict[str, list[float]]:
+    """Like :func:`_time_mode` for several modes at once, interleaved frame by frame.
+
+    Every frame is generated once and handed to each mode in turn, the order rotating by one
+    mode per frame, so a slow phase of a shared machine (this VM's frame times drift by 10-20 %
+    over a minute) hits every mode alike instead of biasing the ratios between them.
+    """
+    names = list(steps)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for t in range(cfg.warmup + cfg.frames):
+        frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, device)
+        k = t % len(names)
+        for name in names[k:] + names[:k]:
+            _sync(device)
+            t0 = time.perf_counter()
+            out = steps[name](frame)
+            _sync(device)
+            ms = (time.perf_counter() - t0) * 1000.0
+            if t >= cfg.warmup:
+                times[name].append(ms)
+            del out
+        del frame
+    return times
+
+
+def _fovden_modes(plan: list[tuple[str, tuple[float, float] | None, bool]], den: FoveatedDenoiser,
+                  cfg: BenchConfig, device: torch.device) -> dict[str, ModeResult]:
+    """Time the fovden denoiser in every mode of ``plan`` (name, gaze, full), interleaved.
+
+    Each mode has its own :class:`FoveatedDenoiser` (sharing ``den``'s network) so each keeps
+    its own history; only the stats of each output are kept, not the tensors.
+    """
     _reset_peak(device)
-    stats: list[tuple[dict[str, float], int, int, float | None]] = []
     # every layer's whole pixel count, including layers a foveated frame skips entirely
     whole = sum(math.prod(layer_size(cfg.width, cfg.height, i)) for i in range(1, den.model.n_scales + 1))
+    stats: dict[str, list[tuple[dict[str, float], int, int, float | None]]] = {}
+    steps = {}
+    for name, gaze, full in plan:
+        d = FoveatedDenoiser(model=den.model, display=den.display, device=den.device, full=full,
+                             band=den.band, channels_last=den.channels_last, fused=den.fused, halo=den.halo)
+        stats[name] = []
 
-    def step(frame):
-        res: DenoiseResult = den(frame, gaze=gaze, full=full)
-        computed = sum(box_area(lr.computed) for lr in res.layers.values())
-        bound = res.layout.speedup_bound() if res.layout is not None else None
-        stats.append((dict(res.timings_ms), whole, computed, bound))
-        return None
-
-    times = _time_mode(step, cfg, device)
-    stats = stats[cfg.warmup:]
-    stages = {}
-    for s in STAGES:
-        vals = [st[0][s] for st in stats if s in st[0]]
-        if vals:
-            stages[s] = statistics.median(vals)
-    stages["other"] = statistics.median(
-        [st[0]["total"] - sum(st[0].get(s, 0.0) for s in STAGES) for st in stats])
-    stages["total"] = statistics.median([st[0]["total"] for st in stats])
-    return ModeResult(name, statistics.median(times), min(times), max(times), len(times), stages,
-                      whole_px=stats[-1][1], computed_px=stats[-1][2], core_bound=stats[-1][3],
-                      peak_mem_mb=_peak_mem_mb(device), gaze=gaze)
+        def step(frame, d=d, gaze=gaze, rows=stats[name]):
+            res: DenoiseResult = d(frame, gaze=gaze)
+            computed = sum(box_area(lr.computed) for lr in res.layers.values())
+            bound = res.layout.speedup_bound() if res.layout is not None else None
+            rows.append((dict(res.timings_ms), whole, computed, bound))
+            return None
+        steps[name] = step
+    times = _time_interleaved(steps, cfg, device)
+    out = {}
+    for name, gaze, _ in plan:
+        st = stats[name][cfg.warmup:]
+        stages = {}
+        for s in STAGES:
+            vals = [row[0][s] for row in st if s in row[0]]
+            if vals:
+                stages[s] = statistics.median(vals)
+        stages["other"] = statistics.median([row[0]["total"] - sum(row[0].get(s, 0.0) for s in STAGES) for row in st])
+        stages["total"] = statistics.median([row[0]["total"] for row in st])
+        tm = times[name]
+        out[name] = ModeResult(name, statistics.median(tm), min(tm), max(tm), len(tm), stages,
+                               whole_px=st[-1][1], computed_px=st[-1][2], core_bound=st[-1][3],
+                               peak_mem_mb=_peak_mem_mb(device), gaze=gaze)
+    return out
 
 
 def _oidn_mode(quality: str, cfg: BenchConfig, device: torch.device) -> ModeResult:
@@ -389,11 +428,11 @@ def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None
     w, h = cfg.width, cfg.height
     plan = [("full", None, True), ("foveated-centre", (w / 2.0, h / 2.0), False),
             ("foveated-corner", (0.0, 0.0), False)]
-    modes: dict[str, ModeResult] = {}
-    for name, gaze, full in plan:
-        log(f"timing {name} at {w}x{h} ({cfg.warmup} warm-up + {cfg.frames} frames)")
-        modes[name] = _fovden_mode(name, den, gaze, full, cfg, device)
-        log(f"  median {modes[name].median_ms:.1f} ms")
+    log(f"timing {', '.join(p[0] for p in plan)} at {w}x{h}, interleaved frame by frame "
+        f"({cfg.warmup} warm-up + {cfg.frames} frames each)")
+    modes: dict[str, ModeResult] = _fovden_modes(plan, den, cfg, device)
+    for name in modes:
+        log(f"  {name}: median {modes[name].median_ms:.1f} ms")
     if cfg.oidn:
         for q in OIDN_QUALITIES:
             log(f"timing oidn-{q}")
