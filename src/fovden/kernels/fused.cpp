@@ -17,6 +17,10 @@
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -47,6 +51,44 @@ struct FrameInputs {
   std::vector<float> base_x, base_y;   // grid_sample coordinates of pixel centres (warp._base_grid)
   float step_x = 0.f, step_y = 0.f;    // 2 / W, 2 / H
 };
+
+#if defined(__AVX2__)
+// In-register 8x8 transpose of r[0..7] (the classic unpack / shuffle / permute2f128 sequence):
+// afterwards r[k] holds element k of every input row.
+inline void transpose8(__m256 r[8]) {
+  const __m256 t0 = _mm256_unpacklo_ps(r[0], r[1]), t1 = _mm256_unpackhi_ps(r[0], r[1]);
+  const __m256 t2 = _mm256_unpacklo_ps(r[2], r[3]), t3 = _mm256_unpackhi_ps(r[2], r[3]);
+  const __m256 t4 = _mm256_unpacklo_ps(r[4], r[5]), t5 = _mm256_unpackhi_ps(r[4], r[5]);
+  const __m256 t6 = _mm256_unpacklo_ps(r[6], r[7]), t7 = _mm256_unpackhi_ps(r[6], r[7]);
+  const __m256 u0 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(1, 0, 1, 0));
+  const __m256 u1 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(3, 2, 3, 2));
+  const __m256 u2 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(1, 0, 1, 0));
+  const __m256 u3 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(3, 2, 3, 2));
+  const __m256 u4 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(1, 0, 1, 0));
+  const __m256 u5 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(3, 2, 3, 2));
+  const __m256 u6 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(1, 0, 1, 0));
+  const __m256 u7 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(3, 2, 3, 2));
+  r[0] = _mm256_permute2f128_ps(u0, u4, 0x20); r[1] = _mm256_permute2f128_ps(u1, u5, 0x20);
+  r[2] = _mm256_permute2f128_ps(u2, u6, 0x20); r[3] = _mm256_permute2f128_ps(u3, u7, 0x20);
+  r[4] = _mm256_permute2f128_ps(u0, u4, 0x31); r[5] = _mm256_permute2f128_ps(u1, u5, 0x31);
+  r[6] = _mm256_permute2f128_ps(u2, u6, 0x31); r[7] = _mm256_permute2f128_ps(u3, u7, 0x31);
+}
+#endif
+
+// Interleave 8 planar rows (src[c][x], c < 8; null = zeros) into dst[x * 8 + c], x in [0, n).
+inline void interleave8(const float* const src[8], int64_t n, float* dst) {
+  int64_t x = 0;
+#if defined(__AVX2__)
+  for (; x + 8 <= n; x += 8) {
+    __m256 r[8];
+    for (int c = 0; c < 8; ++c) r[c] = src[c] ? _mm256_loadu_ps(src[c] + x) : _mm256_setzero_ps();
+    transpose8(r);
+    for (int k = 0; k < 8; ++k) _mm256_storeu_ps(dst + (x + k) * 8, r[k]);
+  }
+#endif
+  for (; x < n; ++x)
+    for (int c = 0; c < 8; ++c) dst[x * 8 + c] = src[c] ? src[c][x] : 0.f;
+}
 
 // std::max / std::min by value: the same results, but if-convertible (std::max returns a
 // reference, which keeps GCC from vectorising loops around it)
@@ -180,7 +222,28 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
   // channels instead of 7 gathers from 7 planes
   float* hp[7];
   for (int c = 0; c < 7; ++c) hp[c] = r.h.data() + static_cast<int64_t>(c) * W;
-  for (int x = 0; x < W; ++x) {
+  int x = 0;
+#if defined(__AVX2__)
+  // 8 pixels at a time: one 8-channel bilinear blend per pixel, then a transpose to the planes
+  for (; x + 8 <= W; x += 8) {
+    __m256 acc[8];
+    for (int k = 0; k < 8; ++k) {
+      const int j = x + k;
+      const float* p00 = in.prev + static_cast<int64_t>(r.idx[j]) * kState;
+      const float* p01 = p00 + r.offx[j] * kState;
+      const float* p10 = p00 + static_cast<int64_t>(r.offy[j]) * kState;
+      const float* p11 = p10 + r.offx[j] * kState;
+      // same operations and order as the scalar loop below: ((a nw + b ne) + c sw) + d se
+      __m256 v = _mm256_mul_ps(_mm256_loadu_ps(p00), _mm256_set1_ps(r.nw[j]));
+      v = _mm256_add_ps(v, _mm256_mul_ps(_mm256_loadu_ps(p01), _mm256_set1_ps(r.ne[j])));
+      v = _mm256_add_ps(v, _mm256_mul_ps(_mm256_loadu_ps(p10), _mm256_set1_ps(r.sw[j])));
+      acc[k] = _mm256_add_ps(v, _mm256_mul_ps(_mm256_loadu_ps(p11), _mm256_set1_ps(r.se[j])));
+    }
+    transpose8(acc);
+    for (int c = 0; c < 7; ++c) _mm256_storeu_ps(hp[c] + x, acc[c]);
+  }
+#endif
+  for (; x < W; ++x) {
     const float* p00 = in.prev + static_cast<int64_t>(r.idx[x]) * kState;
     const float* p01 = p00 + r.offx[x] * kState;
     const float* p10 = p00 + static_cast<int64_t>(r.offy[x]) * kState;
@@ -566,14 +629,9 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
         }
       }
       // the next frame's history, pixel-interleaved
-      const float *o0 = out + row, *o1 = out + plane + row, *o2 = out + 2 * plane + row;
-      const float *n0 = nrm + row, *n1 = nrm + plane + row, *n2 = nrm + 2 * plane + row;
-      float* sr = st + row * kState;
-      for (int64_t x = 0; x < W; ++x) {
-        float* q = sr + x * kState;
-        q[0] = o0[x]; q[1] = o1[x]; q[2] = o2[x]; q[3] = dr[x];
-        q[4] = n0[x]; q[5] = n1[x]; q[6] = n2[x]; q[7] = 0.f;
-      }
+      const float* const planes[kState] = {out + row, out + plane + row, out + 2 * plane + row, dr,
+                                           nrm + row, nrm + plane + row, nrm + 2 * plane + row, nullptr};
+      interleave8(planes, W, st + row * kState);
     }
   });
 }
