@@ -28,6 +28,7 @@ from typing import Any, Callable
 
 import torch
 
+from . import kernels
 from .errors import FovdenError
 from .foveation import layer_size
 from .infer import DenoiseResult, FoveatedDenoiser, box_area
@@ -415,7 +416,6 @@ def run_bench(cfg: BenchConfig, log: Callable[[str], None] = print) -> BenchResu
 def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None]) -> BenchResult:
     machine = machine_info(device)            # load average before the run
     den, weights = make_denoiser(cfg, device, log)
-    from . import kernels
     if device.type != "cpu":
         machine["fused_kernels"] = "n/a (CPU only; PyTorch ops on this device)"
     elif cfg.fused:

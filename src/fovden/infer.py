@@ -287,7 +287,7 @@ class FoveatedDenoiser:
             t = frame[name]
             if t.dim() == 3:
                 t = t[None]
-            out[name] = t.to(self.device, torch.float32)
+            out[name] = t.to(self.device, torch.float32).contiguous()   # NCHW planes, as the kernels read
         shape = out["color"].shape[-2:]
         for name, t in out.items():
             if t.shape[-2:] != shape:
@@ -349,16 +349,15 @@ class FoveatedDenoiser:
         eps = self.model.config.demod_eps
         n = self.model.n_scales
         boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
-        c = {k: f[k].contiguous() for k in FRAME_LAYERS}
-        scale = float(frame_depth_scale(c["depth"]))
-        outs = self._fused.prepare(c["color"], c["albedo"], c["normal"], c["depth"], c["motion"],
+        scale = float(frame_depth_scale(f["depth"]))
+        outs = self._fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
                                    self._history(f, interleaved=True), scale, eps, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
         cache: list[torch.Tensor] = []
 
         def demod() -> torch.Tensor:
             if not cache:
-                cache.append(demodulation_factor(c["albedo"], c["depth"], eps))
+                cache.append(demodulation_factor(f["albedo"], f["depth"], eps))
             return cache[0]
         return pyr, demod
 
@@ -433,9 +432,8 @@ class FoveatedDenoiser:
                 regions.append(list(region))
                 radii.append(layout.radii[i - 1])
                 bands.append(layout.bands[i - 1])
-        c = {k: f[k].contiguous() for k in ("albedo", "normal", "depth")}
         self._fused.composite_finish(radiance, state, base.float(), base_scale, finer, boxes, scales, regions, radii, bands,
-                                     float(gaze[0]), float(gaze[1]), c["albedo"], c["normal"], c["depth"],
+                                     float(gaze[0]), float(gaze[1]), f["albedo"], f["normal"], f["depth"],
                                      self.model.config.demod_eps)
         self._state, self._state_interleaved = state, True
         return radiance

@@ -369,6 +369,13 @@ void check_plane(const torch::Tensor& t, const char* name, int64_t c, int64_t h,
   TORCH_CHECK(t.is_contiguous(), name, " must be contiguous NCHW");
 }
 
+// The pixel-interleaved history state: contiguous float32 (1, H, W, 8).
+void check_state(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
+  TORCH_CHECK(t.dtype() == torch::kFloat32 && t.dim() == 4 && t.size(0) == 1 && t.size(1) == h
+              && t.size(2) == w && t.size(3) == kState && t.is_contiguous(),
+              name, " must be a contiguous float32 (1, ", h, ", ", w, ", ", kState, ") state, got ", t.sizes());
+}
+
 }  // namespace
 
 // Warp the history, test validity, build the linear features and their pyramid, log-compress,
@@ -401,11 +408,8 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   in.motion[0] = motion.data_ptr<float>();
   in.motion[1] = motion.data_ptr<float>() + plane;
   if (prev.has_value() && prev->defined()) {
-    const auto& p = *prev;
-    TORCH_CHECK(p.dtype() == torch::kFloat32 && p.dim() == 4 && p.size(0) == 1 && p.size(1) == H
-                && p.size(2) == W && p.size(3) == kState && p.is_contiguous(),
-                "history must be a contiguous float32 (1, ", H, ", ", W, ", ", kState, ") state, got ", p.sizes());
-    in.prev = p.data_ptr<float>();
+    check_state(*prev, "history", H, W);
+    in.prev = prev->data_ptr<float>();
   }
   in.depth_scale = static_cast<float>(depth_scale);
   in.eps = static_cast<float>(eps);
@@ -569,8 +573,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
                       torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps) {
   const int64_t H = radiance.size(2), W = radiance.size(3);
   check_plane(radiance, "radiance", 3, H, W);
-  TORCH_CHECK(state.dtype() == torch::kFloat32 && state.dim() == 4 && state.size(0) == 1 && state.size(1) == H
-              && state.size(2) == W && state.size(3) == kState && state.is_contiguous(), "state must be (1, H, W, 8)");
+  check_state(state, "state", H, W);
   check_plane(albedo, "albedo", 3, H, W);
   check_plane(normal, "normal", 3, H, W);
   check_plane(depth, "depth", 1, H, W);
