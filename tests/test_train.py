@@ -258,3 +258,16 @@ def test_validation_table_on_a_synthetic_sequence(tmp_path):
     assert oidn < noisy and table.mean("oidn", "psnr") > table.mean("noisy", "psnr")
     assert all(math.isfinite(table.mean(m, k)) for m in ("noisy", "ours", "oidn") for k in ("relmse", "ssim", "temporal"))
     assert "OIDN" in markdown_table(table)
+
+
+def test_freeze_scales_keeps_those_unets_fixed_and_trains_the_rest(tmp_path):
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    before = {k: v.clone() for k, v in train(_config(tmp_path, steps=2), progress=False).model.state_dict().items()}
+    after = train(_config(tmp_path, steps=4, lr=1e-2, freeze_scales=(1,)), resume=True, progress=False).model.state_dict()
+    frozen = [k for k in after if k.startswith("unets.0.")]
+    trained = [k for k in after if k.startswith("unets.1.")]
+    assert frozen and trained
+    assert all(torch.equal(before[k], after[k]) for k in frozen)
+    assert any(not torch.equal(before[k], after[k]) for k in trained)
+    with pytest.raises(FovdenError, match="scale 5 does not exist"):
+        train(_config(tmp_path, out=str(tmp_path / "b"), steps=1, freeze_scales=(5,)), progress=False)

@@ -50,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"loss weight of every coarser layer (default {d.loss.coarse_weight})")
     parser.add_argument("--temporal-weight", type=float, default=d.loss.temporal_weight,
                         help=f"weight of the temporal loss term (default {d.loss.temporal_weight})")
+    parser.add_argument("--freeze-scales", type=int, nargs="+", default=(), metavar="K",
+                        help="keep these scales' UNets fixed (1 = finest), e.g. to fine-tune only the coarse layers")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -64,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         frames=args.frames, lr=args.lr, warmup_steps=args.warmup, device=args.device, workers=args.workers,
         threads=args.threads, val_every=args.val_every, val_clips=args.val_clips, val_crop=args.val_crop, ckpt_every=args.ckpt_every,
         log_every=args.log_every, amp=args.amp, compile=args.compile, seed=args.seed, network=network,
+        freeze_scales=tuple(args.freeze_scales),
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight),
     )
     result = train(config, resume=args.resume, progress=not args.no_progress)

@@ -81,6 +81,7 @@ class TrainConfig:
     cache_frames: int = 2000           # decoded frames cached per process (about 4 MB each at 256^2)
     detach_history: bool = False       # truncate back-propagation through the recurrent history
     channels_last: bool = True         # NHWC weights: 2-3x faster small convolutions with oneDNN on CPU
+    freeze_scales: tuple[int, ...] = ()  # scales (1 = finest) whose UNet is not updated (fine-tuning)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
@@ -95,6 +96,7 @@ class TrainConfig:
         data = dict(data)
         data["network"] = NetworkConfig.from_dict(data.get("network", {}))
         data["loss"] = LossConfig(**data.get("loss", {}))
+        data["freeze_scales"] = tuple(data.get("freeze_scales", ()))
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in data.items() if k in names})
 
@@ -109,6 +111,11 @@ class TrainConfig:
             raise FovdenError(f"--crop must be >= 0 (0 = whole frames), got {self.crop}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise FovdenError(f"--lr must be a positive number, got {self.lr}")
+        bad = [k for k in self.freeze_scales if not 1 <= k <= self.network.n_scales]
+        if bad:
+            raise FovdenError(f"--freeze-scales: scale {bad[0]} does not exist (scales are 1..{self.network.n_scales})")
+        if len(set(self.freeze_scales)) >= self.network.n_scales:
+            raise FovdenError("--freeze-scales freezes every scale: nothing would be trained")
         if self.amp not in AMP_MODES:
             raise FovdenError(f"--amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
 
@@ -447,6 +454,8 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
             raise CheckpointError(f"{ckpt}: was trained with network {saved}, not the requested {config.network}")
         config.network = saved
     model = MultiScaleDenoiser(config.network).to(ctx.device)
+    for k in config.freeze_scales:            # frozen UNets get no gradient; Adam skips them
+        model.unets[k - 1].requires_grad_(False)
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
     optimizer, scheduler = build_optimizer(model, config)
