@@ -75,19 +75,36 @@ inline void transpose8(__m256 r[8]) {
 }
 #endif
 
-// Interleave 8 planar rows (src[c][x], c < 8; null = zeros) into dst[x * 8 + c], x in [0, n).
-inline void interleave8(const float* const src[8], int64_t n, float* dst) {
+// Stores that bypass the cache where the address allows (non-temporal: the frame-sized outputs
+// are not read again in this frame, and skipping the read-for-ownership of every written cache
+// line saves a third of their memory traffic); call stream_fence() after the last one.
+#if defined(__AVX2__)
+inline bool aligned32(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 31) == 0; }
+inline void store8(float* p, __m256 v, bool nt) { if (nt) _mm256_stream_ps(p, v); else _mm256_storeu_ps(p, v); }
+inline void stream_fence() { _mm_sfence(); }
+#else
+inline void stream_fence() {}
+#endif
+
+// One row of outputs: src[0..2] (planar radiance) to the planes dst[0..2], and all 8 channel
+// rows of src (null = zeros) interleaved into state[x * 8 + c], with stores that bypass the cache.
+inline void write_outputs(const float* const src[8], float* const dst[3], int64_t n, float* state) {
   int64_t x = 0;
 #if defined(__AVX2__)
+  const bool nt_state = aligned32(state);
+  const bool nt_planes = aligned32(dst[0]) && aligned32(dst[1]) && aligned32(dst[2]);
   for (; x + 8 <= n; x += 8) {
     __m256 r[8];
     for (int c = 0; c < 8; ++c) r[c] = src[c] ? _mm256_loadu_ps(src[c] + x) : _mm256_setzero_ps();
+    for (int c = 0; c < 3; ++c) store8(dst[c] + x, r[c], nt_planes);
     transpose8(r);
-    for (int k = 0; k < 8; ++k) _mm256_storeu_ps(dst + (x + k) * 8, r[k]);
+    for (int k = 0; k < 8; ++k) store8(state + (x + k) * 8, r[k], nt_state);
   }
 #endif
-  for (; x < n; ++x)
-    for (int c = 0; c < 8; ++c) dst[x * 8 + c] = src[c] ? src[c][x] : 0.f;
+  for (; x < n; ++x) {
+    for (int c = 0; c < 3; ++c) dst[c][x] = src[c][x];
+    for (int c = 0; c < 8; ++c) state[x * 8 + c] = src[c] ? src[c][x] : 0.f;
+  }
 }
 
 // std::max / std::min by value: the same results, but if-convertible (std::max returns a
@@ -172,17 +189,20 @@ inline float expm1_(float x) {
 
 // Per-thread workspace of one full-resolution row, structure of arrays (SIMD-friendly).
 struct RowWork {
-  explicit RowWork(int W) : idx(W), offx(W), offy(W), nw(W), ne(W), sw(W), se(W), inb(W), h(7 * static_cast<size_t>(W)) {}
-  std::vector<int32_t> idx, offx, offy;   // top-left tap (plane index), +1 column / +1 row offsets (0 off-frame)
-  std::vector<float> nw, ne, sw, se;      // bilinear tap weights
+  explicit RowWork(int W) : o00(W), dx(W), dy(W), wx(W), wy(W), inb(W), h(7 * static_cast<size_t>(W)) {}
+  std::vector<int32_t> o00, dx, dy;       // top-left tap (float offset in the state), +1 column / +1 row (0 off-frame)
+  std::vector<float> wx, wy;              // bilinear fractions (east, south)
   std::vector<float> inb;                 // 1 where the previous position is on screen
   std::vector<float> h;                   // (7, W) warped history planes
 };
 
-// Bilinear taps of every pixel of row y at its previous position, border padding, exactly as
-// ATen's vectorised grid_sampler_2d (GridSamplerKernel.cpp, align_corners=false): unnormalise
-// (g + 1) W/2 - 1/2, clip to [0, W-1], weights (1-w)(1-n), w(1-n), (1-w)n, wn; a tap beyond the
-// last row/column gets weight-0 treatment by pointing it at the clipped tap.
+// Bilinear taps of every pixel of row y at its previous position, border padding, as ATen's
+// vectorised grid_sampler_2d (GridSamplerKernel.cpp, align_corners=false): unnormalise
+// (g + 1) W/2 - 1/2, clip to [0, W-1], taps floor(i), floor(i) + 1 with fractions w, n. The
+// blend is written as two lerps, top = a + w (b - a), bottom = c + w (d - c), top + n (bottom -
+// top), with FMAs: the same weights as ATen's (1-w)(1-n) a + w(1-n) b + (1-w)n c + wn d, rounded
+// differently (tests/test_fused.py), in 6 instead of 7 operations and 2 instead of 4 broadcasts.
+// A tap beyond the last row / column points at the clipped one (there w or n is exactly 0).
 void history_taps(const FrameInputs& in, int y, RowWork& r) {
   const int W = in.W, H = in.H;
   const int64_t row = static_cast<int64_t>(y) * W;
@@ -208,55 +228,51 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
     const int32_t x0 = float_to_bits(rx) - 0x4B400000 - (upx ? 1 : 0);
     const int32_t y0 = float_to_bits(ry) - 0x4B400000 - (upy ? 1 : 0);
     const float xw = upx ? fx - 1.f : fx, yn = upy ? fy - 1.f : fy;
-    const float w = ix - xw, e = 1.f - w, n = iy - yn, s = 1.f - n;
-    const bool xok = x0 + 1 < W, yok = y0 + 1 < H;
-    r.nw[x] = s * e;
-    r.ne[x] = xok ? s * w : 0.f;
-    r.sw[x] = yok ? n * e : 0.f;
-    r.se[x] = (xok & yok) ? n * w : 0.f;
-    r.idx[x] = y0 * W + x0;
-    r.offx[x] = xok ? 1 : 0;
-    r.offy[x] = yok ? W : 0;
+    r.wx[x] = ix - xw;
+    r.wy[x] = iy - yn;
+    r.o00[x] = (y0 * W + x0) * kState;
+    r.dx[x] = x0 + 1 < W ? kState : 0;
+    r.dy[x] = y0 + 1 < H ? W * kState : 0;
   }
   // the history is pixel-interleaved (8 floats a pixel): each tap is one contiguous load of all
   // channels instead of 7 gathers from 7 planes
   float* hp[7];
   for (int c = 0; c < 7; ++c) hp[c] = r.h.data() + static_cast<int64_t>(c) * W;
   int x = 0;
-#if defined(__AVX2__)
+#if defined(__AVX2__) && defined(__FMA__)
   // 8 pixels at a time: one 8-channel bilinear blend per pixel, then a transpose to the planes
   for (; x + 8 <= W; x += 8) {
     __m256 acc[8];
     for (int k = 0; k < 8; ++k) {
       const int j = x + k;
-      const float* p00 = in.prev + static_cast<int64_t>(r.idx[j]) * kState;
-      const float* p01 = p00 + r.offx[j] * kState;
-      const float* p10 = p00 + static_cast<int64_t>(r.offy[j]) * kState;
-      const float* p11 = p10 + r.offx[j] * kState;
-      // same operations and order as the scalar loop below: ((a nw + b ne) + c sw) + d se
-      __m256 v = _mm256_mul_ps(_mm256_loadu_ps(p00), _mm256_set1_ps(r.nw[j]));
-      v = _mm256_add_ps(v, _mm256_mul_ps(_mm256_loadu_ps(p01), _mm256_set1_ps(r.ne[j])));
-      v = _mm256_add_ps(v, _mm256_mul_ps(_mm256_loadu_ps(p10), _mm256_set1_ps(r.sw[j])));
-      acc[k] = _mm256_add_ps(v, _mm256_mul_ps(_mm256_loadu_ps(p11), _mm256_set1_ps(r.se[j])));
+      const float* p00 = in.prev + r.o00[j];
+      const float* p10 = p00 + r.dy[j];
+      const __m256 a = _mm256_loadu_ps(p00), b = _mm256_loadu_ps(p00 + r.dx[j]);
+      const __m256 c = _mm256_loadu_ps(p10), d = _mm256_loadu_ps(p10 + r.dx[j]);
+      const __m256 w = _mm256_set1_ps(r.wx[j]);
+      const __m256 top = _mm256_fmadd_ps(w, _mm256_sub_ps(b, a), a);
+      const __m256 bottom = _mm256_fmadd_ps(w, _mm256_sub_ps(d, c), c);
+      acc[k] = _mm256_fmadd_ps(_mm256_set1_ps(r.wy[j]), _mm256_sub_ps(bottom, top), top);
     }
     transpose8(acc);
     for (int c = 0; c < 7; ++c) _mm256_storeu_ps(hp[c] + x, acc[c]);
   }
 #endif
-  for (; x < W; ++x) {
-    const float* p00 = in.prev + static_cast<int64_t>(r.idx[x]) * kState;
-    const float* p01 = p00 + r.offx[x] * kState;
-    const float* p10 = p00 + static_cast<int64_t>(r.offy[x]) * kState;
-    const float* p11 = p10 + r.offx[x] * kState;
-    const float nw = r.nw[x], ne = r.ne[x], sw = r.sw[x], se = r.se[x];
-    float acc[kState];
-    #pragma omp simd
-    for (int c = 0; c < kState; ++c) acc[c] = p00[c] * nw + p01[c] * ne + p10[c] * sw + p11[c] * se;
-    for (int c = 0; c < 7; ++c) hp[c][x] = acc[c];
+  for (; x < W; ++x) {   // the same operations, one pixel at a time
+    const float* p00 = in.prev + r.o00[x];
+    const float* p01 = p00 + r.dx[x];
+    const float* p10 = p00 + r.dy[x];
+    const float* p11 = p10 + r.dx[x];
+    const float w = r.wx[x], n = r.wy[x];
+    for (int c = 0; c < 7; ++c) {
+      const float top = std::fma(w, p01[c] - p00[c], p00[c]);
+      const float bottom = std::fma(w, p11[c] - p10[c], p10[c]);
+      hp[c][x] = std::fma(n, bottom - top, top);
+    }
   }
 }
 
-// One row of linear full-resolution features: dst is (W, 10), pixel-major.
+// One row of linear full-resolution features: dst is (10, W), planar (channel c at dst + c W).
 void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const int W = in.W;
   const int64_t row = static_cast<int64_t>(y) * W;
@@ -272,21 +288,22 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const float *alb0 = in.albedo[0] + row, *alb1 = in.albedo[1] + row, *alb2 = in.albedo[2] + row;
   const float *n0 = in.normal[0] + row, *n1 = in.normal[1] + row, *n2 = in.normal[2] + row;
   const float* dep = in.depth + row;
+  float* f[kFeat];
+  for (int c = 0; c < kFeat; ++c) f[c] = dst + static_cast<int64_t>(c) * W;
   #pragma omp simd
   for (int x = 0; x < W; ++x) {
-    float* f = dst + static_cast<int64_t>(x) * kFeat;
     const float depth = dep[x];
     const bool escaped = depth <= 0.f;
     // features.demodulation_factor: albedo + eps, 1 + eps where the ray escaped
     const float d0 = escaped ? in.escaped_factor : alb0[x] + in.eps;
     const float d1 = escaped ? in.escaped_factor : alb1[x] + in.eps;
     const float d2 = escaped ? in.escaped_factor : alb2[x] + in.eps;
-    f[0] = col0[x] / d0;
-    f[1] = col1[x] / d1;
-    f[2] = col2[x] / d2;
-    f[3] = n0[x];
-    f[4] = n1[x];
-    f[5] = depth / in.depth_scale;
+    f[0][x] = col0[x] / d0;
+    f[1][x] = col1[x] / d1;
+    f[2][x] = col2[x] / d2;
+    f[3][x] = n0[x];
+    f[4][x] = n1[x];
+    f[5][x] = depth / in.depth_scale;
     // warp._geometry_valid, then the on-screen test
     const float wd = hs[3][x];
     const bool prev_escaped = wd <= 0.f;
@@ -294,10 +311,10 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
     const float dot = hs[4][x] * n0[x] + hs[5][x] * n1[x] + hs[6][x] * n2[x];
     const bool surface_ok = !escaped & !prev_escaped & depth_ok & (dot > in.normal_cos);
     const bool ok = (surface_ok | (escaped & prev_escaped)) & (r.inb[x] != 0.f);
-    f[6] = hs[0][x] / d0;
-    f[7] = hs[1][x] / d1;
-    f[8] = hs[2][x] / d2;
-    f[9] = ok ? 1.f : 0.f;
+    f[6][x] = hs[0][x] / d0;
+    f[7][x] = hs[1][x] / d1;
+    f[8][x] = hs[2][x] / d2;
+    f[9][x] = ok ? 1.f : 0.f;
   }
 }
 
@@ -309,30 +326,50 @@ struct LevelOut {
   bool compress = true;
 };
 
-// Per-thread row buffers: two child rows per level above 1.
+// Per-thread row buffers: two child rows per level above 1, planar.
 struct Scratch {
-  explicit Scratch(int W) : work(W) {}
+  explicit Scratch(int W) : work(W), tmp(static_cast<size_t>(W) * kFeat) {}
   RowWork work;
-  std::vector<std::vector<float>> rows[2];
+  std::vector<std::vector<float>> rows[2];   // (10, W_k) planar rows of every level below the top
+  std::vector<float> tmp;                    // store_row's log-compressed channels
 };
 
-// log1p(max(x, 0)) on the illumination-like channels (features.compress).
-inline void store_row(const LevelOut& L, int y, const float* src) {
+// Row y of level L from a planar row src (10, L.W) into its output box, pixel-major (x, 10) as
+// the UNets read it (channels-last), with log1p(max(x, 0)) on the illumination-like channels
+// (features.compress). tmp: scratch of at least 10 (x1 - x0) floats.
+inline void store_row(const LevelOut& L, int y, const float* src, float* tmp) {
   if (y < L.y0 || y >= L.y1 || L.x1 <= L.x0) return;
-  float* dst = L.data + static_cast<int64_t>(y - L.y0) * (L.x1 - L.x0) * kFeat;
-  const float* s = src + static_cast<int64_t>(L.x0) * kFeat;
-  const int64_t n = static_cast<int64_t>(L.x1 - L.x0) * kFeat;
-  std::copy(s, s + n, dst);
-  if (!L.compress) return;
   const int64_t npx = L.x1 - L.x0;
-  for (int c : {0, 1, 2, 6, 7, 8}) {
-    float* q = dst + c;
+  float* dst = L.data + static_cast<int64_t>(y - L.y0) * npx * kFeat;
+  const float* ch[kFeat];
+  for (int c = 0; c < kFeat; ++c) {
+    const float* s = src + static_cast<int64_t>(c) * L.W + L.x0;
+    const bool log_channel = L.compress && (c < 3 || (c >= 6 && c < 9));
+    if (!log_channel) { ch[c] = s; continue; }
+    float* q = tmp + c * npx;
     #pragma omp simd
-    for (int64_t p = 0; p < npx; ++p) q[p * kFeat] = log1p_pos(vmax(q[p * kFeat], 0.f));
+    for (int64_t p = 0; p < npx; ++p) q[p] = log1p_pos(vmax(s[p], 0.f));
+    ch[c] = q;
   }
+  int64_t p = 0;
+#if defined(__AVX2__)
+  for (; p + 8 <= npx; p += 8) {   // channels 0-7 of 8 pixels by a transpose, 8 and 9 one by one
+    __m256 r[8];
+    for (int c = 0; c < 8; ++c) r[c] = _mm256_loadu_ps(ch[c] + p);
+    transpose8(r);
+    for (int k = 0; k < 8; ++k) {
+      float* o = dst + (p + k) * kFeat;
+      _mm256_storeu_ps(o, r[k]);
+      o[8] = ch[8][p + k];
+      o[9] = ch[9][p + k];
+    }
+  }
+#endif
+  for (; p < npx; ++p)
+    for (int c = 0; c < kFeat; ++c) dst[p * kFeat + c] = ch[c][p];
 }
 
-// Row y of level k (0-based) into dst (W_k x 10), computing the rows below it recursively.
+// Row y of level k (0-based) into dst (10, W_k), planar, computing the rows below it recursively.
 // Level k+1 pixel = mean of the 2x2 block (2x, 2y) .. (2x+1, 2y+1) of level k, the last row /
 // column replicated when level k's size is odd (pyramid.downsample2x).
 void level_row(const FrameInputs& in, const std::vector<LevelOut>& levels, Scratch& scratch,
@@ -347,19 +384,20 @@ void level_row(const FrameInputs& in, const std::vector<LevelOut>& levels, Scrat
     level_row(in, levels, scratch, k - 1, ya, a, true);
     if (yb != ya) level_row(in, levels, scratch, k - 1, yb, b, 2 * y + 1 < fine.H);
     else b = a;
-    const int Wk = levels[k].W;
-    for (int x = 0; x < Wk; ++x) {
-      const int xa = 2 * x, xb = vmin(2 * x + 1, fine.W - 1);
-      const float* a0 = a + static_cast<int64_t>(xa) * kFeat;
-      const float* a1 = a + static_cast<int64_t>(xb) * kFeat;
-      const float* b0 = b + static_cast<int64_t>(xa) * kFeat;
-      const float* b1 = b + static_cast<int64_t>(xb) * kFeat;
-      float* o = dst + static_cast<int64_t>(x) * kFeat;
+    const int Wk = levels[k].W, Wf = fine.W, pairs = Wf / 2;   // x < pairs: both columns inside
+    for (int c = 0; c < kFeat; ++c) {
+      const float* ac = a + static_cast<int64_t>(c) * Wf;
+      const float* bc = b + static_cast<int64_t>(c) * Wf;
+      float* o = dst + static_cast<int64_t>(c) * Wk;
       // upsample_bilinear2d at exactly half size: 0.5 * (0.5 a0 + 0.5 a1) + 0.5 * (0.5 b0 + 0.5 b1)
-      for (int c = 0; c < kFeat; ++c) o[c] = 0.5f * (0.5f * a0[c] + 0.5f * a1[c]) + 0.5f * (0.5f * b0[c] + 0.5f * b1[c]);
+      #pragma omp simd
+      for (int x = 0; x < pairs; ++x)
+        o[x] = 0.5f * (0.5f * ac[2 * x] + 0.5f * ac[2 * x + 1]) + 0.5f * (0.5f * bc[2 * x] + 0.5f * bc[2 * x + 1]);
+      for (int x = pairs; x < Wk; ++x)   // odd width: the last column pairs with itself
+        o[x] = 0.5f * (0.5f * ac[2 * x] + 0.5f * ac[2 * x]) + 0.5f * (0.5f * bc[2 * x] + 0.5f * bc[2 * x]);
     }
   }
-  if (store) store_row(levels[k], y, dst);
+  if (store) store_row(levels[k], y, dst, scratch.tmp.data());
 }
 
 void check_plane(const torch::Tensor& t, const char* name, int64_t c, int64_t h, int64_t w) {
@@ -504,18 +542,29 @@ Taps axis_taps(int from, int to, int origin, int scale, float inv_scale, int siz
   return t;
 }
 
-// Upsample channel rows of L at frame row fy over the columns of `cols` into out[0..n):
-// h0 (l0 a + l1 b) + h1 (l0 c + l1 d), ATen's order of operations.
-inline void upsample_row(const Layer& L, const Taps& cols, const Taps& rows, int row_index, int c, float* out) {
-  const float* base = L.data + c * L.sc + rows.off[row_index];
-  const float* below = base + rows.step[row_index];
+// The upsampling is separable and done in that order: first the two source rows under frame row
+// `row_index` are blended, over the layer's whole (small) width, into tmp (3, L.w); then each
+// frame column interpolates tmp (l0 t[i] + l1 t[i + 1]). Same taps and weights as ATen, the
+// products in another order: (h0 a + h1 c) l0 + (h0 b + h1 d) l1 instead of ATen's
+// h0 (l0 a + l1 b) + h1 (l0 c + l1 d) - a rounding difference only (tests/test_fused.py), for
+// 3 instead of 9 operations and 2 instead of 4 loads per output value.
+inline void blend_rows(const Layer& L, const Taps& rows, int row_index, float* tmp) {
   const float h0 = rows.l0[row_index], h1 = rows.l1[row_index];
+  for (int c = 0; c < 3; ++c) {
+    const float* a = L.data + c * L.sc + rows.off[row_index];
+    const float* b = a + rows.step[row_index];
+    float* t = tmp + static_cast<int64_t>(c) * L.w;
+    const int64_t sx = L.sx;
+    #pragma omp simd
+    for (int i = 0; i < L.w; ++i) t[i] = h0 * a[i * sx] + h1 * b[i * sx];
+  }
+}
+
+// Columns of one blended channel row t (see blend_rows) into out[0..n), n = cols' length.
+inline void upsample_cols(const Taps& cols, const float* t, float* out) {
   const int n = static_cast<int>(cols.off.size());
   #pragma omp simd
-  for (int j = 0; j < n; ++j) {
-    const int32_t o = cols.off[j], st = cols.step[j];
-    out[j] = h0 * (cols.l0[j] * base[o] + cols.l1[j] * base[o + st]) + h1 * (cols.l0[j] * below[o] + cols.l1[j] * below[o + st]);
-  }
+  for (int j = 0; j < n; ++j) out[j] = cols.l0[j] * t[cols.off[j]] + cols.l1[j] * t[cols.off[j] + cols.step[j]];
 }
 
 // foveation.FoveationLayout.weight: 1 - smoothstep(r - b, r, |p + 0.5 - gaze|), in float32.
@@ -585,13 +634,16 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     layers.push_back(make_layer(finer[j], boxes[j], scales[j], regions[j], radii[j], bands[j]));
   const float gx = static_cast<float>(gaze_x), gy = static_cast<float>(gaze_y);
   const float e = static_cast<float>(eps), esc = static_cast<float>(1.0 + eps);
-  // tap tables: base over the whole frame, finer layers over their regions
-  const Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, B.sx);
+  // tap tables: base over the whole frame, finer layers over their regions; columns index a
+  // blended row (stride 1), rows the layer itself
+  const Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, 1);
   const Taps brows = axis_taps(0, static_cast<int>(H), 0, B.scale, B.inv_scale, B.h, B.sy);
   std::vector<Taps> lcols, lrows;
+  int widest = B.w;
   for (const Layer& L : layers) {
-    lcols.push_back(axis_taps(L.rx0, L.rx1, L.bx0, L.scale, L.inv_scale, L.w, L.sx));
+    lcols.push_back(axis_taps(L.rx0, L.rx1, L.bx0, L.scale, L.inv_scale, L.w, 1));
     lrows.push_back(axis_taps(L.ry0, L.ry1, L.by0, L.scale, L.inv_scale, L.h, L.sy));
+    widest = vmax(widest, L.w);
   }
   float* out = radiance.data_ptr<float>();
   float* st = state.data_ptr<float>();
@@ -600,10 +652,12 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
   const float* dep = depth.data_ptr<float>();
   const int64_t plane = H * W;
   at::parallel_for(0, H, 4, [&](int64_t begin, int64_t end) {
-    std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination of one row
+    std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination, then radiance, of one row
+    std::vector<float> tmp(3 * static_cast<size_t>(widest));
     std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W));
     for (int64_t y = begin; y < end; ++y) {
-      for (int c = 0; c < 3; ++c) upsample_row(B, bcols, brows, static_cast<int>(y), c, v.data() + c * W);
+      blend_rows(B, brows, static_cast<int>(y), tmp.data());
+      for (int c = 0; c < 3; ++c) upsample_cols(bcols, tmp.data() + c * B.w, v.data() + c * W);
       const float dyg = static_cast<float>(y) + 0.5f - gy;
       for (size_t j = 0; j < layers.size(); ++j) {
         const Layer& L = layers[j];
@@ -611,8 +665,9 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
         const int n = L.rx1 - L.rx0;
         #pragma omp simd
         for (int k = 0; k < n; ++k) wgt[k] = layer_weight(L, static_cast<float>(L.rx0 + k) + 0.5f - gx, dyg);
+        blend_rows(L, lrows[j], static_cast<int>(y - L.ry0), tmp.data());
         for (int c = 0; c < 3; ++c) {
-          upsample_row(L, lcols[j], lrows[j], static_cast<int>(y - L.ry0), c, u.data());
+          upsample_cols(lcols[j], tmp.data() + c * L.w, u.data());
           float* vc = v.data() + c * W + L.rx0;
           #pragma omp simd
           for (int k = 0; k < n; ++k) vc[k] = aten_lerp(vc[k], u[k], wgt[k]);
@@ -620,22 +675,23 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       }
       const int64_t row = y * W;
       const float* dr = dep + row;
-      for (int c = 0; c < 3; ++c) {
+      for (int c = 0; c < 3; ++c) {   // max(expm1(.), 0) * d, in place
         const float* a = alb + c * plane + row;
-        float* o = out + c * plane + row;
-        const float* vc = v.data() + c * W;
+        float* vc = v.data() + c * W;
         #pragma omp simd
         for (int64_t x = 0; x < W; ++x) {
           const float ax = a[x];   // loaded unconditionally so the select is if-convertible
           const float d = dr[x] <= 0.f ? esc : ax + e;
-          o[x] = vmax(expm1_(vc[x]), 0.f) * d;
+          vc[x] = vmax(expm1_(vc[x]), 0.f) * d;
         }
       }
-      // the next frame's history, pixel-interleaved
-      const float* const planes[kState] = {out + row, out + plane + row, out + 2 * plane + row, dr,
+      // the radiance planes and the next frame's history, pixel-interleaved
+      const float* const planes[kState] = {v.data(), v.data() + W, v.data() + 2 * W, dr,
                                            nrm + row, nrm + plane + row, nrm + 2 * plane + row, nullptr};
-      interleave8(planes, W, st + row * kState);
+      float* const outs[3] = {out + row, out + plane + row, out + 2 * plane + row};
+      write_outputs(planes, outs, W, st + row * kState);
     }
+    stream_fence();
   });
 }
 
