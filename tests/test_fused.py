@@ -54,6 +54,14 @@ def test_log1p_and_expm1_match_torch_to_float_rounding(fused):
     assert torch.isinf(fused.expm1(torch.tensor([100.0])))[0]
 
 
+def test_depth_scale_equals_the_reference(fused):
+    depth = torch.rand(1, 1, 37, 53) * 5 + 0.1
+    depth[..., :10, :] = 0.0                       # escaped rays do not count
+    ref = float(frame_depth_scale(depth))
+    assert abs(fused.depth_scale(depth) - ref) <= 1e-6 * ref
+    assert fused.depth_scale(torch.zeros(1, 1, 8, 8)) == 1.0   # nothing hit
+
+
 @pytest.mark.parametrize("size", [(64, 96), (77, 101)])        # even, and odd (replicated edges)
 @pytest.mark.parametrize("history", [False, True])
 def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, history):

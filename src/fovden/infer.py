@@ -349,7 +349,7 @@ class FoveatedDenoiser:
         eps = self.model.config.demod_eps
         n = self.model.n_scales
         boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
-        scale = float(frame_depth_scale(f["depth"]))
+        scale = self._fused.depth_scale(f["depth"])
         outs = self._fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
                                    self._history(f, interleaved=True), scale, eps, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}

@@ -148,21 +148,12 @@ inline float log1p_pos(float x) {
   return u == INFINITY ? u : r;
 }
 
-// expm1(x): |x| < 0.5 by its Taylor series to x^9 (truncation < 3e-9 relative); otherwise
-// exp(x) - 1 with exp by Cephes' expf (range reduction by ln 2, degree-5 polynomial), which
-// loses at most 2 bits to the subtraction there. Saturates at -1 and +inf like expm1f.
+// expm1(x) by the reduction of Tang (1992) / fdlibm's expm1: x = k ln2 + r with k = round(x / ln 2)
+// and |r| <= ln2 / 2, expm1(r) by its Taylor series to r^8 (truncation < 6e-10 relative), then
+// expm1(x) = 2^k expm1(r) + (2^k - 1) in one rounding (an FMA); k = 0 leaves expm1(r) itself, so
+// small |x| keeps full relative accuracy. One branch-free path (the earlier version evaluated a
+// Taylor and an exp branch for every value). About 1-2 ulp; saturates at -1 and +inf like expm1f.
 inline float expm1_(float x) {
-  // small |x|: Horner form of x + x^2/2! + ... + x^9/9!
-  float q = 1.f / 362880.f;
-  q = q * x + 1.f / 40320.f;
-  q = q * x + 1.f / 5040.f;
-  q = q * x + 1.f / 720.f;
-  q = q * x + 1.f / 120.f;
-  q = q * x + 1.f / 24.f;
-  q = q * x + 1.f / 6.f;
-  q = q * x + 0.5f;
-  const float small = x + x * x * q;
-  // large |x|: exp(x) = 2^k exp(r), r = x - k ln 2
   const float xc = vmin(89.f, vmax(x, -88.f));   // exp overflows float from 88.72 on
   // k = round(x / ln 2), by adding 1.5 * 2^23: the integer lands in the low mantissa bits (no
   // float -> int conversion, which keeps GCC from vectorising the loop)
@@ -170,20 +161,21 @@ inline float expm1_(float x) {
   const float shifted = t + 12582912.f;
   const int32_t ki = float_to_bits(shifted) - 0x4B400000;
   const float k = shifted - 12582912.f;
-  float r = xc - k * 0.693359375f;
-  r = r - k * -2.12194440e-4f;
-  const float r2 = r * r;
-  float pe = 1.9875691500E-4f;
-  pe = pe * r + 1.3981999507E-3f;
-  pe = pe * r + 8.3334519073E-3f;
-  pe = pe * r + 4.1665795894E-2f;
-  pe = pe * r + 1.6666665459E-1f;
-  pe = pe * r + 5.0000001201E-1f;
-  const float er = pe * r2 + r + 1.f;
+  // r = x - k ln 2 with ln 2 split as Cephes' C1 + C2 (k C1 is exact)
+  const float r = std::fma(k, 2.12194440e-4f, std::fma(k, -0.693359375f, xc));
+  float q = 1.f / 40320.f;
+  q = std::fma(q, r, 1.f / 5040.f);
+  q = std::fma(q, r, 1.f / 720.f);
+  q = std::fma(q, r, 1.f / 120.f);
+  q = std::fma(q, r, 1.f / 24.f);
+  q = std::fma(q, r, 1.f / 6.f);
+  q = std::fma(q, r, 0.5f);
+  const float p = std::fma(r * r, q, r);          // expm1(r)
   // 2^k as two factors so k = 128 (x in (88.38, 89]) still overflows to inf only where exp does
   const int32_t k1 = ki >> 1, k2 = ki - k1;
-  const float large = er * bits_to_float((k1 + 127) << 23) * bits_to_float((k2 + 127) << 23) - 1.f;
-  const float y = std::fabs(x) < 0.5f ? small : large;
+  const float s1 = bits_to_float((k1 + 127) << 23), s2 = bits_to_float((k2 + 127) << 23);
+  const float s = s1 * s2;                          // exact for k in [-127, 127]
+  const float y = ki < 128 ? std::fma(s, p, s - 1.f) : (p + 1.f) * s1 * s2 - 1.f;
   return x > 89.f ? INFINITY : y;
 }
 
@@ -695,6 +687,35 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
   });
 }
 
+// features.frame_depth_scale in one pass: the mean view depth of the pixels that hit (depth > 0),
+// 1 where none did. Sums in double (the reference sums float32 pairwise: they agree to float
+// rounding). depth: (1, 1, H, W) contiguous float32.
+double depth_scale(torch::Tensor depth) {
+  TORCH_CHECK(depth.dtype() == torch::kFloat32 && depth.dim() == 4 && depth.size(0) == 1 && depth.size(1) == 1
+              && depth.is_contiguous(), "depth must be a contiguous float32 (1, 1, H, W) tensor, got ", depth.sizes());
+  const float* d = depth.data_ptr<float>();
+  const int64_t n = depth.numel(), chunk = 1 << 16;
+  const int64_t chunks = (n + chunk - 1) / chunk;
+  std::vector<double> sums(static_cast<size_t>(chunks), 0.0), counts(static_cast<size_t>(chunks), 0.0);
+  at::parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t k = begin; k < end; ++k) {
+      double s = 0.0, c = 0.0;
+      const int64_t i1 = vmin(n, (k + 1) * chunk);
+      #pragma omp simd reduction(+ : s, c)
+      for (int64_t i = k * chunk; i < i1; ++i) {
+        const bool hit = d[i] > 0.f;
+        s += hit ? static_cast<double>(d[i]) : 0.0;
+        c += hit ? 1.0 : 0.0;
+      }
+      sums[k] = s;
+      counts[k] = c;
+    }
+  });
+  double total = 0.0, count = 0.0;
+  for (int64_t k = 0; k < chunks; ++k) { total += sums[k]; count += counts[k]; }
+  return count > 0 ? total / count : 1.0;
+}
+
 // Element-wise kernels exposed for tests against torch.log1p / torch.expm1.
 torch::Tensor log1p_pos_tensor(torch::Tensor x) {
   auto y = x.contiguous().clone();
@@ -716,6 +737,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "fovden fused CPU kernels (see fused.cpp)";
   m.def("prepare", &prepare, "warp + validity + features + pyramid + log compression, one pass");
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
+  m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");
   m.def("expm1", &expm1_tensor, "expm1(x) as the kernels compute it");
 }
