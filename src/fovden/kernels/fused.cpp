@@ -688,27 +688,48 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
 }
 
 // features.frame_depth_scale in one pass: the mean view depth of the pixels that hit (depth > 0),
-// 1 where none did. Sums in double (the reference sums float32 pairwise: they agree to float
-// rounding). depth: (1, 1, H, W) contiguous float32.
+// 1 where none did. Float sums over blocks of 1024 pixels (8-wide AVX2 lanes, as torch's own
+// float reduction), added up in double; agrees with the reference to float rounding.
+// depth: (1, 1, H, W) contiguous float32.
 double depth_scale(torch::Tensor depth) {
   TORCH_CHECK(depth.dtype() == torch::kFloat32 && depth.dim() == 4 && depth.size(0) == 1 && depth.size(1) == 1
               && depth.is_contiguous(), "depth must be a contiguous float32 (1, 1, H, W) tensor, got ", depth.sizes());
   const float* d = depth.data_ptr<float>();
-  const int64_t n = depth.numel(), chunk = 1 << 16;
+  const int64_t n = depth.numel(), block = 1024, chunk = 64 * block;
   const int64_t chunks = (n + chunk - 1) / chunk;
   std::vector<double> sums(static_cast<size_t>(chunks), 0.0), counts(static_cast<size_t>(chunks), 0.0);
   at::parallel_for(0, chunks, 1, [&](int64_t begin, int64_t end) {
     for (int64_t k = begin; k < end; ++k) {
-      double s = 0.0, c = 0.0;
-      const int64_t i1 = vmin(n, (k + 1) * chunk);
-      #pragma omp simd reduction(+ : s, c)
-      for (int64_t i = k * chunk; i < i1; ++i) {
-        const bool hit = d[i] > 0.f;
-        s += hit ? static_cast<double>(d[i]) : 0.0;
-        c += hit ? 1.0 : 0.0;
+      double total = 0.0, count = 0.0;
+      for (int64_t i0 = k * chunk; i0 < vmin(n, (k + 1) * chunk); i0 += block) {
+        const int64_t i1 = vmin(n, i0 + block);
+        float s = 0.f, c = 0.f;
+        int64_t i = i0;
+#if defined(__AVX2__)
+        const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.f);
+        __m256 s0 = zero, s1 = zero, c0 = zero, c1 = zero;
+        for (; i + 16 <= i1; i += 16) {
+          const __m256 v0 = _mm256_loadu_ps(d + i), v1 = _mm256_loadu_ps(d + i + 8);
+          const __m256 h0 = _mm256_cmp_ps(v0, zero, _CMP_GT_OQ), h1 = _mm256_cmp_ps(v1, zero, _CMP_GT_OQ);
+          s0 = _mm256_add_ps(s0, _mm256_and_ps(h0, v0));
+          s1 = _mm256_add_ps(s1, _mm256_and_ps(h1, v1));
+          c0 = _mm256_add_ps(c0, _mm256_and_ps(h0, one));
+          c1 = _mm256_add_ps(c1, _mm256_and_ps(h1, one));
+        }
+        alignas(32) float ls[8], lc[8];
+        _mm256_store_ps(ls, _mm256_add_ps(s0, s1));
+        _mm256_store_ps(lc, _mm256_add_ps(c0, c1));
+        for (int l = 0; l < 8; ++l) { s += ls[l]; c += lc[l]; }
+#endif
+        for (; i < i1; ++i) {
+          s += d[i] > 0.f ? d[i] : 0.f;
+          c += d[i] > 0.f ? 1.f : 0.f;
+        }
+        total += s;
+        count += c;
       }
-      sums[k] = s;
-      counts[k] = c;
+      sums[k] = total;
+      counts[k] = count;
     }
   });
   double total = 0.0, count = 0.0;
