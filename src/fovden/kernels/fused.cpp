@@ -514,6 +514,10 @@ struct Layer {
 struct Taps {
   std::vector<int32_t> off, step;   // first tap's element offset, offset to the second tap (0 at the edge)
   std::vector<float> l0, l1;        // their weights
+  // column taps only (stride 1), see column_blocks: per 8 outputs the first source index, and
+  // per output both taps relative to it; in_reach: every block's taps lie within 8 sources
+  std::vector<int32_t> block_base, rel0, rel1;
+  bool in_reach = false;
 };
 
 Taps axis_taps(int from, int to, int origin, int scale, float inv_scale, int size, int64_t stride) {
@@ -534,6 +538,27 @@ Taps axis_taps(int from, int to, int origin, int scale, float inv_scale, int siz
   return t;
 }
 
+// Column taps in blocks of 8 outputs for in-register gathers (vpermps): an integer scale >= 2
+// reaches at most 5 consecutive source values per 8 outputs; at scale 1 the second tap has
+// weight 0 and is replaced by the first (the same value for finite inputs).
+void column_blocks(Taps& t) {
+  const int n = static_cast<int>(t.off.size());
+  t.block_base.assign((n + 7) / 8, 0);
+  t.rel0.assign(n, 0);
+  t.rel1.assign(n, 0);
+  t.in_reach = true;
+  for (int j0 = 0; j0 < n; j0 += 8) {
+    const int base = t.off[j0];
+    t.block_base[j0 / 8] = base;
+    for (int j = j0; j < vmin(n, j0 + 8); ++j) {
+      const int second = t.l1[j] == 0.f ? t.off[j] : t.off[j] + t.step[j];
+      t.rel0[j] = t.off[j] - base;
+      t.rel1[j] = second - base;
+      t.in_reach = t.in_reach && t.rel0[j] >= 0 && t.rel1[j] >= 0 && t.rel0[j] < 8 && t.rel1[j] < 8;
+    }
+  }
+}
+
 // The upsampling is separable and done in that order: first the two source rows under frame row
 // `row_index` are blended, over the layer's whole (small) width, into tmp (3, L.w); then each
 // frame column interpolates tmp (l0 t[i] + l1 t[i + 1]). Same taps and weights as ATen, the
@@ -552,11 +577,24 @@ inline void blend_rows(const Layer& L, const Taps& rows, int row_index, float* t
   }
 }
 
-// Columns of one blended channel row t (see blend_rows) into out[0..n), n = cols' length.
+// Columns of one blended channel row t (see blend_rows) into out[0..n), n = cols' length. t must
+// be readable 8 values past its end (the in-register gather loads 8 sources a block).
 inline void upsample_cols(const Taps& cols, const float* t, float* out) {
   const int n = static_cast<int>(cols.off.size());
+  int j = 0;
+#if defined(__AVX2__)
+  if (cols.in_reach) {
+    for (; j + 8 <= n; j += 8) {
+      const __m256 src = _mm256_loadu_ps(t + cols.block_base[j / 8]);
+      const __m256 a = _mm256_permutevar8x32_ps(src, _mm256_loadu_si256(reinterpret_cast<const __m256i*>(cols.rel0.data() + j)));
+      const __m256 b = _mm256_permutevar8x32_ps(src, _mm256_loadu_si256(reinterpret_cast<const __m256i*>(cols.rel1.data() + j)));
+      _mm256_storeu_ps(out + j, _mm256_add_ps(_mm256_mul_ps(_mm256_loadu_ps(cols.l0.data() + j), a),
+                                              _mm256_mul_ps(_mm256_loadu_ps(cols.l1.data() + j), b)));
+    }
+  }
+#endif
   #pragma omp simd
-  for (int j = 0; j < n; ++j) out[j] = cols.l0[j] * t[cols.off[j]] + cols.l1[j] * t[cols.off[j] + cols.step[j]];
+  for (int k = j; k < n; ++k) out[k] = cols.l0[k] * t[cols.off[k]] + cols.l1[k] * t[cols.off[k] + cols.step[k]];
 }
 
 // foveation.FoveationLayout.weight: 1 - smoothstep(r - b, r, |p + 0.5 - gaze|), in float32.
@@ -628,12 +666,14 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
   const float e = static_cast<float>(eps), esc = static_cast<float>(1.0 + eps);
   // tap tables: base over the whole frame, finer layers over their regions; columns index a
   // blended row (stride 1), rows the layer itself
-  const Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, 1);
+  Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, 1);
+  column_blocks(bcols);
   const Taps brows = axis_taps(0, static_cast<int>(H), 0, B.scale, B.inv_scale, B.h, B.sy);
   std::vector<Taps> lcols, lrows;
   int widest = B.w;
   for (const Layer& L : layers) {
     lcols.push_back(axis_taps(L.rx0, L.rx1, L.bx0, L.scale, L.inv_scale, L.w, 1));
+    column_blocks(lcols.back());
     lrows.push_back(axis_taps(L.ry0, L.ry1, L.by0, L.scale, L.inv_scale, L.h, L.sy));
     widest = vmax(widest, L.w);
   }
@@ -645,7 +685,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
   const int64_t plane = H * W;
   at::parallel_for(0, H, 4, [&](int64_t begin, int64_t end) {
     std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination, then radiance, of one row
-    std::vector<float> tmp(3 * static_cast<size_t>(widest));
+    std::vector<float> tmp(3 * static_cast<size_t>(widest) + 8);   // + 8: upsample_cols' block loads
     std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W));
     for (int64_t y = begin; y < end; ++y) {
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
