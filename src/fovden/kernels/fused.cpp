@@ -196,6 +196,10 @@ struct RowWork {
 // differently (tests/test_fused.py), in 6 instead of 7 operations and 2 instead of 4 broadcasts.
 // A tap beyond the last row / column points at the clipped one (there w or n is exactly 0).
 void history_taps(const FrameInputs& in, int y, RowWork& r) {
+  // software prefetch distance, pixels: 4 KB of history ahead (measured at 1080p on Zen 4: 16, 64,
+  // 128, 256 px gave -0.3, -1.2, -1.0, -0.2 ms of a 10 ms prepare; the hardware prefetcher alone
+  // leaves the two tap rows' loads stalling)
+  constexpr int kAhead = 128;
   const int W = in.W, H = in.H;
   const int64_t row = static_cast<int64_t>(y) * W;
   const float* mx = in.motion[0] + row;
@@ -237,6 +241,11 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
     __m256 acc[8];
     for (int k = 0; k < 8; ++k) {
       const int j = x + k;
+      if (j + kAhead < W) {   // both rows of the taps kAhead pixels on: one cache line per 2 pixels
+        const float* q = in.prev + r.o00[j + kAhead];
+        _mm_prefetch(reinterpret_cast<const char*>(q), _MM_HINT_T0);
+        _mm_prefetch(reinterpret_cast<const char*>(q + r.dy[j + kAhead]), _MM_HINT_T0);
+      }
       const float* p00 = in.prev + r.o00[j];
       const float* p10 = p00 + r.dy[j];
       const __m256 a = _mm256_loadu_ps(p00), b = _mm256_loadu_ps(p00 + r.dx[j]);
