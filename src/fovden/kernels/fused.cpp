@@ -197,7 +197,7 @@ struct RowWork {
 // A tap beyond the last row / column points at the clipped one (there w or n is exactly 0).
 void history_taps(const FrameInputs& in, int y, RowWork& r) {
   // software prefetch distance, pixels: 4 KB of history ahead (measured at 1080p on Zen 4: 16, 64,
-  // 128, 256 px gave -0.3, -1.2, -1.0, -0.2 ms of a 10 ms prepare; the hardware prefetcher alone
+  // 128, 256 px gave -0.5, -1.2, -1.0, -0.2 ms of a 10 ms prepare; the hardware prefetcher alone
   // leaves the two tap rows' loads stalling)
   constexpr int kAhead = 128;
   const int W = in.W, H = in.H;
