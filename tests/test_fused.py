@@ -63,27 +63,28 @@ def test_depth_scale_equals_the_reference(fused):
 
 
 @pytest.mark.parametrize("size", [(64, 96), (77, 101)])        # even, and odd (replicated edges)
-@pytest.mark.parametrize("history", [False, True])
+@pytest.mark.parametrize("history", [None, torch.float32, torch.float16])   # none, float32 or float16 state
 def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, history):
     h, w = size
     f = _frame(h, w, seed=1, shift=(2.3, -1.1))
     prev = prev8 = None
-    if history:
-        prev = torch.cat([torch.rand(1, 3, h, w) * 2, _frame(h, w, seed=2)["depth"] * 1.02,
-                          _frame(h, w, seed=1)["normal"]], dim=1)
-        prev8 = torch.cat([prev, torch.zeros(1, 1, h, w)], 1).permute(0, 2, 3, 1).contiguous()   # (1, H, W, 8)
+    prev_scale = 1.7                       # the state keeps depth / its frame's depth scale
+    if history is not None:
+        prev = torch.cat([torch.rand(1, 3, h, w) * 2, _frame(h, w, seed=2)["depth"] * (1.02 / prev_scale),
+                          _frame(h, w, seed=1)["normal"]], dim=1).to(history)
+        prev8 = torch.cat([prev, torch.zeros_like(prev[:, :1])], 1).permute(0, 2, 3, 1).contiguous()   # (1, H, W, 8)
     scale = frame_depth_scale(f["depth"])
     if prev is None:
         hist, valid = torch.zeros_like(f["color"]), torch.zeros_like(f["depth"])
     else:
-        hist, valid = reproject(prev, f["motion"], f["depth"], f["normal"])
+        hist, valid = reproject(prev.float(), f["motion"], f["depth"], f["normal"], prev_depth_scale=prev_scale)
         assert 0 < valid.mean() < 1   # both valid and rejected pixels are exercised
     lin, _ = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], hist, valid, scale)
     pyr = build_pyramid(lin, 4)
     sizes = [tuple(p.shape[-2:]) for p in pyr]
     boxes = [[3, 5, w - 7, h - 2], [0, 0, 0, 0], [1, 0, sizes[2][1], sizes[2][0] - 1], [0, 0, sizes[3][1], sizes[3][0]]]
-    outs = fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"], prev8, float(scale),
-                         0.01, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
+    outs = fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"], prev8, prev_scale,
+                         float(scale), 0.01, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
     assert outs[1].numel() == 0                                 # empty box: nothing written
     for k in (0, 2, 3):
         x0, y0, x1, y1 = boxes[k]
@@ -96,22 +97,28 @@ def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, histor
         assert torch.allclose(got, ref, rtol=1e-4, atol=1e-5), f"level {k + 1}: max diff {(got - ref).abs().max()}"
 
 
+@pytest.mark.parametrize("half_history", [False, True])
 @pytest.mark.parametrize("full,gaze", [(False, (150.3, 100.7)), (False, (0.0, 0.0)), (True, None)])
-def test_denoiser_fused_equals_reference_over_frames(fused, full, gaze):
+def test_denoiser_fused_equals_reference_over_frames(fused, full, gaze, half_history):
     torch.manual_seed(0)
     model = MultiScaleDenoiser().eval()
-    a = FoveatedDenoiser(model=model, full=full)
-    b = FoveatedDenoiser(model=model, full=full, fused=False)
+    a = FoveatedDenoiser(model=model, full=full, half_history=half_history)
+    b = FoveatedDenoiser(model=model, full=full, fused=False, half_history=half_history)
     assert a.fused and not b.fused
+    # float16 states round the same way, but a value on a rounding boundary can land one float16
+    # step (2^-11 relative) apart from float rounding differences upstream
+    tol = dict(rtol=2e-3, atol=1e-4) if half_history else dict(rtol=1e-4, atol=1e-5)
+    log_atol = 1e-3 if half_history else 1e-5          # log-illumination: absolute = relative
     for t in range(3):
         f = _frame(216, 384, seed=t, shift=(1.3, 0.4) if t else (0.0, 0.0))
         ra, rb = a(f, gaze=gaze), b(f, gaze=gaze)
         assert set(ra.layers) == set(rb.layers)
         for i in ra.layers:
-            assert torch.allclose(ra.layers[i].log_illum, rb.layers[i].log_illum, atol=1e-5), f"frame {t} layer {i}"
-            assert torch.allclose(ra.layers[i].radiance, rb.layers[i].radiance, rtol=1e-4, atol=1e-5)
-        assert torch.allclose(ra.radiance, rb.radiance, rtol=1e-4, atol=1e-5), f"frame {t}"
-        assert torch.allclose(a.history_state(), b.history_state(), rtol=1e-4, atol=1e-5)   # same history
+            assert torch.allclose(ra.layers[i].log_illum, rb.layers[i].log_illum, atol=log_atol), f"frame {t} layer {i}"
+            assert torch.allclose(ra.layers[i].radiance, rb.layers[i].radiance, **tol)
+        assert torch.allclose(ra.radiance, rb.radiance, **tol), f"frame {t}"
+        assert torch.allclose(a.history_state(), b.history_state(), **tol)   # same history
+        assert a._state.dtype == b._state.dtype == (torch.float16 if half_history else torch.float32)
 
 
 def test_fovden_fused_0_selects_the_reference_path(monkeypatch):
@@ -121,22 +128,52 @@ def test_fovden_fused_0_selects_the_reference_path(monkeypatch):
     assert not FoveatedDenoiser(model=MultiScaleDenoiser()).fused
 
 
-def test_history_survives_a_switch_between_fused_and_reference_paths(fused):
+@pytest.mark.parametrize("half_history", [False, True])
+def test_history_survives_a_switch_between_fused_and_reference_paths(fused, half_history):
     """The fused path keeps its history pixel-interleaved; the reference path reads it converted."""
     torch.manual_seed(0)
     model = MultiScaleDenoiser().eval()
     frames = [_frame(72, 128, seed=t, shift=(1.0, 0.5) if t else (0.0, 0.0)) for t in range(3)]
-    ref = FoveatedDenoiser(model=model, fused=False)
+    ref = FoveatedDenoiser(model=model, fused=False, half_history=half_history)
     expected = [ref(f, gaze=(40.0, 30.0)).radiance for f in frames]
+    tol = dict(rtol=2e-3, atol=1e-4) if half_history else dict(rtol=1e-4, atol=1e-5)
     for switch_to_reference in (True, False):
-        den = FoveatedDenoiser(model=model, fused=switch_to_reference)
+        den = FoveatedDenoiser(model=model, fused=switch_to_reference, half_history=half_history)
         saved = den._fused
         den._fused = saved if switch_to_reference else None
         out = [den(frames[0], gaze=(40.0, 30.0)).radiance]
         den._fused = None if switch_to_reference else fused   # switch paths mid-sequence
         out += [den(f, gaze=(40.0, 30.0)).radiance for f in frames[1:]]
         for t, (a, b) in enumerate(zip(out, expected)):
-            assert torch.allclose(a, b, rtol=1e-4, atol=1e-5), f"frame {t} after switch={switch_to_reference}"
+            assert torch.allclose(a, b, **tol), f"frame {t} after switch={switch_to_reference}"
+
+
+@pytest.mark.parametrize("use_fused", [True, False])
+def test_float16_history_is_close_to_float32_and_is_used(fused, use_fused):
+    """A float16 history changes the output by rounding only; it is still read (not rejected)."""
+    torch.manual_seed(0)
+    model = MultiScaleDenoiser().eval()
+    frames = [_frame(96, 160, seed=t, shift=(1.0, 0.5) if t else (0.0, 0.0)) for t in range(4)]
+    dens = {k: FoveatedDenoiser(model=model, fused=use_fused, half_history=k == "half") for k in ("half", "fp32", "cut")}
+    for f in frames:
+        out = {k: d(f, gaze=(50.0, 40.0)).radiance for k, d in dens.items()}
+        dens["cut"].reset()                                   # no history at all, for contrast
+    rel = lambda a, b: float(((a - b).abs() / (b.abs() + 1e-2)).mean())
+    assert rel(out["half"], out["fp32"]) < 2e-3
+    assert rel(out["cut"], out["fp32"]) > 10 * rel(out["half"], out["fp32"])
+    state = dens["half"].history_state()                      # depth back in the frame's units
+    assert torch.allclose(state[:, 3:4], frames[-1]["depth"], rtol=1e-3, atol=0)
+
+
+def test_float16_history_saturates_instead_of_overflowing(fused):
+    model = MultiScaleDenoiser().eval()
+    f = _frame(40, 64, seed=3)
+    f["color"] = f["color"] * 1e6                              # radiance far above float16's 65504
+    for use_fused in (True, False):
+        den = FoveatedDenoiser(model=model, fused=use_fused, full=True)
+        den(f)
+        state = den.history_state()
+        assert torch.isfinite(state).all() and float(state[:, :3].max()) == 65504.0
 
 
 def test_a_failed_build_falls_back_to_the_reference_path(monkeypatch, tmp_path, capfd):

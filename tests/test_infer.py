@@ -113,7 +113,7 @@ def test_full_inference_feeds_the_network_exactly_like_training(model):
     from fovden.train.unroll import FrameInputs, unroll
 
     frames = [_frame(seed=t, shift=1.0 if t else 0.0) for t in range(3)]
-    den = FoveatedDenoiser(model=model, full=True, channels_last=False)
+    den = FoveatedDenoiser(model=model, full=True, channels_last=False, half_history=False)   # training's precision
     ours = [den(f).radiance for f in frames]
     with torch.no_grad():
         records = unroll(model, [FrameInputs.from_full_frame(**f) for f in frames])

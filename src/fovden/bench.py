@@ -60,6 +60,7 @@ class BenchConfig:
         fused: use the fused CPU kernels (:mod:`fovden.kernels`) for the per-frame fixed work;
             False times the PyTorch reference path.
         halo: context pixels around the finer layers' regions (None: the network's, exact).
+        half_history: keep the temporal history in float16 (the denoiser's default).
     """
 
     width: int = 1920
@@ -73,6 +74,7 @@ class BenchConfig:
     seed: int = 0
     fused: bool = True
     halo: int | None = None
+    half_history: bool = True
 
     def __post_init__(self) -> None:
         if self.width < 16 or self.height < 16:
@@ -282,7 +284,8 @@ def _fovden_modes(plan: list[tuple[str, tuple[float, float] | None, bool]], den:
     steps = {}
     for name, gaze, full in plan:
         d = FoveatedDenoiser(model=den.model, display=den.display, device=den.device, full=full,
-                             band=den.band, channels_last=den.channels_last, fused=den.fused, halo=den.halo)
+                             band=den.band, channels_last=den.channels_last, fused=den.fused, halo=den.halo,
+                             half_history=den.half_history)
         stats[name] = []
 
         def step(frame, d=d, gaze=gaze, rows=stats[name]):
@@ -328,14 +331,14 @@ def make_denoiser(cfg: BenchConfig, device: torch.device, log: Callable[[str], N
     from .model.network import default_weights_path
 
     if cfg.weights is not None:
-        return FoveatedDenoiser(weights=cfg.weights, device=device, fused=cfg.fused, halo=cfg.halo), str(cfg.weights)
+        return FoveatedDenoiser(weights=cfg.weights, device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history), str(cfg.weights)
     path = default_weights_path()
     if path.is_file():
-        return FoveatedDenoiser(device=device, fused=cfg.fused, halo=cfg.halo), f"shipped ({path.name})"
+        return FoveatedDenoiser(device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history), f"shipped ({path.name})"
     log(f"note: no shipped weights at {path}; timing a randomly initialised MultiScaleDenoiser "
         "(frame time does not depend on weight values)")
     torch.manual_seed(cfg.seed)
-    return FoveatedDenoiser(model=MultiScaleDenoiser(), device=device, fused=cfg.fused, halo=cfg.halo), "random init (no shipped weights)"
+    return FoveatedDenoiser(model=MultiScaleDenoiser(), device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history), "random init (no shipped weights)"
 
 
 def machine_info(device: torch.device) -> dict[str, Any]:
@@ -425,6 +428,7 @@ def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None
     if cfg.fused and not den.fused and device.type == "cpu":
         log(f"note: fused kernels {kernels.status()}; timing the PyTorch reference path")
     machine["halo"] = den.halo
+    machine["history"] = "float16" if den.half_history else "float32"
     w, h = cfg.width, cfg.height
     plan = [("full", None, True), ("foveated-centre", (w / 2.0, h / 2.0), False),
             ("foveated-corner", (0.0, 0.0), False)]
@@ -456,6 +460,7 @@ def format_report(res: BenchResult) -> str:
              + f"), torch {res.machine['torch']}, {res.machine['torch_threads']} threads, "
              f"weights: {res.weights}; fused CPU kernels: {res.machine.get('fused_kernels', 'n/a')}; "
              f"allocator: {res.machine.get('allocator', 'n/a')}; halo: {res.machine.get('halo', 'n/a')} px; "
+             f"history: {res.machine.get('history', 'float32')}; "
              f"median of {cfg.frames} frames after {cfg.warmup} warm-up; "
              f"load average (1/5/15 min) before {_load(res.machine.get('load_average'))}, "
              f"after {_load(res.machine.get('load_average_after'))}", ""]

@@ -321,19 +321,22 @@ def _fvvdp_all(streams: Mapping[str, _Stream], refs: Seq[torch.Tensor], fps: flo
 # ------------------------------------------------------------------------------- many scenes
 
 def make_denoisers(weights: str | Path | None, device: str | torch.device = "cpu",
-                   display: Display | None = None, band: float | None = None, halo: int | None = None):
+                   display: Display | None = None, band: float | None = None, halo: int | None = None,
+                   half_history: bool = True):
     """``(full, foveated)`` :class:`~fovden.infer.FoveatedDenoiser` pair sharing one network."""
     from .infer import FoveatedDenoiser
 
-    full = FoveatedDenoiser(weights=weights, display=display, device=device, full=True, band=band)
-    fov = FoveatedDenoiser(model=full.model, display=display, device=device, full=False, band=band, halo=halo)
+    full = FoveatedDenoiser(weights=weights, display=display, device=device, full=True, band=band,
+                            half_history=half_history)
+    fov = FoveatedDenoiser(model=full.model, display=display, device=device, full=False, band=band, halo=halo,
+                           half_history=half_history)
     return full, fov
 
 
 def evaluate(seq_paths: Seq[str | Path], *, weights: str | Path | None = None,
              device: str | torch.device = "cpu", gaze_xy: XY | Callable[[int, int], XY] | None = None,
              gaze_file: str | Path | None = None, display: Display | None = None, band: float | None = None,
-             halo: int | None = None, config: EvalConfig = EvalConfig(), denoisers=None, progress: bool = True, log=print) -> dict:
+             halo: int | None = None, half_history: bool = True, config: EvalConfig = EvalConfig(), denoisers=None, progress: bool = True, log=print) -> dict:
     """Evaluate several sequences and summarise them (see :func:`evaluate_sequence`).
 
     ``denoisers``: a ``(full, foveated)`` pair to use instead of loading ``weights``.
@@ -345,7 +348,7 @@ def evaluate(seq_paths: Seq[str | Path], *, weights: str | Path | None = None,
     from .baselines.oidn import OIDNDenoiser
 
     display = display or Display()
-    full, fov = denoisers if denoisers is not None else make_denoisers(weights, device, display, band, halo)
+    full, fov = denoisers if denoisers is not None else make_denoisers(weights, device, display, band, halo, half_history)
     results = []
     with OIDNDenoiser(quality=config.oidn_quality, device=device) as oidn:
         for path in seq_paths:
@@ -359,6 +362,7 @@ def evaluate(seq_paths: Seq[str | Path], *, weights: str | Path | None = None,
         "weights": str(weights) if weights is not None else "shipped (fovden/weights/default.pt)",
         "device": str(device), "display": asdict(display), "config": asdict(config),
         "halo": getattr(fov, "halo", None), "fused_kernels": getattr(fov, "fused", None),
+        "history": "float16" if getattr(fov, "half_history", False) else "float32",
         "sequences": results, "mean": mean,
         "target": {"rule": f"test1 <= {RATIO_TARGET} x test2 at every layer, every scene and their mean",
                    "ratio_max": RATIO_TARGET, "holds": not misses, "misses": misses},
@@ -485,7 +489,8 @@ def write_report(results: dict, out_dir: str | Path) -> dict[str, Path]:
     paths = {"report": out / "report.md", "fig3": plot_fig3(results, out / "fig3_layers.png")}
     lines = ["# fovden eval", "",
              f"Weights: `{results['weights']}`; device: {results['device']}; foveated halo: "
-             f"{results.get('halo')} px; fused CPU kernels: {results.get('fused_kernels')}. ",
+             f"{results.get('halo')} px; fused CPU kernels: {results.get('fused_kernels')}; "
+             f"history: {results.get('history', 'float32')}. ",
              "Metrics: relMSE on linear HDR radiance (eps 0.01); PSNR, SSIM, FLIP, temporal error and "
              "FovVideoVDP on the tone-mapped sRGB frames (`fovden.tonemap`). Temporal error: MSE between the "
              "output's and the reference's warped frame-to-frame differences, outside disocclusions; "

@@ -50,6 +50,13 @@ FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
 #: pixel deviation 0.7 %), for 8.38x instead of 6.33x fewer pixels at the centre.
 DEFAULT_HALO = 0
 
+#: What a float16 history changes (``half_history=True``, the default; ``--fp32-history``):
+#: radiance and depth / the frame's mean depth are rounded to 11 significant bits (relative
+#: error <= 2^-11 = 0.05 %) and saturate at 65504; normals keep ~3 decimals. Measured in
+#: BENCHMARKS.md ("History precision").
+HALF_HISTORY_NOTE = "float16 history: radiance and depth / mean depth rounded to 11 bits, saturating at 65504"
+HALF_MAX = 65504.0
+
 
 class LayerResult:
     """One layer's own output for a frame.
@@ -158,6 +165,10 @@ class FoveatedDenoiser:
         fused: on CPU, run the per-frame fixed work (reprojection, features, pyramid, compositing,
             re-modulation) in the fused kernels of :mod:`fovden.kernels` (same values as the
             PyTorch path, to float rounding); falls back to PyTorch ops if they cannot be built.
+        half_history: keep the temporal history (the previous output, depth and normal) in
+            float16, 16 instead of 32 bytes a pixel, as engines keep TAA history buffers; its
+            depth is stored relative to that frame's mean depth (:data:`HALF_HISTORY_NOTE`).
+            Both paths round the same way. False keeps float32, the training path's precision.
 
     Example::
 
@@ -170,7 +181,7 @@ class FoveatedDenoiser:
     def __init__(self, weights: str | Path | None = None, display: Display | None = None,
                  device: str | torch.device = "cpu", full: bool = False, band: float | None = None,
                  channels_last: bool = True, half: bool = False, model: MultiScaleDenoiser | None = None,
-                 fused: bool = True, halo: int | None = None):
+                 fused: bool = True, halo: int | None = None, half_history: bool = True):
         self.device = torch.device(device)
         if model is None:
             path = Path(weights) if weights is not None else default_weights_path()
@@ -187,8 +198,11 @@ class FoveatedDenoiser:
         self.display = display or Display()
         self.full = full
         self.band = band
-        self._state: torch.Tensor | None = None   # previous [radiance, depth, normal], see _history
+        self._state: torch.Tensor | None = None   # previous [radiance, depth / scale, normal], see _history
         self._state_interleaved = False
+        self._state_scale = 1.0                   # the depth scale the state's depth is divided by
+        self.half_history = bool(half_history)
+        self._state_dtype = torch.float16 if self.half_history else torch.float32
         self._fused = kernels.load() if fused and self.device.type == "cpu" else None
         if halo is not None and halo < 0:
             raise FovdenError(f"--halo must be >= 0 pixels, got {halo}")
@@ -198,7 +212,7 @@ class FoveatedDenoiser:
     # ------------------------------------------------------------------------------ public
     def reset(self) -> None:
         """Forget the temporal history (call on a camera cut or a new sequence)."""
-        self._state = None
+        self._state, self._state_scale = None, 1.0
 
     def layout(self, width: int, height: int, gaze: tuple[float, float]) -> FoveationLayout:
         """The foveation layout this denoiser uses for a frame size and gaze."""
@@ -259,11 +273,11 @@ class FoveatedDenoiser:
             layout = self.layout(w, h, (float(gx), float(gy)))
         regions = self._whole_regions(w, h) if full else self.regions(layout)
         fused = self._use_fused(f)
-        pyr, demod = (self._features_fused if fused else self._features_reference)(f, regions)
+        pyr, demod, depth_scale = (self._features_fused if fused else self._features_reference)(f, regions)
         timings = {"prepare": self._clock() - t0}
         layers = self._run_layers(pyr, regions, (w, h), demod, timings)
         t = self._clock()
-        radiance = (self._finish_fused if fused else self._finish_reference)(layers, layout, f, demod)
+        radiance = (self._finish_fused if fused else self._finish_reference)(layers, layout, f, demod, depth_scale)
         timings["composite"] = self._clock() - t
         timings["total"] = self._clock() - t0
         return DenoiseResult(radiance, layers, layout, timings)
@@ -303,17 +317,27 @@ class FoveatedDenoiser:
         return out
 
     def history_state(self) -> torch.Tensor | None:
-        """The history kept for the next frame as (1, 7, H, W) ``[radiance, depth, normal]``, or None."""
+        """The history kept for the next frame as float32 (1, 7, H, W) ``[radiance, depth, normal]``
+        (depth in the frame's own units; values as stored, e.g. float16-rounded), or None."""
         if self._state is None:
             return None
+        state = self._stored_planar().float().clone()
+        state[:, 3:4] *= self._state_scale
+        return state
+
+    def _stored_planar(self) -> torch.Tensor:
+        """The state as stored (dtype, depth / scale) viewed as (1, 7, H, W)."""
         return self._state if not self._state_interleaved else self._state[..., :7].permute(0, 3, 1, 2)
 
     def _history(self, f: dict[str, torch.Tensor], interleaved: bool) -> torch.Tensor | None:
-        """The previous state in the layout a path reads, or None on the first frame / after a
-        size change (a cut). The fused path keeps it pixel-interleaved, (1, H, W, 8); the
-        reference path packed NCHW, (1, 7, H, W); a switch between them converts."""
-        state = self.history_state()
-        if state is None or state.shape[-2:] != f["color"].shape[-2:]:
+        """The previous state, as stored (its dtype; depth / :attr:`_state_scale`), in the layout a
+        path reads, or None on the first frame / after a size change (a cut). The fused path keeps
+        it pixel-interleaved, (1, H, W, 8); the reference path packed NCHW, (1, 7, H, W); a switch
+        between them converts."""
+        if self._state is None:
+            return None
+        state = self._stored_planar()
+        if state.shape[-2:] != f["color"].shape[-2:]:
             return None
         if not interleaved:
             return state.contiguous()
@@ -328,21 +352,23 @@ class FoveatedDenoiser:
     def _features_reference(self, f: dict[str, torch.Tensor], regions):
         """Warp, validity, linear features, pyramid, then log compression of each computed crop.
 
-        Returns ``({scale: (1, 10, h, w) features over its computed box, or None}, d)`` with ``d``
-        the (1, 3, H, W) demodulation factor.
+        Returns ``({scale: (1, 10, h, w) features over its computed box, or None}, d, depth_scale)``
+        with ``d`` the (1, 3, H, W) demodulation factor and ``depth_scale`` the frame's mean depth.
         """
         state = self._history(f, interleaved=False)
         if state is None:
             history = torch.zeros_like(f["color"])
             valid = torch.zeros_like(f["depth"])
         else:
-            history, valid = reproject(state, f["motion"], f["depth"], f["normal"])
+            history, valid = reproject(state.float(), f["motion"], f["depth"], f["normal"],
+                                       prev_depth_scale=self._state_scale)
+        scale = frame_depth_scale(f["depth"])
         lin, d = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
-                                 frame_depth_scale(f["depth"]), eps=self.model.config.demod_eps)
+                                 scale, eps=self.model.config.demod_eps)
         lin_pyr = build_pyramid(lin, self.model.n_scales)
         pyr = {i: None if computed is None else compress(crop(lin_pyr[i - 1], computed))
                for i, (_, computed) in regions.items()}
-        return pyr, d
+        return pyr, d, float(scale.flatten()[0])
 
     def _features_fused(self, f: dict[str, torch.Tensor], regions):
         """As :meth:`_features_reference` in one pass of ``fused.prepare``; ``d`` is computed lazily."""
@@ -351,7 +377,8 @@ class FoveatedDenoiser:
         boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
         scale = self._fused.depth_scale(f["depth"])
         outs = self._fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
-                                   self._history(f, interleaved=True), scale, eps, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
+                                   self._history(f, interleaved=True), self._state_scale, scale, eps,
+                                   DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
         cache: list[torch.Tensor] = []
 
@@ -359,7 +386,7 @@ class FoveatedDenoiser:
             if not cache:
                 cache.append(demodulation_factor(f["albedo"], f["depth"], eps))
             return cache[0]
-        return pyr, demod
+        return pyr, demod, scale
 
     # --- the UNets, coarse to fine, each over its computed region
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
@@ -402,16 +429,16 @@ class FoveatedDenoiser:
         return layers
 
     # --- composite + re-modulation: reference and fused paths
-    def _finish_reference(self, layers, layout, f, d: torch.Tensor) -> torch.Tensor:
+    def _finish_reference(self, layers, layout, f, d: torch.Tensor, depth_scale: float) -> torch.Tensor:
         log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
-        return self._finish(log_out, d, f)
+        return self._finish(log_out, d, f, depth_scale)
 
-    def _finish_fused(self, layers, layout, f, demod) -> torch.Tensor:
+    def _finish_fused(self, layers, layout, f, demod, depth_scale: float) -> torch.Tensor:
         """Composite, ``expm1``, re-modulation and history packing in one ``fused.composite_finish`` pass."""
         n = self.model.n_scales
         _, _, h, w = f["color"].shape
         radiance = f["color"].new_empty(1, 3, h, w)
-        state = f["color"].new_empty(1, h, w, 8)
+        state = f["color"].new_empty(1, h, w, 8, dtype=self._state_dtype)
         finer, boxes, scales, regions, radii, bands = [], [], [], [], [], []
         if layout is None:
             base, base_scale, gaze = layers[1].log_illum, 1, (0.0, 0.0)
@@ -434,23 +461,26 @@ class FoveatedDenoiser:
                 bands.append(layout.bands[i - 1])
         self._fused.composite_finish(radiance, state, base.float(), base_scale, finer, boxes, scales, regions, radii, bands,
                                      float(gaze[0]), float(gaze[1]), f["albedo"], f["normal"], f["depth"],
-                                     self.model.config.demod_eps)
-        self._state, self._state_interleaved = state, True
+                                     self.model.config.demod_eps, depth_scale)
+        self._state, self._state_interleaved, self._state_scale = state, True, depth_scale
         return radiance
 
-    def _finish(self, log_out: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor]) -> torch.Tensor:
+    def _finish(self, log_out: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor],
+                depth_scale: float) -> torch.Tensor:
         """Re-modulate the final log-illumination and keep it, packed, as the next frame's history.
 
-        The state is ``[radiance (3), depth (1), normal (3)]`` for one-pass reprojection
-        (:func:`fovden.warp.reproject`); the returned radiance is a view of it (a new buffer
-        every frame, so results handed out are never overwritten).
+        The state is ``[radiance (3), depth / depth_scale (1), normal (3)]`` for one-pass
+        reprojection (:func:`fovden.warp.reproject`), float16 (saturating at 65504) with
+        ``half_history``. The returned radiance is a new buffer every frame (with a float32
+        state, a view of it), so results handed out are never overwritten.
         """
         n, _, h, w = d.shape
         state = d.new_empty(n, 7, h, w)
         torch.mul(torch.expm1(log_out.float()).clamp_min_(0.0), d, out=state[:, 0:3])
-        state[:, 3:4] = f["depth"]
+        torch.mul(f["depth"], 1.0 / depth_scale, out=state[:, 3:4])
         state[:, 4:7] = f["normal"]
-        self._state, self._state_interleaved = state, False
+        kept = state.clamp_max(HALF_MAX).to(torch.float16) if self.half_history else state
+        self._state, self._state_interleaved, self._state_scale = kept, False, depth_scale
         return state[:, 0:3]
 
     def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout) -> torch.Tensor:

@@ -96,12 +96,15 @@ def _geometry_valid(warped_depth, warped_normal, depth, normal, depth_tol, norma
 
 
 def reproject(prev: torch.Tensor, motion: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor,
-              depth_tol: float = None, normal_cos: float = None) -> tuple[torch.Tensor, torch.Tensor]:
+              depth_tol: float = None, normal_cos: float = None,
+              prev_depth_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp a packed previous frame in one pass and test validity (the inference fast path).
 
     Args:
         prev: (N, C + 4, H, W) previous frame packed as ``[quantity (C), depth (1), normal (3)]``.
         motion, depth, normal: the current frame's buffers (see :func:`validity_mask`).
+        prev_depth_scale: ``prev``'s depth channel is depth / this (the warped value is scaled
+            back before the depth test).
 
     Returns:
         ``(warped quantity (N, C, H, W), valid (N, 1, H, W) float in {0, 1})``; identical to
@@ -112,7 +115,8 @@ def reproject(prev: torch.Tensor, motion: torch.Tensor, depth: torch.Tensor, nor
     grid = _sample_grid(motion.to(prev.dtype))
     warped = F.grid_sample(prev, grid, mode="bilinear", padding_mode="border", align_corners=False)
     c = prev.shape[1] - 4
-    ok = _geometry_valid(warped[:, c:c + 1], warped[:, c + 1:], depth, normal, depth_tol, normal_cos)
+    prev_depth = warped[:, c:c + 1] if prev_depth_scale == 1.0 else warped[:, c:c + 1] * prev_depth_scale
+    ok = _geometry_valid(prev_depth, warped[:, c + 1:], depth, normal, depth_tol, normal_cos)
     ok &= (grid.abs() <= 1.0).all(dim=-1).unsqueeze(1)
     valid = ok.to(depth.dtype)
     return warped[:, :c], valid

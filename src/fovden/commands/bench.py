@@ -22,6 +22,7 @@ def add_arguments(p) -> None:
     p.add_argument("--no-fused", action="store_true", help="time the PyTorch reference path instead of the "
                    "fused CPU kernels (fovden.kernels) for warp, features, pyramid and compositing")
     common.add_halo(p)
+    common.add_history(p)
     common.add_json(p)
 
 
@@ -31,7 +32,8 @@ def run(args) -> int:
     device = common.resolve_device(args.device)
     cfg = BenchConfig(width=args.width, height=args.height, device=device.type, frames=args.frames,
                       warmup=args.warmup, weights=args.weights, threads=args.threads, oidn=not args.no_oidn,
-                      fused=not args.no_fused, halo=args.halo)
+                      fused=not args.no_fused, halo=args.halo,
+                      half_history=not args.fp32_history)
     quiet = args.json == "-"
     result = run_bench(cfg, log=(lambda *a: None) if quiet else print)
     if not quiet:

@@ -83,6 +83,14 @@ def add_halo(parser: argparse.ArgumentParser) -> None:
                              "measures the difference: relMSE 2e-10 at 1080p)")
 
 
+def add_history(parser: argparse.ArgumentParser) -> None:
+    """Add ``--fp32-history``: keep the temporal history in float32 instead of float16."""
+    parser.add_argument("--fp32-history", action="store_true",
+                        help="keep the temporal history (previous output, depth, normal) in float32, the "
+                             "training path's precision, instead of float16 (half the memory traffic; "
+                             "BENCHMARKS.md measures the difference)")
+
+
 def resolve_device(name: str | None):
     """Turn a ``--device`` value into a ``torch.device``, with a clear error for missing CUDA."""
     import torch

@@ -24,6 +24,7 @@ def add_arguments(p) -> None:
     p.add_argument("--save-layers", action="store_true", help="write every layer's own output to layer{1..4}/")
     p.add_argument("--half", action="store_true", help="fp16 UNets (CUDA only)")
     common.add_halo(p)
+    common.add_history(p)
     common.add_json(p)
 
 
@@ -33,7 +34,7 @@ def run(args) -> int:
 
     device = common.resolve_device(args.device)
     den = FoveatedDenoiser(weights=args.weights, device=device, full=args.full, band=args.band, half=args.half,
-                           halo=args.halo)
+                           halo=args.halo, half_history=not args.fp32_history)
     gaze_xy = None
     if args.gaze is not None:
         from ..sequence import read_sequence_json

@@ -18,6 +18,7 @@ def add_arguments(p) -> None:
     p.add_argument("--band", type=float, default=None, help="smoothstep fade width in frame pixels "
                    "(default: a quarter of each layer radius)")
     common.add_halo(p)
+    common.add_history(p)
     p.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate the first N frames only")
     p.add_argument("--no-fvvdp", action="store_true", help="skip FovVideoVDP (the slowest metric)")
     p.add_argument("--report", metavar="DIR", help="write DIR/report.md, DIR/fig3_layers.png, DIR/comparison.png")
@@ -32,7 +33,8 @@ def run(args) -> int:
     gaze = (lambda w, h: args.gaze.resolve(w, h)) if args.gaze is not None else None
     config = EvalConfig(frames=args.frames, fvvdp=not args.no_fvvdp)
     results = evaluate(args.seq_dirs, weights=args.weights, device=device, gaze_xy=gaze,
-                       gaze_file=args.gaze_file, band=args.band, halo=args.halo, config=config, progress=not quiet,
+                       gaze_file=args.gaze_file, band=args.band, halo=args.halo,
+                       half_history=not args.fp32_history, config=config, progress=not quiet,
                        log=(lambda *a: None) if quiet else print)
     if args.report:
         paths = write_report(results, args.report)

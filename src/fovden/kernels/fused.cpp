@@ -16,6 +16,7 @@
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
+#include <c10/util/Half.h>
 
 #if defined(__AVX2__)
 #include <immintrin.h>
@@ -25,6 +26,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -42,7 +44,10 @@ struct FrameInputs {
   const float* normal[3];
   const float* depth = nullptr;
   const float* motion[2];
-  const float* prev = nullptr;   // (H, W, 8): radiance RGB, depth, normal XYZ, unused; null = no history
+  const void* prev = nullptr;    // (H, W, 8): radiance RGB, depth / prev_depth_scale, normal XYZ, unused;
+                                 // null = no history
+  bool prev_half = false;        // float16 (at::Half) instead of float32 state
+  float prev_depth_scale = 1.f;  // the previous frame's depth scale (its state stores depth / it)
   float depth_scale = 1.f;
   float eps = 0.01f;
   float escaped_factor = 1.01f;  // float(1 + eps)
@@ -86,24 +91,44 @@ inline void stream_fence() { _mm_sfence(); }
 inline void stream_fence() {}
 #endif
 
+constexpr float kHalfMax = 65504.f;   // largest finite float16
+
+#if defined(__AVX2__)
+inline void store_state8(float* p, __m256 v, bool nt) { store8(p, v, nt); }
+inline void store_state8(at::Half* p, __m256 v, bool nt) {   // round to nearest even, as torch's .half()
+  const __m128i h = _mm256_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  if (nt) _mm_stream_si128(reinterpret_cast<__m128i*>(p), h);
+  else _mm_storeu_si128(reinterpret_cast<__m128i*>(p), h);
+}
+#endif
+
 // One row of outputs: src[0..2] (planar radiance) to the planes dst[0..2], and all 8 channel
 // rows of src (null = zeros) interleaved into state[x * 8 + c], with stores that bypass the cache.
-inline void write_outputs(const float* const src[8], float* const dst[3], int64_t n, float* state) {
+// A float16 state saturates at 65504 (radiance, and depth / scale, which src[3] already is).
+template <typename T>
+inline void write_outputs(const float* const src[8], float* const dst[3], int64_t n, T* state) {
+  constexpr bool half = std::is_same<T, at::Half>::value;
   int64_t x = 0;
 #if defined(__AVX2__)
-  const bool nt_state = aligned32(state);
+  const bool nt_state = half ? (reinterpret_cast<uintptr_t>(state) & 15) == 0 : aligned32(state);
   const bool nt_planes = aligned32(dst[0]) && aligned32(dst[1]) && aligned32(dst[2]);
+  const __m256 cap = _mm256_set1_ps(kHalfMax);
   for (; x + 8 <= n; x += 8) {
     __m256 r[8];
     for (int c = 0; c < 8; ++c) r[c] = src[c] ? _mm256_loadu_ps(src[c] + x) : _mm256_setzero_ps();
     for (int c = 0; c < 3; ++c) store8(dst[c] + x, r[c], nt_planes);
+    if (half)
+      for (int c = 0; c < 4; ++c) r[c] = _mm256_min_ps(r[c], cap);
     transpose8(r);
-    for (int k = 0; k < 8; ++k) store8(state + (x + k) * 8, r[k], nt_state);
+    for (int k = 0; k < 8; ++k) store_state8(state + (x + k) * 8, r[k], nt_state);
   }
 #endif
   for (; x < n; ++x) {
     for (int c = 0; c < 3; ++c) dst[c][x] = src[c][x];
-    for (int c = 0; c < 8; ++c) state[x * 8 + c] = src[c] ? src[c][x] : 0.f;
+    for (int c = 0; c < 8; ++c) {
+      const float v = src[c] ? src[c][x] : 0.f;
+      state[x * 8 + c] = static_cast<T>(half && c < 4 ? std::min(v, kHalfMax) : v);
+    }
   }
 }
 
@@ -195,7 +220,12 @@ struct RowWork {
 // top), with FMAs: the same weights as ATen's (1-w)(1-n) a + w(1-n) b + (1-w)n c + wn d, rounded
 // differently (tests/test_fused.py), in 6 instead of 7 operations and 2 instead of 4 broadcasts.
 // A tap beyond the last row / column points at the clipped one (there w or n is exactly 0).
+inline __m256 load8(const float* p) { return _mm256_loadu_ps(p); }
+inline __m256 load8(const at::Half* p) { return _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p))); }
+
+template <typename T>
 void history_taps(const FrameInputs& in, int y, RowWork& r) {
+  const T* prev = static_cast<const T*>(in.prev);
   // software prefetch distance, pixels: 4 KB of history ahead (measured at 1080p on Zen 4: 16, 64,
   // 128, 256 px gave -0.5, -1.2, -1.0, -0.2 ms of a 10 ms prepare; the hardware prefetcher alone
   // leaves the two tap rows' loads stalling)
@@ -230,8 +260,8 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
     r.dx[x] = x0 + 1 < W ? kState : 0;
     r.dy[x] = y0 + 1 < H ? W * kState : 0;
   }
-  // the history is pixel-interleaved (8 floats a pixel): each tap is one contiguous load of all
-  // channels instead of 7 gathers from 7 planes
+  // the history is pixel-interleaved (8 values a pixel): each tap is one contiguous load of all
+  // channels instead of 7 gathers from 7 planes (float16: one 16-byte load and a conversion)
   float* hp[7];
   for (int c = 0; c < 7; ++c) hp[c] = r.h.data() + static_cast<int64_t>(c) * W;
   int x = 0;
@@ -242,14 +272,14 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
     for (int k = 0; k < 8; ++k) {
       const int j = x + k;
       if (j + kAhead < W) {   // both rows of the taps kAhead pixels on: one cache line per 2 pixels
-        const float* q = in.prev + r.o00[j + kAhead];
+        const T* q = prev + r.o00[j + kAhead];
         _mm_prefetch(reinterpret_cast<const char*>(q), _MM_HINT_T0);
         _mm_prefetch(reinterpret_cast<const char*>(q + r.dy[j + kAhead]), _MM_HINT_T0);
       }
-      const float* p00 = in.prev + r.o00[j];
-      const float* p10 = p00 + r.dy[j];
-      const __m256 a = _mm256_loadu_ps(p00), b = _mm256_loadu_ps(p00 + r.dx[j]);
-      const __m256 c = _mm256_loadu_ps(p10), d = _mm256_loadu_ps(p10 + r.dx[j]);
+      const T* p00 = prev + r.o00[j];
+      const T* p10 = p00 + r.dy[j];
+      const __m256 a = load8(p00), b = load8(p00 + r.dx[j]);
+      const __m256 c = load8(p10), d = load8(p10 + r.dx[j]);
       const __m256 w = _mm256_set1_ps(r.wx[j]);
       const __m256 top = _mm256_fmadd_ps(w, _mm256_sub_ps(b, a), a);
       const __m256 bottom = _mm256_fmadd_ps(w, _mm256_sub_ps(d, c), c);
@@ -260,14 +290,16 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
   }
 #endif
   for (; x < W; ++x) {   // the same operations, one pixel at a time
-    const float* p00 = in.prev + r.o00[x];
-    const float* p01 = p00 + r.dx[x];
-    const float* p10 = p00 + r.dy[x];
-    const float* p11 = p10 + r.dx[x];
+    const T* p00 = prev + r.o00[x];
+    const T* p01 = p00 + r.dx[x];
+    const T* p10 = p00 + r.dy[x];
+    const T* p11 = p10 + r.dx[x];
     const float w = r.wx[x], n = r.wy[x];
     for (int c = 0; c < 7; ++c) {
-      const float top = std::fma(w, p01[c] - p00[c], p00[c]);
-      const float bottom = std::fma(w, p11[c] - p10[c], p10[c]);
+      const float a = static_cast<float>(p00[c]), b = static_cast<float>(p01[c]);
+      const float cc = static_cast<float>(p10[c]), d = static_cast<float>(p11[c]);
+      const float top = std::fma(w, b - a, a);
+      const float bottom = std::fma(w, d - cc, cc);
       hp[c][x] = std::fma(n, bottom - top, top);
     }
   }
@@ -278,7 +310,8 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const int W = in.W;
   const int64_t row = static_cast<int64_t>(y) * W;
   if (in.prev != nullptr) {
-    history_taps(in, y, r);
+    if (in.prev_half) history_taps<at::Half>(in, y, r);
+    else history_taps<float>(in, y, r);
   } else {   // first frame: zero history, nothing valid (what the reference path feeds)
     std::fill(r.h.begin(), r.h.end(), 0.f);
     std::fill(r.inb.begin(), r.inb.end(), 0.f);
@@ -306,7 +339,7 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
     f[4][x] = n1[x];
     f[5][x] = depth / in.depth_scale;
     // warp._geometry_valid, then the on-screen test
-    const float wd = hs[3][x];
+    const float wd = hs[3][x] * in.prev_depth_scale;   // the state keeps depth / its frame's scale
     const bool prev_escaped = wd <= 0.f;
     const bool depth_ok = std::fabs(wd - depth) < in.depth_tol * depth;
     const float dot = hs[4][x] * n0[x] + hs[5][x] * n1[x] + hs[6][x] * n2[x];
@@ -408,22 +441,28 @@ void check_plane(const torch::Tensor& t, const char* name, int64_t c, int64_t h,
   TORCH_CHECK(t.is_contiguous(), name, " must be contiguous NCHW");
 }
 
-// The pixel-interleaved history state: contiguous float32 (1, H, W, 8).
-void check_state(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
-  TORCH_CHECK(t.dtype() == torch::kFloat32 && t.dim() == 4 && t.size(0) == 1 && t.size(1) == h
-              && t.size(2) == w && t.size(3) == kState && t.is_contiguous(),
-              name, " must be a contiguous float32 (1, ", h, ", ", w, ", ", kState, ") state, got ", t.sizes());
+// The pixel-interleaved history state: contiguous float32 or float16 (1, H, W, 8). Returns
+// whether it is float16.
+bool check_state(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
+  TORCH_CHECK((t.dtype() == torch::kFloat32 || t.dtype() == torch::kFloat16) && t.dim() == 4 && t.size(0) == 1
+              && t.size(1) == h && t.size(2) == w && t.size(3) == kState && t.is_contiguous(),
+              name, " must be a contiguous float32 or float16 (1, ", h, ", ", w, ", ", kState, ") state, got ",
+              t.dtype(), " ", t.sizes());
+  return t.dtype() == torch::kFloat16;
 }
 
 }  // namespace
 
 // Warp the history, test validity, build the linear features and their pyramid, log-compress,
 // and write each level's box as a contiguous (1, h, w, 10) tensor, in one pass over the frame.
+// prev: the state composite_finish wrote for the previous frame (float32 or float16), whose depth
+// channel is that frame's depth / prev_depth_scale.
 //
 // boxes[k] = (x0, y0, x1, y1) of level k+1 in its pixels; an empty box (x1 <= x0) writes nothing
 // (the result is then a (1, 0, 0, 10) tensor). Returns one tensor per level.
 std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, torch::Tensor normal,
                                    torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
+                                   double prev_depth_scale,
                                    double depth_scale, double eps, double depth_tol, double normal_cos,
                                    std::vector<std::vector<int64_t>> boxes, bool compress) {
   const int64_t H = color.size(2), W = color.size(3);
@@ -447,8 +486,9 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   in.motion[0] = motion.data_ptr<float>();
   in.motion[1] = motion.data_ptr<float>() + plane;
   if (prev.has_value() && prev->defined()) {
-    check_state(*prev, "history", H, W);
-    in.prev = prev->data_ptr<float>();
+    in.prev_half = check_state(*prev, "history", H, W);
+    in.prev = prev->data_ptr();
+    in.prev_depth_scale = static_cast<float>(prev_depth_scale);
   }
   in.depth_scale = static_cast<float>(depth_scale);
   in.eps = static_cast<float>(eps);
@@ -652,16 +692,18 @@ Layer make_layer(const torch::Tensor& t, const std::vector<int64_t>& box, int64_
 //
 // base: the coarsest layer (whole, scale base_scale); finer[j] = (result, box, scale, region, r,
 // b) from coarse to fine. radiance (1, 3, H, W) receives max(expm1(composite), 0) * d (d =
-// albedo + eps, 1 + eps where the ray escaped); state (1, H, W, 8) the next frame's history:
-// that radiance, depth, normal, 0 per pixel.
+// albedo + eps, 1 + eps where the ray escaped); state (1, H, W, 8), float32 or float16, the next
+// frame's history: that radiance, depth * (1 / depth_scale), normal, 0 per pixel (float16
+// saturating at 65504).
 void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor base, int64_t base_scale,
                       std::vector<torch::Tensor> finer, std::vector<std::vector<int64_t>> boxes,
                       std::vector<int64_t> scales, std::vector<std::vector<int64_t>> regions,
                       std::vector<double> radii, std::vector<double> bands, double gaze_x, double gaze_y,
-                      torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps) {
+                      torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps,
+                      double depth_scale) {
   const int64_t H = radiance.size(2), W = radiance.size(3);
   check_plane(radiance, "radiance", 3, H, W);
-  check_state(state, "state", H, W);
+  const bool half_state = check_state(state, "state", H, W);
   check_plane(albedo, "albedo", 3, H, W);
   check_plane(normal, "normal", 3, H, W);
   check_plane(depth, "depth", 1, H, W);
@@ -687,7 +729,8 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     widest = vmax(widest, L.w);
   }
   float* out = radiance.data_ptr<float>();
-  float* st = state.data_ptr<float>();
+  void* st = state.data_ptr();
+  const float inv_depth_scale = static_cast<float>(1.0 / depth_scale);
   const float* alb = albedo.data_ptr<float>();
   const float* nrm = normal.data_ptr<float>();
   const float* dep = depth.data_ptr<float>();
@@ -695,7 +738,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
   at::parallel_for(0, H, 4, [&](int64_t begin, int64_t end) {
     std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination, then radiance, of one row
     std::vector<float> tmp(3 * static_cast<size_t>(widest) + 8);   // + 8: upsample_cols' block loads
-    std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W));
+    std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W)), dq(static_cast<size_t>(W));
     for (int64_t y = begin; y < end; ++y) {
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
       for (int c = 0; c < 3; ++c) upsample_cols(bcols, tmp.data() + c * B.w, v.data() + c * W);
@@ -727,10 +770,13 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
         }
       }
       // the radiance planes and the next frame's history, pixel-interleaved
-      const float* const planes[kState] = {v.data(), v.data() + W, v.data() + 2 * W, dr,
+      #pragma omp simd
+      for (int64_t x = 0; x < W; ++x) dq[x] = dr[x] * inv_depth_scale;   // the state keeps depth / scale
+      const float* const planes[kState] = {v.data(), v.data() + W, v.data() + 2 * W, dq.data(),
                                            nrm + row, nrm + plane + row, nrm + 2 * plane + row, nullptr};
       float* const outs[3] = {out + row, out + plane + row, out + 2 * plane + row};
-      write_outputs(planes, outs, W, st + row * kState);
+      if (half_state) write_outputs(planes, outs, W, static_cast<at::Half*>(st) + row * kState);
+      else write_outputs(planes, outs, W, static_cast<float*>(st) + row * kState);
     }
     stream_fence();
   });
