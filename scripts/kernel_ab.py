@@ -1,0 +1,107 @@
+"""A/B timing of two builds of the fused kernels, in one process, alternating call by call.
+
+This VM's speed drifts 10-20 % within a minute, more than most kernel changes are worth, so two
+builds are compared by loading both (``torch.utils.cpp_extension.load`` under distinct names) and
+timing them alternately on the same frame: the two passes of a foveated frame at 1080p -
+``prepare`` (warp, validity, features, pyramid) and ``composite_finish`` (composite, expm1,
+re-modulation, history) - with the shipped network's layer results in between held fixed.
+
+Usage::
+
+    .venv/bin/python scripts/kernel_ab.py OLD.cpp NEW.cpp [--gaze corner|centre|full] [--calls 60]
+    .venv/bin/python scripts/kernel_ab.py src/fovden/kernels/fused.cpp src/fovden/kernels/fused.cpp:NO_EXPM1
+
+``SRC:DEF1,DEF2`` compiles SRC with ``-DDEF1 -DDEF2`` (to time a build with one part compiled
+out). A build without ``depth_scale`` (older than 2026-12-12 afternoon) gets PyTorch's
+``frame_depth_scale`` in its place, as it had. Prints median ms per pass and of their sum.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from fovden import kernels, runtime
+from fovden.bench import synthetic_frame
+from fovden.infer import FoveatedDenoiser
+from fovden.model.features import frame_depth_scale
+
+
+class _OldBuild:
+    """A build without ``depth_scale``: the PyTorch reduction it replaced."""
+
+    def __init__(self, module):
+        self._m = module
+
+    def __getattr__(self, name):
+        return getattr(self._m, name)
+
+    def depth_scale(self, depth: torch.Tensor) -> float:
+        return float(frame_depth_scale(depth))
+
+
+def build(spec: str):
+    """Compile ``SRC[:DEF,...]`` under a name derived from its content and defines."""
+    from torch.utils.cpp_extension import load
+
+    src, _, defs = spec.partition(":")
+    flags = [f"-D{d}" for d in defs.split(",") if d]
+    name = "fovden_ab_" + hashlib.sha1(Path(src).read_bytes() + defs.encode()).hexdigest()[:10]
+    kernels._ensure_ninja_on_path()
+    module = load(name=name, sources=[src], extra_cflags=kernels._CFLAGS + flags, extra_ldflags=["-fopenmp"])
+    return module if hasattr(module, "depth_scale") else _OldBuild(module)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("a", help="first build: fused.cpp path[:DEFINES]")
+    ap.add_argument("b", help="second build: fused.cpp path[:DEFINES]")
+    ap.add_argument("--gaze", choices=("corner", "centre", "full"), default="corner")
+    ap.add_argument("--calls", type=int, default=60, help="calls per build (default 60)")
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--height", type=int, default=1080)
+    args = ap.parse_args()
+
+    runtime.keep_freed_memory()
+    torch.set_num_threads(2)
+    mods = [build(args.a), build(args.b)]
+    w, h = args.width, args.height
+    gaze = {"corner": (0.0, 0.0), "centre": (w / 2.0, h / 2.0)}.get(args.gaze)
+    den = FoveatedDenoiser(full=args.gaze == "full")
+    if not den.fused:
+        raise SystemExit(f"fused kernels unavailable: {kernels.status()}")
+    frames = [synthetic_frame(w, h, t) for t in range(3)]
+    for frame in frames[:2]:                         # a history to warp
+        den(frame, gaze=gaze)
+    f = den._frame_to_device(frames[2])
+    layout = None if gaze is None else den.layout(w, h, gaze)
+    regions = den._whole_regions(w, h) if gaze is None else den.regions(layout)
+    pyr, demod, scale = den._features_fused(f, regions)
+    layers = den._run_layers(pyr, regions, (w, h), demod, {})
+    state, state_scale = den._state, den._state_scale
+    times = {0: ([], []), 1: ([], [])}
+    for i in range(args.calls):
+        for k in (0, 1) if i % 2 == 0 else (1, 0):   # alternate the order too
+            den._fused = mods[k]
+            den._state, den._state_interleaved, den._state_scale = state, True, state_scale
+            t0 = time.perf_counter()
+            den._features_fused(f, regions)
+            t1 = time.perf_counter()
+            den._finish_fused(layers, layout, f, demod, scale)
+            t2 = time.perf_counter()
+            times[k][0].append((t1 - t0) * 1e3)
+            times[k][1].append((t2 - t1) * 1e3)
+    for k, spec in enumerate((args.a, args.b)):
+        p, c = times[k]
+        total = statistics.median(a + b for a, b in zip(p, c))
+        print(f"{spec}: {args.gaze} prepare {statistics.median(p):.2f} ms, composite {statistics.median(c):.2f} ms, "
+              f"sum {total:.2f} ms (median of {args.calls})")
+
+
+if __name__ == "__main__":
+    main()
