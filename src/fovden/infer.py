@@ -50,11 +50,10 @@ FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
 #: pixel deviation 0.7 %), for 8.38x instead of 6.33x fewer pixels at the centre.
 DEFAULT_HALO = 0
 
-#: What a float16 history changes (``half_history=True``, the default; ``--fp32-history``):
-#: radiance and depth / the frame's mean depth are rounded to 11 significant bits (relative
-#: error <= 2^-11 = 0.05 %) and saturate at 65504; normals keep ~3 decimals. Measured in
-#: BENCHMARKS.md ("History precision").
-HALF_HISTORY_NOTE = "float16 history: radiance and depth / mean depth rounded to 11 bits, saturating at 65504"
+#: Largest finite float16. What a float16 history changes (``half_history=True``, the default;
+#: ``--fp32-history`` keeps float32): radiance and depth / the frame's mean depth are rounded to
+#: 11 significant bits (relative error <= 2^-11 = 0.05 %) and saturate at this value; normals
+#: keep ~3 decimals. Measured in BENCHMARKS.md ("History precision").
 HALF_MAX = 65504.0
 
 
@@ -167,7 +166,7 @@ class FoveatedDenoiser:
             PyTorch path, to float rounding); falls back to PyTorch ops if they cannot be built.
         half_history: keep the temporal history (the previous output, depth and normal) in
             float16, 16 instead of 32 bytes a pixel, as engines keep TAA history buffers; its
-            depth is stored relative to that frame's mean depth (:data:`HALF_HISTORY_NOTE`).
+            depth is stored relative to that frame's mean depth (:data:`HALF_MAX`).
             Both paths round the same way. False keeps float32, the training path's precision.
 
     Example::
@@ -368,7 +367,7 @@ class FoveatedDenoiser:
         lin_pyr = build_pyramid(lin, self.model.n_scales)
         pyr = {i: None if computed is None else compress(crop(lin_pyr[i - 1], computed))
                for i, (_, computed) in regions.items()}
-        return pyr, d, float(scale.flatten()[0])
+        return pyr, d, float(scale.flatten()[0])   # a batch stores every depth / the first frame's scale
 
     def _features_fused(self, f: dict[str, torch.Tensor], regions):
         """As :meth:`_features_reference` in one pass of ``fused.prepare``; ``d`` is computed lazily."""
