@@ -3,14 +3,16 @@
 // frame several times with one pass over it, threaded with at::parallel_for (PyTorch's own
 // thread pool: no second OpenMP runtime competing for the cores).
 //
-// They compute exactly what the PyTorch reference path computes (fovden.warp.reproject,
+// They compute what the PyTorch reference path computes (fovden.warp.reproject,
 // fovden.model.features.linear_features, fovden.pyramid.build_pyramid, the log compression,
-// FoveatedDenoiser._composite and _finish), with the same arithmetic in the same order where it
-// matters (grid_sample's unnormalisation, bilinear weights, torch.lerp), so results agree to
-// float rounding; tests/test_fused.py checks every output against the reference path.
+// FoveatedDenoiser._composite and _finish), with the same taps, weights and decisions
+// (grid_sample's unnormalisation and clipping, the validity tests, torch.lerp's two forms);
+// where a different order of the same operations is cheaper (the bilinear blends as lerps with
+// FMAs, separable upsampling) it says so, and results agree to float rounding;
+// tests/test_fused.py checks every output against the reference path.
 //
-// Conventions: tensors are float32, batch 1. Inputs are NCHW contiguous planes; layer results may
-// have any strides. Boxes are (x0, y0, x1, y1), half-open, in the pixels of their layer.
+// Conventions: tensors are float32 (the history state float32 or float16), batch 1. Inputs are
+// NCHW contiguous planes; layer results may have any strides. Boxes are (x0, y0, x1, y1), half-open, in the pixels of their layer.
 // Feature channel order is fovden.model.channels.FEATURE_CHANNELS:
 //   illum.RGB (0-2), normal.XY (3-4), depth.Z (5), history.RGB (6-8), history.valid (9).
 
