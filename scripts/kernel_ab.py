@@ -12,8 +12,11 @@ Usage::
     .venv/bin/python scripts/kernel_ab.py src/fovden/kernels/fused.cpp src/fovden/kernels/fused.cpp:NO_EXPM1
 
 ``SRC:DEF1,DEF2`` compiles SRC with ``-DDEF1 -DDEF2`` (to time a build with one part compiled
-out). A build without ``depth_scale`` (older than 2026-12-12 afternoon) gets PyTorch's
-``frame_depth_scale`` in its place, as it had. Prints median ms per pass and of their sum.
+out). Builds older than the float16 history (2026-12-12, 16:00 UTC) are adapted for timing: their
+``prepare`` / ``composite_finish`` get the arguments they knew, PyTorch's ``frame_depth_scale``
+stands in for a missing ``depth_scale`` (as they had it), and the history is float32 for both
+builds. (Their validity test then sees the stored depth / scale as depth: timing, not values.)
+Prints median ms per pass and of their sum.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from fovden.model.features import frame_depth_scale
 
 
 class _OldBuild:
-    """A build without ``depth_scale``: the PyTorch reduction it replaced."""
+    """A build of the interface before the float16 history, adapted to the current calls."""
 
     def __init__(self, module):
         self._m = module
@@ -42,7 +45,20 @@ class _OldBuild:
         return getattr(self._m, name)
 
     def depth_scale(self, depth: torch.Tensor) -> float:
+        if hasattr(self._m, "depth_scale"):
+            return self._m.depth_scale(depth)
         return float(frame_depth_scale(depth))
+
+    def prepare(self, *args):
+        return self._m.prepare(*args[:6], *args[7:])          # no previous depth scale
+
+    def composite_finish(self, *args):
+        return self._m.composite_finish(*args[:-1])           # no depth scale for the state
+
+
+def _is_current(module) -> bool:
+    """Whether ``prepare`` takes the previous frame's depth scale (13 arguments)."""
+    return "arg12" in (module.prepare.__doc__ or "")
 
 
 def build(spec: str):
@@ -54,7 +70,7 @@ def build(spec: str):
     name = "fovden_ab_" + hashlib.sha1(Path(src).read_bytes() + defs.encode()).hexdigest()[:10]
     kernels._ensure_ninja_on_path()
     module = load(name=name, sources=[src], extra_cflags=kernels._CFLAGS + flags, extra_ldflags=["-fopenmp"])
-    return module if hasattr(module, "depth_scale") else _OldBuild(module)
+    return module if _is_current(module) else _OldBuild(module)
 
 
 def main() -> None:
@@ -72,7 +88,8 @@ def main() -> None:
     mods = [build(args.a), build(args.b)]
     w, h = args.width, args.height
     gaze = {"corner": (0.0, 0.0), "centre": (w / 2.0, h / 2.0)}.get(args.gaze)
-    den = FoveatedDenoiser(full=args.gaze == "full")
+    old = any(isinstance(m, _OldBuild) for m in mods)
+    den = FoveatedDenoiser(full=args.gaze == "full", half_history=not old)
     if not den.fused:
         raise SystemExit(f"fused kernels unavailable: {kernels.status()}")
     frames = [synthetic_frame(w, h, t) for t in range(3)]
