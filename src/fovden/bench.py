@@ -330,15 +330,16 @@ def make_denoiser(cfg: BenchConfig, device: torch.device, log: Callable[[str], N
     from .model import MultiScaleDenoiser
     from .model.network import default_weights_path
 
+    opts = dict(device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history)
     if cfg.weights is not None:
-        return FoveatedDenoiser(weights=cfg.weights, device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history), str(cfg.weights)
+        return FoveatedDenoiser(weights=cfg.weights, **opts), str(cfg.weights)
     path = default_weights_path()
     if path.is_file():
-        return FoveatedDenoiser(device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history), f"shipped ({path.name})"
+        return FoveatedDenoiser(**opts), f"shipped ({path.name})"
     log(f"note: no shipped weights at {path}; timing a randomly initialised MultiScaleDenoiser "
         "(frame time does not depend on weight values)")
     torch.manual_seed(cfg.seed)
-    return FoveatedDenoiser(model=MultiScaleDenoiser(), device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history), "random init (no shipped weights)"
+    return FoveatedDenoiser(model=MultiScaleDenoiser(), **opts), "random init (no shipped weights)"
 
 
 def machine_info(device: torch.device) -> dict[str, Any]:
@@ -428,7 +429,7 @@ def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None
     if cfg.fused and not den.fused and device.type == "cpu":
         log(f"note: fused kernels {kernels.status()}; timing the PyTorch reference path")
     machine["halo"] = den.halo
-    machine["history"] = "float16" if den.half_history else "float32"
+    machine["history"] = str(den.history_dtype).removeprefix("torch.")
     w, h = cfg.width, cfg.height
     plan = [("full", None, True), ("foveated-centre", (w / 2.0, h / 2.0), False),
             ("foveated-corner", (0.0, 0.0), False)]

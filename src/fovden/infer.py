@@ -201,7 +201,6 @@ class FoveatedDenoiser:
         self._state_interleaved = False
         self._state_scale = 1.0                   # the depth scale the state's depth is divided by
         self.half_history = bool(half_history)
-        self._state_dtype = torch.float16 if self.half_history else torch.float32
         self._fused = kernels.load() if fused and self.device.type == "cpu" else None
         if halo is not None and halo < 0:
             raise FovdenError(f"--halo must be >= 0 pixels, got {halo}")
@@ -280,6 +279,11 @@ class FoveatedDenoiser:
         timings["composite"] = self._clock() - t
         timings["total"] = self._clock() - t0
         return DenoiseResult(radiance, layers, layout, timings)
+
+    @property
+    def history_dtype(self) -> torch.dtype:
+        """The dtype the temporal history is kept in (float16 with ``half_history``, else float32)."""
+        return torch.float16 if self.half_history else torch.float32
 
     @property
     def fused(self) -> bool:
@@ -437,7 +441,7 @@ class FoveatedDenoiser:
         n = self.model.n_scales
         _, _, h, w = f["color"].shape
         radiance = f["color"].new_empty(1, 3, h, w)
-        state = f["color"].new_empty(1, h, w, 8, dtype=self._state_dtype)
+        state = f["color"].new_empty(1, h, w, 8, dtype=self.history_dtype)
         finer, boxes, scales, regions, radii, bands = [], [], [], [], [], []
         if layout is None:
             base, base_scale, gaze = layers[1].log_illum, 1, (0.0, 0.0)
