@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import re
 import statistics
 import time
 from pathlib import Path
@@ -36,10 +37,16 @@ from fovden.model.features import frame_depth_scale
 
 
 class _OldBuild:
-    """A build of the interface before the float16 history, adapted to the current calls."""
+    """A build of an earlier interface, adapted to the current calls (timing only).
 
-    def __init__(self, module):
+    Generations: before the float16 history (no previous depth scale in ``prepare``, no depth
+    scale in ``composite_finish``), and before per-scale demodulation (no ``per_scale`` flag,
+    the features of legacy networks).
+    """
+
+    def __init__(self, module, has_prev_scale: bool):
         self._m = module
+        self._has_prev_scale = has_prev_scale
 
     def __getattr__(self, name):
         return getattr(self._m, name)
@@ -50,15 +57,21 @@ class _OldBuild:
         return float(frame_depth_scale(depth))
 
     def prepare(self, *args):
+        args = args[:-1]                                      # no per_scale flag
+        if self._has_prev_scale:
+            return self._m.prepare(*args)
         return self._m.prepare(*args[:6], *args[7:])          # no previous depth scale
 
     def composite_finish(self, *args):
+        if self._has_prev_scale:
+            return self._m.composite_finish(*args)
         return self._m.composite_finish(*args[:-1])           # no depth scale for the state
 
 
-def _is_current(module) -> bool:
-    """Whether ``prepare`` takes the previous frame's depth scale (13 arguments)."""
-    return "arg12" in (module.prepare.__doc__ or "")
+def _prepare_arity(module) -> int:
+    """How many arguments ``prepare`` takes (pybind11 names them arg0 ... in its docstring)."""
+    doc = module.prepare.__doc__ or ""
+    return 1 + max((int(m) for m in re.findall(r"arg(\d+)", doc)), default=-1)
 
 
 def build(spec: str):
@@ -70,7 +83,8 @@ def build(spec: str):
     name = "fovden_ab_" + hashlib.sha1(Path(src).read_bytes() + defs.encode()).hexdigest()[:10]
     kernels._ensure_ninja_on_path()
     module = load(name=name, sources=[src], extra_cflags=kernels._CFLAGS + flags, extra_ldflags=["-fopenmp"])
-    return module if _is_current(module) else _OldBuild(module)
+    arity = _prepare_arity(module)
+    return module if arity >= 14 else _OldBuild(module, has_prev_scale=arity == 13)
 
 
 def main() -> None:

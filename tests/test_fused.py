@@ -7,8 +7,8 @@ import torch
 
 from fovden import kernels
 from fovden.infer import FoveatedDenoiser, crop
-from fovden.model import MultiScaleDenoiser
-from fovden.model.features import compress, frame_depth_scale, linear_features
+from fovden.model import MultiScaleDenoiser, NetworkConfig
+from fovden.model.features import compress, demodulate, frame_depth_scale, linear_features
 from fovden.pyramid import build_pyramid
 from fovden.warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject
 
@@ -64,7 +64,8 @@ def test_depth_scale_equals_the_reference(fused):
 
 @pytest.mark.parametrize("size", [(64, 96), (77, 101)])        # even, and odd (replicated edges)
 @pytest.mark.parametrize("history", [None, torch.float32, torch.float16])   # none, float32 or float16 state
-def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, history):
+@pytest.mark.parametrize("per_scale", [True, False], ids=["per-scale-demod", "legacy-demod"])
+def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, history, per_scale):
     h, w = size
     f = _frame(h, w, seed=1, shift=(2.3, -1.1))
     prev = prev8 = None
@@ -79,16 +80,19 @@ def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, histor
     else:
         hist, valid = reproject(prev.float(), f["motion"], f["depth"], f["normal"], prev_depth_scale=prev_scale)
         assert 0 < valid.mean() < 1   # both valid and rejected pixels are exercised
-    lin, _ = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], hist, valid, scale)
+    lin, d = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], hist, valid, scale,
+                             demodulate=not per_scale)
     pyr = build_pyramid(lin, 4)
+    d_pyr = build_pyramid(d, 4)
     sizes = [tuple(p.shape[-2:]) for p in pyr]
     boxes = [[3, 5, w - 7, h - 2], [0, 0, 0, 0], [1, 0, sizes[2][1], sizes[2][0] - 1], [0, 0, sizes[3][1], sizes[3][0]]]
     outs = fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"], prev8, prev_scale,
-                         float(scale), 0.01, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
+                         float(scale), 0.01, DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True, per_scale)
     assert outs[1].numel() == 0                                 # empty box: nothing written
     for k in (0, 2, 3):
-        x0, y0, x1, y1 = boxes[k]
-        ref = compress(crop(pyr[k], (x0, y0, x1, y1)))
+        box = tuple(boxes[k])
+        lin_k = demodulate(crop(pyr[k], box), crop(d_pyr[k], box)) if per_scale else crop(pyr[k], box)
+        ref = compress(lin_k)
         got = outs[k].permute(0, 3, 1, 2)
         assert got.shape == ref.shape
         # validity decisions must agree exactly; values to float rounding (the reference's own
@@ -98,10 +102,11 @@ def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, histor
 
 
 @pytest.mark.parametrize("half_history", [False, True])
-@pytest.mark.parametrize("full,gaze", [(False, (150.3, 100.7)), (False, (0.0, 0.0)), (True, None)])
-def test_denoiser_fused_equals_reference_over_frames(fused, full, gaze, half_history):
+@pytest.mark.parametrize("full,gaze,per_scale", [(False, (150.3, 100.7), True), (False, (0.0, 0.0), True),
+                                                 (True, None, True), (False, (150.3, 100.7), False)])
+def test_denoiser_fused_equals_reference_over_frames(fused, full, gaze, half_history, per_scale):
     torch.manual_seed(0)
-    model = MultiScaleDenoiser().eval()
+    model = MultiScaleDenoiser(NetworkConfig(demodulate_per_scale=per_scale)).eval()
     a = FoveatedDenoiser(model=model, full=full, half_history=half_history)
     b = FoveatedDenoiser(model=model, full=full, fused=False, half_history=half_history)
     assert a.fused and not b.fused

@@ -176,3 +176,36 @@ def test_shipped_weights_load_without_a_path():
     model, payload = load_checkpoint(path)
     assert isinstance(model, MultiScaleDenoiser) and payload["meta"].get("step", 0) > 0
     assert path.stat().st_size < 8e6
+
+
+def test_per_scale_demodulation_divides_each_scale_by_its_own_averaged_albedo():
+    g = torch.Generator().manual_seed(5)
+    h = w = 16
+    color = torch.rand(1, 3, h, w, generator=g) * 4
+    albedo = torch.rand(1, 3, h, w, generator=g)
+    normal = torch.nn.functional.normalize(torch.rand(1, 3, h, w, generator=g) + 0.1, dim=1)
+    depth = 1 + torch.rand(1, 1, h, w, generator=g)
+    history = torch.rand(1, 3, h, w, generator=g)
+    valid = torch.ones(1, 1, h, w)
+    scale = frame_depth_scale(depth)
+    raw, d = linear_features(color, albedo, normal, depth, history, valid, scale, demodulate=False)
+    legacy, _ = linear_features(color, albedo, normal, depth, history, valid, scale)
+    per_scale, old = feature_pyramid(raw, 3, d), feature_pyramid(legacy, 3)
+    assert torch.equal(per_scale[0], old[0])                     # scale 1: the same features
+    box = lambda x, k: x[..., :k, :k].mean(dim=(-2, -1))        # mean over the top-left k x k block
+    want_illum = torch.log1p(box(color, 4) / box(d, 4))          # scale 3 pixel (0, 0): 4x4 block
+    want_hist = torch.log1p(box(history, 4) / box(d, 4))
+    assert torch.allclose(per_scale[2][0, ch.ILLUM, 0, 0], want_illum[0], atol=1e-6)
+    assert torch.allclose(per_scale[2][0, ch.HISTORY, 0, 0], want_hist[0], atol=1e-6)
+    legacy_illum = torch.log1p(box(color / d, 4))
+    assert torch.allclose(old[2][0, ch.ILLUM, 0, 0], legacy_illum[0], atol=1e-6)
+    assert not torch.allclose(want_illum, legacy_illum, atol=1e-3)   # the two really differ here
+    assert torch.equal(per_scale[2][:, ch.NORMAL], old[2][:, ch.NORMAL])
+
+
+def test_checkpoints_without_the_demodulation_field_load_as_legacy(tmp_path):
+    assert NetworkConfig().demodulate_per_scale
+    data = NetworkConfig().to_dict()
+    assert NetworkConfig.from_dict(data).demodulate_per_scale
+    del data["demodulate_per_scale"]
+    assert not NetworkConfig.from_dict(data).demodulate_per_scale

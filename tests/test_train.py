@@ -271,3 +271,50 @@ def test_freeze_scales_keeps_those_unets_fixed_and_trains_the_rest(tmp_path):
     assert any(not torch.equal(before[k], after[k]) for k in trained)
     with pytest.raises(FovdenError, match="scale 5 does not exist"):
         train(_config(tmp_path, out=str(tmp_path / "b"), steps=1, freeze_scales=(5,)), progress=False)
+
+
+def test_detach_coarse_cuts_only_the_gradient_between_scales(tmp_path):
+    torch.manual_seed(0)
+    model = MultiScaleDenoiser(TINY)
+    frame = _frames(tmp_path)[0]
+    attached = denoise_step(model, frame, None)[0]
+    detached = denoise_step(model, frame, None, detach_coarse=True)[0]
+    assert torch.equal(attached, detached)                     # same values
+    coarse = list(model.unets[1].parameters())
+    grads = torch.autograd.grad(attached.sum(), coarse, allow_unused=True)
+    assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
+    assert not detached.requires_grad or all(
+        g is None for g in torch.autograd.grad(detached.sum(), coarse, allow_unused=True))
+    # the coarse scale still learns from its own output
+    outs = denoise_step(model, frame, None, detach_coarse=True)[1]
+    own = torch.autograd.grad(outs[1].result.sum(), coarse, allow_unused=True)
+    assert any(g is not None and float(g.abs().sum()) > 0 for g in own)
+
+
+def test_init_starts_a_new_run_from_given_weights(tmp_path):
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    first = train(_config(tmp_path, steps=2), progress=False)
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    # zero optimizer steps would be an error; one step at a tiny lr stays close to the start
+    second = train(_config(tmp_path, out=str(tmp_path / "b"), steps=1, lr=1e-9, warmup_steps=1, init=str(ckpt)),
+                   progress=False)
+    for k, v in first.model.state_dict().items():
+        assert torch.allclose(second.model.state_dict()[k], v, atol=1e-6), k
+    rows = list(csv.DictReader(open(tmp_path / "b" / "log.csv", newline="")))
+    assert int(rows[-1]["step"]) == 1                           # a fresh schedule: counted from 0
+    with pytest.raises(FovdenError, match="weights file not found"):
+        train(_config(tmp_path, out=str(tmp_path / "c"), steps=1, init=str(tmp_path / "none.pt")), progress=False)
+
+
+def test_demodulation_overrides_init_weights_and_guards_resume(tmp_path):
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    legacy = train(_config(tmp_path, steps=1, network=NetworkConfig(widths=(8, 12), convs_per_level=1,
+                                                                    demodulate_per_scale=False)), progress=False)
+    assert not legacy.model.config.demodulate_per_scale
+    ckpt = str(tmp_path / "run" / "checkpoint.pt")
+    moved = train(_config(tmp_path, out=str(tmp_path / "b"), steps=1, init=ckpt, demodulation="per-scale",
+                          network=NetworkConfig()), progress=False)     # the default network: take --init's
+    assert moved.model.config.demodulate_per_scale and moved.model.config.widths == (8, 12)
+    with pytest.raises(FovdenError, match="cannot resume"):
+        train(_config(tmp_path, steps=2, demodulation="per-scale", network=NetworkConfig()), resume=True,
+              progress=False)

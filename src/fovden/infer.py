@@ -33,7 +33,8 @@ import torch.nn.functional as F
 from .errors import FovdenError
 from .foveation import Display, FoveationLayout, box_area, layer_scale, layer_size, make_layout  # noqa: F401 (box_area re-exported)
 from . import kernels
-from .model.features import compress, demodulation_factor, frame_depth_scale, linear_features, to_radiance
+from .model.features import (compress, demodulate, demodulation_factor, frame_depth_scale, linear_features,
+                             to_radiance)
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject
@@ -366,11 +367,16 @@ class FoveatedDenoiser:
             history, valid = reproject(state.float(), f["motion"], f["depth"], f["normal"],
                                        prev_depth_scale=self._state_scale)
         scale = frame_depth_scale(f["depth"])
+        per_scale = self.model.config.demodulate_per_scale
         lin, d = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
-                                 scale, eps=self.model.config.demod_eps)
+                                 scale, eps=self.model.config.demod_eps, demodulate=not per_scale)
         lin_pyr = build_pyramid(lin, self.model.n_scales)
-        pyr = {i: None if computed is None else compress(crop(lin_pyr[i - 1], computed))
-               for i, (_, computed) in regions.items()}
+        d_pyr = build_pyramid(d, self.model.n_scales) if per_scale else None
+
+        def level(i: int, box: Box) -> torch.Tensor:   # scale i's features over box, compressed
+            x = crop(lin_pyr[i - 1], box)
+            return compress(demodulate(x, crop(d_pyr[i - 1], box)) if per_scale else x)
+        pyr = {i: None if computed is None else level(i, computed) for i, (_, computed) in regions.items()}
         return pyr, d, float(scale.flatten()[0])   # a batch stores every depth / the first frame's scale
 
     def _features_fused(self, f: dict[str, torch.Tensor], regions):
@@ -381,7 +387,8 @@ class FoveatedDenoiser:
         scale = self._fused.depth_scale(f["depth"])
         outs = self._fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
                                    self._history(f, interleaved=True), self._state_scale, scale, eps,
-                                   DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True)
+                                   DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True,
+                                   self.model.config.demodulate_per_scale)
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
         cache: list[torch.Tensor] = []
 

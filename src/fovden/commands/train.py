@@ -52,6 +52,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"weight of the temporal loss term (default {d.loss.temporal_weight})")
     parser.add_argument("--freeze-scales", type=int, nargs="+", default=(), metavar="K",
                         help="keep these scales' UNets fixed (1 = finest), e.g. to fine-tune only the coarse layers")
+    parser.add_argument("--init", metavar="WEIGHTS", default=None,
+                        help="start a new run from these weights (a weights file or a run's checkpoint.pt; "
+                             "fresh optimizer and learning-rate schedule), e.g. to fine-tune the shipped "
+                             "fovden/weights/default.pt; ignored when --resume finds RUN/checkpoint.pt")
+    parser.add_argument("--demodulation", choices=("per-scale", "legacy"), default=None,
+                        help="how coarse scales demodulate illumination and history: by the albedo "
+                             "averaged to the scale (per-scale, the default of new networks) or before "
+                             "averaging (legacy, weights before v9); with --init it overrides the weights' "
+                             "setting (their shapes are the same)")
+    parser.add_argument("--detach-coarse", action="store_true",
+                        help="feed each finer scale its coarser result without gradient, so every scale's "
+                             "UNet learns only from its own output's loss (the standalone layers of the "
+                             "paper's Fig. 3; with --freeze-scales 1 the finest UNet runs without a graph)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -66,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
         frames=args.frames, lr=args.lr, warmup_steps=args.warmup, device=args.device, workers=args.workers,
         threads=args.threads, val_every=args.val_every, val_clips=args.val_clips, val_crop=args.val_crop, ckpt_every=args.ckpt_every,
         log_every=args.log_every, amp=args.amp, compile=args.compile, seed=args.seed, network=network,
-        freeze_scales=tuple(args.freeze_scales),
+        freeze_scales=tuple(args.freeze_scales), detach_coarse=args.detach_coarse,
+        init=args.init, demodulation=args.demodulation,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight),
     )
     result = train(config, resume=args.resume, progress=not args.no_progress)

@@ -34,6 +34,7 @@
 namespace {
 
 constexpr int kFeat = 10;   // len(FEATURE_CHANNELS)
+constexpr int kRow = 13;    // planar pyramid rows: the 10 features + the demodulation factor RGB
 constexpr int kState = 8;   // history state, pixel-interleaved: radiance RGB, depth, normal XYZ, 0
 
 // ------------------------------------------------------------------------------------ prepare
@@ -55,6 +56,8 @@ struct FrameInputs {
   float escaped_factor = 1.01f;  // float(1 + eps)
   float depth_tol = 0.1f;
   float normal_cos = 0.8f;
+  bool per_scale = true;         // NetworkConfig.demodulate_per_scale: rows keep radiance and d,
+                                 // store_row divides at each level; false: divided here, d = 1
   std::vector<float> base_x, base_y;   // grid_sample coordinates of pixel centres (warp._base_grid)
   float step_x = 0.f, step_y = 0.f;    // 2 / W, 2 / H
 };
@@ -307,7 +310,10 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
   }
 }
 
-// One row of linear full-resolution features: dst is (10, W), planar (channel c at dst + c W).
+// One row of linear full-resolution features: dst is (13, W), planar (channel c at dst + c W):
+// the 10 features, illumination and history as radiance, then the demodulation factor d in
+// 10-12 (per-scale demodulation: store_row divides by d averaged to its level); with
+// in.per_scale false, illumination and history are divided here and d is 1 (x / 1 = x exactly).
 void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const int W = in.W;
   const int64_t row = static_cast<int64_t>(y) * W;
@@ -324,8 +330,9 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const float *alb0 = in.albedo[0] + row, *alb1 = in.albedo[1] + row, *alb2 = in.albedo[2] + row;
   const float *n0 = in.normal[0] + row, *n1 = in.normal[1] + row, *n2 = in.normal[2] + row;
   const float* dep = in.depth + row;
-  float* f[kFeat];
-  for (int c = 0; c < kFeat; ++c) f[c] = dst + static_cast<int64_t>(c) * W;
+  float* f[kRow];
+  for (int c = 0; c < kRow; ++c) f[c] = dst + static_cast<int64_t>(c) * W;
+  const bool per_scale = in.per_scale;
   #pragma omp simd
   for (int x = 0; x < W; ++x) {
     const float depth = dep[x];
@@ -334,9 +341,9 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
     const float d0 = escaped ? in.escaped_factor : alb0[x] + in.eps;
     const float d1 = escaped ? in.escaped_factor : alb1[x] + in.eps;
     const float d2 = escaped ? in.escaped_factor : alb2[x] + in.eps;
-    f[0][x] = col0[x] / d0;
-    f[1][x] = col1[x] / d1;
-    f[2][x] = col2[x] / d2;
+    f[0][x] = per_scale ? col0[x] : col0[x] / d0;
+    f[1][x] = per_scale ? col1[x] : col1[x] / d1;
+    f[2][x] = per_scale ? col2[x] : col2[x] / d2;
     f[3][x] = n0[x];
     f[4][x] = n1[x];
     f[5][x] = depth / in.depth_scale;
@@ -347,10 +354,13 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
     const float dot = hs[4][x] * n0[x] + hs[5][x] * n1[x] + hs[6][x] * n2[x];
     const bool surface_ok = !escaped & !prev_escaped & depth_ok & (dot > in.normal_cos);
     const bool ok = (surface_ok | (escaped & prev_escaped)) & (r.inb[x] != 0.f);
-    f[6][x] = hs[0][x] / d0;
-    f[7][x] = hs[1][x] / d1;
-    f[8][x] = hs[2][x] / d2;
+    f[6][x] = per_scale ? hs[0][x] : hs[0][x] / d0;
+    f[7][x] = per_scale ? hs[1][x] : hs[1][x] / d1;
+    f[8][x] = per_scale ? hs[2][x] : hs[2][x] / d2;
     f[9][x] = ok ? 1.f : 0.f;
+    f[10][x] = per_scale ? d0 : 1.f;
+    f[11][x] = per_scale ? d1 : 1.f;
+    f[12][x] = per_scale ? d2 : 1.f;
   }
 }
 
@@ -366,13 +376,14 @@ struct LevelOut {
 struct Scratch {
   explicit Scratch(int W) : work(W), tmp(static_cast<size_t>(W) * kFeat) {}
   RowWork work;
-  std::vector<std::vector<float>> rows[2];   // (10, W_k) planar rows of every level below the top
-  std::vector<float> tmp;                    // store_row's log-compressed channels
+  std::vector<std::vector<float>> rows[2];   // (13, W_k) planar rows of every level below the top
+  std::vector<float> tmp;                    // store_row's demodulated (and compressed) channels
 };
 
-// Row y of level L from a planar row src (10, L.W) into its output box, pixel-major (x, 10) as
-// the UNets read it (channels-last), with log1p(max(x, 0)) on the illumination-like channels
-// (features.compress). tmp: scratch of at least 10 (x1 - x0) floats.
+// Row y of level L from a planar row src (13, L.W) into its output box, pixel-major (x, 10) as
+// the UNets read it (channels-last): illumination and history divided by the level's d
+// (features.demodulate), then log1p(max(x, 0)) on them (features.compress).
+// tmp: scratch of at least 10 (x1 - x0) floats.
 inline void store_row(const LevelOut& L, int y, const float* src, float* tmp) {
   if (y < L.y0 || y >= L.y1 || L.x1 <= L.x0) return;
   const int64_t npx = L.x1 - L.x0;
@@ -380,11 +391,17 @@ inline void store_row(const LevelOut& L, int y, const float* src, float* tmp) {
   const float* ch[kFeat];
   for (int c = 0; c < kFeat; ++c) {
     const float* s = src + static_cast<int64_t>(c) * L.W + L.x0;
-    const bool log_channel = L.compress && (c < 3 || (c >= 6 && c < 9));
-    if (!log_channel) { ch[c] = s; continue; }
+    const bool illum_channel = c < 3 || (c >= 6 && c < 9);
+    if (!illum_channel) { ch[c] = s; continue; }
+    const float* dv = src + static_cast<int64_t>(10 + (c < 3 ? c : c - 6)) * L.W + L.x0;
     float* q = tmp + c * npx;
-    #pragma omp simd
-    for (int64_t p = 0; p < npx; ++p) q[p] = log1p_pos(vmax(s[p], 0.f));
+    if (L.compress) {
+      #pragma omp simd
+      for (int64_t p = 0; p < npx; ++p) q[p] = log1p_pos(vmax(s[p] / dv[p], 0.f));
+    } else {
+      #pragma omp simd
+      for (int64_t p = 0; p < npx; ++p) q[p] = s[p] / dv[p];
+    }
     ch[c] = q;
   }
   int64_t p = 0;
@@ -405,7 +422,7 @@ inline void store_row(const LevelOut& L, int y, const float* src, float* tmp) {
     for (int c = 0; c < kFeat; ++c) dst[p * kFeat + c] = ch[c][p];
 }
 
-// Row y of level k (0-based) into dst (10, W_k), planar, computing the rows below it recursively.
+// Row y of level k (0-based) into dst (13, W_k), planar, computing the rows below it recursively.
 // Level k+1 pixel = mean of the 2x2 block (2x, 2y) .. (2x+1, 2y+1) of level k, the last row /
 // column replicated when level k's size is odd (pyramid.downsample2x).
 void level_row(const FrameInputs& in, const std::vector<LevelOut>& levels, Scratch& scratch,
@@ -421,7 +438,7 @@ void level_row(const FrameInputs& in, const std::vector<LevelOut>& levels, Scrat
     if (yb != ya) level_row(in, levels, scratch, k - 1, yb, b, 2 * y + 1 < fine.H);
     else b = a;
     const int Wk = levels[k].W, Wf = fine.W, pairs = Wf / 2;   // x < pairs: both columns inside
-    for (int c = 0; c < kFeat; ++c) {
+    for (int c = 0; c < kRow; ++c) {
       const float* ac = a + static_cast<int64_t>(c) * Wf;
       const float* bc = b + static_cast<int64_t>(c) * Wf;
       float* o = dst + static_cast<int64_t>(c) * Wk;
@@ -458,7 +475,9 @@ bool check_state(const torch::Tensor& t, const char* name, int64_t h, int64_t w)
 // Warp the history, test validity, build the linear features and their pyramid, log-compress,
 // and write each level's box as a contiguous (1, h, w, 10) tensor, in one pass over the frame.
 // prev: the state composite_finish wrote for the previous frame (float32 or float16), whose depth
-// channel is that frame's depth / prev_depth_scale.
+// channel is that frame's depth / prev_depth_scale. per_scale: level k's illumination and history
+// are divided by the demodulation factor averaged to level k (NetworkConfig.demodulate_per_scale);
+// false: by the full-resolution factor before averaging (the legacy features).
 //
 // boxes[k] = (x0, y0, x1, y1) of level k+1 in its pixels; an empty box (x1 <= x0) writes nothing
 // (the result is then a (1, 0, 0, 10) tensor). Returns one tensor per level.
@@ -466,7 +485,7 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
                                    torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
                                    double prev_depth_scale,
                                    double depth_scale, double eps, double depth_tol, double normal_cos,
-                                   std::vector<std::vector<int64_t>> boxes, bool compress) {
+                                   std::vector<std::vector<int64_t>> boxes, bool compress, bool per_scale) {
   const int64_t H = color.size(2), W = color.size(3);
   check_plane(color, "color", 3, H, W);
   check_plane(albedo, "albedo", 3, H, W);
@@ -497,6 +516,7 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   in.escaped_factor = static_cast<float>(1.0 + eps);
   in.depth_tol = static_cast<float>(depth_tol);
   in.normal_cos = static_cast<float>(normal_cos);
+  in.per_scale = per_scale;
   // warp._base_grid: (arange + 0.5) * (2 / size) - 1, in float32
   in.step_x = static_cast<float>(2.0 / W);
   in.step_y = static_cast<float>(2.0 / H);
@@ -535,9 +555,9 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
     Scratch scratch(in.W);
     for (int s = 0; s < 2; ++s) {
       scratch.rows[s].resize(n);
-      for (int k = 0; k < n; ++k) scratch.rows[s][k].resize(static_cast<size_t>(levels[k].W) * kFeat);
+      for (int k = 0; k < n; ++k) scratch.rows[s][k].resize(static_cast<size_t>(levels[k].W) * kRow);
     }
-    std::vector<float> row(static_cast<size_t>(levels[top].W) * kFeat);
+    std::vector<float> row(static_cast<size_t>(levels[top].W) * kRow);
     for (int64_t y = begin; y < end; ++y) level_row(in, levels, scratch, top, static_cast<int>(y), row.data(), true);
   });
   return outputs;

@@ -9,16 +9,25 @@ illumination bilinearly upsampled to this scale. Names follow the EXR layer nami
 =================  ====  ===================================================================
 name               from  meaning
 =================  ====  ===================================================================
-illum.R/G/B        file  log1p(color / d): demodulated noisy illumination, d = demodulation
-                         factor (:func:`fovden.model.features.demodulation_factor`)
+illum.R/G/B        file  log1p(down_i(color) / down_i(d)): demodulated noisy illumination, d =
+                         demodulation factor (:func:`fovden.model.features.demodulation_factor`),
+                         down_i = 2x2 averaging to scale i (see "per-scale demodulation" below)
 normal.X/Y         file  camera-space shading normal, x and y (z is implied, facing camera)
 depth.Z            file  linear view depth / frame-wide depth scale (never per crop)
-history.R/G/B      warp  log1p(warp(previous final radiance) / d): history demodulated by the
-                         *current* frame's albedo
+history.R/G/B      warp  log1p(down_i(warp(previous final radiance)) / down_i(d)): history
+                         demodulated by the *current* frame's albedo
 history.valid      warp  1 where reprojection is valid (:func:`fovden.warp.validity_mask`),
                          0 on disocclusions / off-screen; averaged to a fraction at coarse scales
 coarse.R/G/B       net   upsampled denoised log-illumination of scale i+1 (scales 1..N-1 only)
 =================  ====  ===================================================================
+
+Per-scale demodulation (``NetworkConfig.demodulate_per_scale``, the default since the v9
+weights): scale i's output is re-modulated by ``down_i(d)`` and compared with ``down_i(reference)``,
+so the illumination it should predict is ``down_i(R) / down_i(d)``; ``down_i(color) / down_i(d)``
+is an unbiased estimate of exactly that, and a history that is slightly misaligned with the
+current albedo (bilinear reprojection) is not amplified by dark albedo before it is averaged.
+Older checkpoints averaged the demodulated values, ``down_i(color / d)``; at scale 1 both are
+the same. Measured in BENCHMARKS.md (per-layer section).
 
 Each UNet outputs ``OUTPUT_CHANNELS``: the intermediate log-illumination, the compositor
 weight (Vogels et al. 2018, Sec. 5) and the temporal blend weight (Hasselgren et al. 2020).

@@ -55,6 +55,7 @@ def linear_features(
     valid: torch.Tensor,
     depth_scale: torch.Tensor,
     eps: float = DEMOD_EPS,
+    demodulate: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Stack the full-resolution features in :data:`~fovden.model.channels.FEATURE_CHANNELS` order.
 
@@ -65,25 +66,44 @@ def linear_features(
             (zeros on the first frame).
         valid: (N, 1, H, W) reprojection validity (zeros on the first frame).
         depth_scale: (N, 1, 1, 1) from :func:`frame_depth_scale` of the whole frame.
+        demodulate: divide illumination and history by ``d`` here (scale-1 features, and every
+            scale of a legacy network); False keeps them as radiance for :func:`feature_pyramid`'s
+            per-scale demodulation.
 
     Returns:
-        ``(features, d)``: (N, 10, H, W) **linear** features (illumination and history
-        demodulated but not yet log-compressed), and the (N, 3, H, W) demodulation factor.
+        ``(features, d)``: (N, 10, H, W) **linear** features (not yet log-compressed), and the
+        (N, 3, H, W) demodulation factor.
     """
     d = demodulation_factor(albedo, depth, eps)
     inputs = (color, albedo, normal, depth, history, valid, depth_scale)
     if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
-        feats = torch.cat((color / d, normal[:, 0:2], depth / depth_scale, history / d, valid), dim=1)
+        illum, hist = (color / d, history / d) if demodulate else (color, history)
+        feats = torch.cat((illum, normal[:, 0:2], depth / depth_scale, hist, valid), dim=1)
         return feats, d
     # inference: fill one buffer slice by slice, without temporaries or a concatenation
     n, _, h, w = color.shape
     feats = color.new_empty(n, len(ch.FEATURE_CHANNELS), h, w)
-    torch.div(color, d, out=feats[:, ch.ILLUM])
+    if demodulate:
+        torch.div(color, d, out=feats[:, ch.ILLUM])
+        torch.div(history, d, out=feats[:, ch.HISTORY])
+    else:
+        feats[:, ch.ILLUM] = color
+        feats[:, ch.HISTORY] = history
     feats[:, ch.NORMAL] = normal[:, 0:2]
     torch.div(depth, depth_scale, out=feats[:, ch.DEPTH])
-    torch.div(history, d, out=feats[:, ch.HISTORY])
     feats[:, ch.VALID] = valid
     return feats, d
+
+
+def demodulate(level: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Divide the illumination and history channels of linear features by ``d`` (a new tensor).
+
+    Args:
+        level: (N, 10, h, w) linear features whose illumination / history are radiance.
+        d: (N, 3, h, w) the demodulation factor averaged to the same scale and crop.
+    """
+    return torch.cat((level[:, ch.ILLUM] / d, level[:, ch.NORMAL], level[:, ch.DEPTH],
+                      level[:, ch.HISTORY] / d, level[:, ch.VALID]), dim=1)
 
 
 def compress(features: torch.Tensor) -> torch.Tensor:
@@ -94,12 +114,22 @@ def compress(features: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def feature_pyramid(features: torch.Tensor, n_scales: int) -> list[torch.Tensor]:
+def feature_pyramid(features: torch.Tensor, n_scales: int, d: torch.Tensor | None = None) -> list[torch.Tensor]:
     """Downsample the linear features to every scale, then log-compress each.
+
+    Args:
+        features: (N, 10, H, W) from :func:`linear_features`.
+        d: None when ``features`` are already demodulated (legacy networks); else the
+            (N, 3, H, W) demodulation factor, and ``features`` hold radiance
+            (``linear_features(..., demodulate=False)``): scale i is then demodulated by
+            ``d`` averaged to scale i (per-scale demodulation, :mod:`fovden.model.channels`).
 
     Returns ``[scale1, ..., scaleN]``, each (N, 10, ceil(H/2^(i-1)), ceil(W/2^(i-1))).
     """
-    return [compress(level) for level in build_pyramid(features, n_scales)]
+    levels = build_pyramid(features, n_scales)
+    if d is not None:
+        levels = [demodulate(lv, dv) for lv, dv in zip(levels, build_pyramid(d, n_scales))]
+    return [compress(level) for level in levels]
 
 
 def to_radiance(log_illum: torch.Tensor, d: torch.Tensor) -> torch.Tensor:

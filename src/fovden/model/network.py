@@ -54,6 +54,9 @@ class NetworkConfig:
     demod_eps: float = 0.01                # see fovden.model.features.DEMOD_EPS
     residual_input: bool = True            # f = illum_in + UNet: training starts from the noisy
                                            # input instead of black (whose relative-L2 loss is huge)
+    demodulate_per_scale: bool = True      # scale i's illumination / history = down_i(x) / down_i(d)
+                                           # (fovden.model.channels); False: down_i(x / d), the
+                                           # weights before v9 (a checkpoint without the field)
     feature_channels: tuple[str, ...] = ch.FEATURE_CHANNELS
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] = ch.OUTPUT_CHANNELS
@@ -68,6 +71,7 @@ class NetworkConfig:
         if unknown:
             raise CheckpointError(f"network config has fields this fovden does not know: {', '.join(unknown)}")
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        kwargs.setdefault("demodulate_per_scale", False)   # written before the field existed
         return cls(**kwargs)
 
 
@@ -167,12 +171,15 @@ class MultiScaleDenoiser(nn.Module):
         result = composited + alpha * (history - composited)      # Hasselgren et al. 2020
         return ScaleOutput(result, f, composited, a, alpha)
 
-    def forward(self, pyramid: list[torch.Tensor]) -> list[ScaleOutput]:
+    def forward(self, pyramid: list[torch.Tensor], detach_coarse: bool = False) -> list[ScaleOutput]:
         """Run every scale at its full size (training, ``--full``).
 
         Args:
             pyramid: ``[scale1, ..., scaleN]`` compressed features from
                 :func:`fovden.model.features.feature_pyramid`.
+            detach_coarse: feed each finer scale its coarser result cut from the autograd
+                graph, so a scale's UNet learns only from its own output's loss (training:
+                ``fovden train --detach-coarse``). The values are the same either way.
 
         Returns:
             ``[out_scale1, ..., out_scaleN]`` (index 0 = finest).
@@ -182,7 +189,7 @@ class MultiScaleDenoiser(nn.Module):
         for scale in range(self.n_scales, 0, -1):
             out = self.run_scale(scale, pyramid[scale - 1], coarse)
             outs[scale - 1] = out
-            coarse = out.result
+            coarse = out.result.detach() if detach_coarse else out.result
         return outs  # type: ignore[return-value]
 
 

@@ -82,6 +82,10 @@ class TrainConfig:
     detach_history: bool = False       # truncate back-propagation through the recurrent history
     channels_last: bool = True         # NHWC weights: 2-3x faster small convolutions with oneDNN on CPU
     freeze_scales: tuple[int, ...] = ()  # scales (1 = finest) whose UNet is not updated (fine-tuning)
+    detach_coarse: bool = False        # each scale learns only from its own loss (MultiScaleDenoiser.forward)
+    init: str | None = None            # weights to start a new run from (fine-tuning): fresh optimizer and schedule
+    demodulation: str | None = None    # "per-scale" | "legacy": NetworkConfig.demodulate_per_scale, also
+                                       # over --init's weights; None = the network's own
     network: NetworkConfig = field(default_factory=NetworkConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
@@ -116,6 +120,8 @@ class TrainConfig:
             raise FovdenError(f"--freeze-scales: scale {bad[0]} does not exist (scales are 1..{self.network.n_scales})")
         if len(set(self.freeze_scales)) >= self.network.n_scales:
             raise FovdenError("--freeze-scales freezes every scale: nothing would be trained")
+        if self.demodulation not in (None, "per-scale", "legacy"):
+            raise FovdenError(f"--demodulation must be per-scale or legacy, got {self.demodulation!r}")
         if self.amp not in AMP_MODES:
             raise FovdenError(f"--amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
 
@@ -193,16 +199,19 @@ class TrainingUnroll(nn.Module):
     (:class:`~fovden.train.losses.LossConfig` ``symmetric_steps``).
     """
 
-    def __init__(self, model: nn.Module, loss: LossConfig, detach_history: bool = False):
+    def __init__(self, model: nn.Module, loss: LossConfig, detach_history: bool = False,
+                 detach_coarse: bool = False):
         super().__init__()
         self.model = model
         self.loss = loss
         self.detach_history = detach_history
+        self.detach_coarse = detach_coarse
         self.step: int | None = None
 
     def forward(self, clip: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         frames = [FrameInputs.from_clip(clip, t) for t in range(clip["color"].shape[1])]
-        records = unroll(self.model, frames, detach_history=self.detach_history)
+        records = unroll(self.model, frames, detach_history=self.detach_history,
+                         detach_coarse=self.detach_coarse)
         terms = clip_loss(records, clip, self.loss, self.step)
         return terms.total, terms.spatial, terms.temporal
 
@@ -442,6 +451,14 @@ def _check_device_flags(config: TrainConfig, device: torch.device) -> None:
         raise FovdenError("--amp and --compile are CUDA-only options (unverified on CPU); drop them or use --device cuda")
 
 
+def _init_network_config(config: TrainConfig) -> NetworkConfig:
+    """The network of ``--init``'s weights; an explicitly requested different one is an error."""
+    saved = checkpoint_network_config(Path(config.init))
+    if config.network != NetworkConfig() and config.network != saved:
+        raise CheckpointError(f"{config.init}: --init weights have network {saved}, not the requested {config.network}")
+    return saved
+
+
 def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
     out = Path(config.out)
     ckpt = out / CHECKPOINT_NAME
@@ -453,7 +470,17 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
         if config.network != NetworkConfig() and config.network != saved:
             raise CheckpointError(f"{ckpt}: was trained with network {saved}, not the requested {config.network}")
         config.network = saved
+    elif config.init:
+        config.network = _init_network_config(config)
+    if config.demodulation is not None:
+        want = config.demodulation == "per-scale"
+        if resuming and want != config.network.demodulate_per_scale:
+            raise CheckpointError(f"{ckpt}: was trained with {'per-scale' if not want else 'legacy'} "
+                                  f"demodulation; --demodulation {config.demodulation} cannot resume it")
+        config.network = dataclasses.replace(config.network, demodulate_per_scale=want)
     model = MultiScaleDenoiser(config.network).to(ctx.device)
+    if config.init and not resuming:
+        model.load_state_dict(load_checkpoint(config.init)[0].state_dict())
     for k in config.freeze_scales:            # frozen UNets get no gradient; Adam skips them
         model.unets[k - 1].requires_grad_(False)
     if config.channels_last:
@@ -468,7 +495,7 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
         else:
             torch.manual_seed(config.seed * 7919 + ctx.rank * 104729 + step)
     net: nn.Module = torch.compile(model) if config.compile else model
-    module: nn.Module = TrainingUnroll(net, config.loss, config.detach_history)
+    module: nn.Module = TrainingUnroll(net, config.loss, config.detach_history, config.detach_coarse)
     if ctx.distributed:                       # after loading: DDP broadcasts rank 0's weights
         ids = [ctx.device.index] if ctx.device.type == "cuda" else None
         module = nn.parallel.DistributedDataParallel(module, device_ids=ids)

@@ -7,7 +7,8 @@ For frame t (Milef & Kalantari 2021, Sec. 2; channel layout in :mod:`fovden.mode
                               depth_{t-1}, normal_{t-1})            # zeros on the first frame
     feats, d  = linear_features(color_t, albedo_t, normal_t, depth_t,
                                 history_t, valid_t, depth_scale_t)  # scale of the WHOLE frame
-    outs      = model(feature_pyramid(feats, N))                    # outs[0] = layer 1 (finest)
+    outs      = model(feature_pyramid(feats, N, d))                 # outs[0] = layer 1 (finest);
+                                                                    # scale i demodulated by down_i(d)
     radiance_t = to_radiance(outs[0].result, d)                     # final linear HDR output
     layer i's radiance = to_radiance(outs[i-1].result, downsample_to_layer(d, i))
 
@@ -120,7 +121,7 @@ def warped_history(frame: FrameInputs, prev: RecurrentState | None) -> tuple[tor
     return reproject(packed, frame.motion, frame.depth, frame.normal)
 
 
-def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None
+def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None, detach_coarse: bool = False
                  ) -> tuple[torch.Tensor, list[ScaleOutput], RecurrentState]:
     """Denoise one frame at every scale, full size (training / ``--full`` inference).
 
@@ -128,15 +129,18 @@ def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None
         model: a :class:`fovden.model.MultiScaleDenoiser` (or a ``torch.compile`` of one).
         frame: this frame's buffers; ``frame.depth_scale`` from the whole frame.
         prev_state: the previous step's state, or None on the first frame.
+        detach_coarse: see :meth:`fovden.model.MultiScaleDenoiser.forward` (training only).
 
     Returns:
         ``(radiance, outs, new_state)``: (N, 3, H, W) float32 linear HDR output, the
         per-scale :class:`ScaleOutput` list (index 0 = layer 1), and the state for frame t+1.
     """
     history, valid = warped_history(frame, prev_state)
-    feats, d = linear_features(frame.color, frame.albedo, frame.normal, frame.depth,
-                               history, valid, frame.depth_scale, eps=model.config.demod_eps)
-    outs = model(feature_pyramid(feats, model.config.n_scales))   # coarse-to-fine, [layer1..layerN]
+    per_scale = model.config.demodulate_per_scale
+    feats, d = linear_features(frame.color, frame.albedo, frame.normal, frame.depth, history, valid,
+                               frame.depth_scale, eps=model.config.demod_eps, demodulate=not per_scale)
+    pyramid = feature_pyramid(feats, model.config.n_scales, d if per_scale else None)
+    outs = model(pyramid, detach_coarse=detach_coarse)           # coarse-to-fine, [layer1..layerN]
     radiance = to_radiance(outs[0].result.float(), d)               # re-modulate by the albedo
     return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d)
 
@@ -156,15 +160,16 @@ class StepRecord:
 
 
 def unroll(model, frames: Sequence[FrameInputs], detach_history: bool = False,
-           state: RecurrentState | None = None) -> list[StepRecord]:
+           state: RecurrentState | None = None, detach_coarse: bool = False) -> list[StepRecord]:
     """Run :func:`denoise_step` over consecutive frames, feeding each its predecessor's output.
 
     ``detach_history`` cuts the gradient through the history (truncated BPTT); the default
     back-propagates through the whole unroll, as the network learns from its own history.
+    ``detach_coarse``: see :meth:`fovden.model.MultiScaleDenoiser.forward`.
     """
     records = []
     for frame in frames:
         prev = state.detached() if (detach_history and state is not None) else state
-        radiance, outs, state = denoise_step(model, frame, prev)
+        radiance, outs, state = denoise_step(model, frame, prev, detach_coarse)
         records.append(StepRecord(radiance, outs, state))
     return records
