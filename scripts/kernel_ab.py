@@ -12,7 +12,9 @@ Usage::
     .venv/bin/python scripts/kernel_ab.py src/fovden/kernels/fused.cpp src/fovden/kernels/fused.cpp:NO_EXPM1
 
 ``SRC:DEF1,DEF2`` compiles SRC with ``-DDEF1 -DDEF2`` (to time a build with one part compiled
-out). Builds older than the float16 history (2026-12-12, 16:00 UTC) are adapted for timing: their
+out). ``SRC@legacy`` / ``SRC@per-scale`` runs ``prepare`` with that demodulation whatever the
+shipped network uses (e.g. ``fused.cpp@legacy fused.cpp@per-scale`` times what per-scale
+demodulation costs). Builds older than the float16 history (2026-12-12, 16:00 UTC) are adapted for timing: their
 ``prepare`` / ``composite_finish`` get the arguments they knew, PyTorch's ``frame_depth_scale``
 stands in for a missing ``depth_scale`` (as they had it), and the history is float32 for both
 builds. (Their validity test then sees the stored depth / scale as depth: timing, not values.)
@@ -68,6 +70,19 @@ class _OldBuild:
         return self._m.composite_finish(*args[:-1])           # no depth scale for the state
 
 
+class _FixedDemodulation:
+    """A build whose ``prepare`` always runs with the given ``per_scale`` flag (its last argument)."""
+
+    def __init__(self, module, per_scale: bool):
+        self._m, self._per_scale = module, per_scale
+
+    def __getattr__(self, name):
+        return getattr(self._m, name)
+
+    def prepare(self, *args):
+        return self._m.prepare(*args[:-1], self._per_scale)
+
+
 def _prepare_arity(module) -> int:
     """How many arguments ``prepare`` takes (pybind11 names them arg0 ... in its docstring)."""
     doc = module.prepare.__doc__ or ""
@@ -78,13 +93,20 @@ def build(spec: str):
     """Compile ``SRC[:DEF,...]`` under a name derived from its content and defines."""
     from torch.utils.cpp_extension import load
 
+    spec, _, mode = spec.partition("@")
+    if mode not in ("", "legacy", "per-scale"):
+        raise SystemExit(f"{spec}@{mode}: the mode must be legacy or per-scale")
     src, _, defs = spec.partition(":")
     flags = [f"-D{d}" for d in defs.split(",") if d]
     name = "fovden_ab_" + hashlib.sha1(Path(src).read_bytes() + defs.encode()).hexdigest()[:10]
     kernels._ensure_ninja_on_path()
     module = load(name=name, sources=[src], extra_cflags=kernels._CFLAGS + flags, extra_ldflags=["-fopenmp"])
     arity = _prepare_arity(module)
-    return module if arity >= 14 else _OldBuild(module, has_prev_scale=arity == 13)
+    if arity < 14:
+        if mode:
+            raise SystemExit(f"{src}: this build predates per-scale demodulation; drop @{mode}")
+        return _OldBuild(module, has_prev_scale=arity == 13)
+    return _FixedDemodulation(module, mode == "per-scale") if mode else module
 
 
 def main() -> None:

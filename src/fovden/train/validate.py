@@ -208,17 +208,26 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
     cfg = meta.get("train_config", {})
     lines = [f"- steps: {meta.get('step', 'n/a')}; training wall time: "
              f"{_fmt(float(meta.get('wall_s', math.nan)) / 60, 3)} min (summed over resumes)"]
+    if cfg.get("init"):
+        lines[0] += " - this run's alone"
+        lines.append(f"- a new run (fresh optimizer and learning-rate schedule) started from the weights "
+                     f"`{cfg['init']}` (`fovden train --init`); their own training is in the notes above")
     for entry in meta.get("data_log", []):
         lines.append(f"- from step {entry['step']}: trained on {entry['sequences']} sequences "
                      f"({entry['frames']} frames, {entry['clips']} clips)")
     if cfg:
         net = cfg.get("network", {})
-        lines.append(f"- clips: batch {cfg.get('batch_size')} x T={cfg.get('frames')} frames, crop "
-                     f"{cfg.get('crop')} px, random flips/rotations; Adam lr {cfg.get('lr')} with "
+        crop = "whole frames" if cfg.get("crop") == 0 else f"crop {cfg.get('crop')} px"
+        lines.append(f"- clips: batch {cfg.get('batch_size')} x T={cfg.get('frames')} frames, "
+                     f"{crop}, random flips/rotations; Adam lr {cfg.get('lr')} with "
                      f"{cfg.get('warmup_steps')} warm-up steps + cosine to {cfg.get('min_lr_ratio')}x; "
                      f"grad clip {cfg.get('grad_clip')}")
+        demod = "per-scale" if net.get("demodulate_per_scale") else "legacy (before per-scale)"
         lines.append(f"- network: widths {net.get('widths')}, {net.get('convs_per_level')} convs/level, "
-                     f"{net.get('n_scales')} scales; loss {cfg.get('loss')}")
+                     f"{net.get('n_scales')} scales, {demod} demodulation; loss {cfg.get('loss')}")
+        if cfg.get("freeze_scales") or cfg.get("detach_coarse"):
+            lines.append(f"- scales kept fixed: {list(cfg.get('freeze_scales') or []) or 'none'}; each scale "
+                         f"trained on its own loss only (--detach-coarse): {'yes' if cfg.get('detach_coarse') else 'no'}")
     log = Path(run_dir) / "log.csv" if run_dir else None
     if log is not None and log.is_file():
         with log.open(newline="") as f:
