@@ -314,7 +314,10 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
 // the 10 features, illumination and history as radiance, then the demodulation factor d in
 // 10-12 (per-scale demodulation: store_row divides by d averaged to its level); with
 // in.per_scale false, illumination and history are divided here and d is 1 (x / 1 = x exactly).
-void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
+// PerScale is a template parameter: with a run-time flag GCC no longer vectorises the pixel loop
+// (measured: corner prepare 9.4 -> 17.0 ms).
+template <bool PerScale>
+void feature_row_impl(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const int W = in.W;
   const int64_t row = static_cast<int64_t>(y) * W;
   if (in.prev != nullptr) {
@@ -332,7 +335,7 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const float* dep = in.depth + row;
   float* f[kRow];
   for (int c = 0; c < kRow; ++c) f[c] = dst + static_cast<int64_t>(c) * W;
-  const bool per_scale = in.per_scale;
+  constexpr bool per_scale = PerScale;
   #pragma omp simd
   for (int x = 0; x < W; ++x) {
     const float depth = dep[x];
@@ -362,6 +365,11 @@ void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
     f[11][x] = per_scale ? d1 : 1.f;
     f[12][x] = per_scale ? d2 : 1.f;
   }
+}
+
+void feature_row(const FrameInputs& in, int y, RowWork& r, float* dst) {
+  if (in.per_scale) feature_row_impl<true>(in, y, r, dst);
+  else feature_row_impl<false>(in, y, r, dst);
 }
 
 // One output level of the pyramid: its size, the box written out and where.
