@@ -30,11 +30,11 @@ import torch
 
 from fovden import metrics
 from fovden.model import channels as ch
-from fovden.model.features import feature_pyramid, linear_features, to_radiance
+from fovden.model.features import to_radiance
 from fovden.model.network import default_weights_path, load_checkpoint
 from fovden.pyramid import downsample_to_layer
 from fovden.sequence import open_sequence
-from fovden.train.unroll import FrameInputs, denoise_step
+from fovden.train.unroll import FrameInputs, denoise_step, scale_features
 
 COLUMNS = ("noisy", "history", "history seen", "f", "composited", "test 1", "test 2", "a", "alpha")
 
@@ -42,10 +42,7 @@ COLUMNS = ("noisy", "history", "history seen", "f", "composited", "test 1", "tes
 def frame_rows(model, frame: FrameInputs, ref: torch.Tensor, state, first: bool):
     """One frame: ``(state, {layer: {column: value}})``; history columns are NaN on the first frame."""
     radiance, outs, state = denoise_step(model, frame, state)
-    per_scale = model.config.demodulate_per_scale
-    feats, d = linear_features(frame.color, frame.albedo, frame.normal, frame.depth, state.history, state.valid,
-                               frame.depth_scale, eps=model.config.demod_eps, demodulate=not per_scale)
-    pyramid = feature_pyramid(feats, model.n_scales, d if per_scale else None)   # what the UNets saw
+    pyramid, d = scale_features(model, frame, state.history, state.valid)   # what the UNets saw
     rows = {}
     for i in range(1, model.n_scales + 1):
         d_i, ref_i, out = downsample_to_layer(d, i), downsample_to_layer(ref, i), outs[i - 1]

@@ -451,11 +451,10 @@ def _check_device_flags(config: TrainConfig, device: torch.device) -> None:
         raise FovdenError("--amp and --compile are CUDA-only options (unverified on CPU); drop them or use --device cuda")
 
 
-def _init_network_config(config: TrainConfig) -> NetworkConfig:
-    """The network of ``--init``'s weights; an explicitly requested different one is an error."""
-    saved = checkpoint_network_config(Path(config.init))
-    if config.network != NetworkConfig() and config.network != saved:
-        raise CheckpointError(f"{config.init}: --init weights have network {saved}, not the requested {config.network}")
+def _saved_network(requested: NetworkConfig, saved: NetworkConfig, what: str) -> NetworkConfig:
+    """``saved``, the network of a checkpoint; an explicitly requested different one is an error."""
+    if requested != NetworkConfig() and requested != saved:
+        raise CheckpointError(f"{what} network {saved}, not the requested {requested}")
     return saved
 
 
@@ -465,13 +464,14 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
     if ckpt.is_file() and not resume:
         raise FovdenError(f"{ckpt} exists: pass --resume to continue that run, or choose another --out")
     resuming = resume and ckpt.is_file()
+    init_weights = None
     if resuming:
-        saved = checkpoint_network_config(ckpt)
-        if config.network != NetworkConfig() and config.network != saved:
-            raise CheckpointError(f"{ckpt}: was trained with network {saved}, not the requested {config.network}")
-        config.network = saved
+        config.network = _saved_network(config.network, checkpoint_network_config(ckpt),
+                                        f"{ckpt}: was trained with")
     elif config.init:
-        config.network = _init_network_config(config)
+        init_model, _ = load_checkpoint(config.init)
+        config.network = _saved_network(config.network, init_model.config, f"{config.init}: --init weights have")
+        init_weights = init_model.state_dict()
     if config.demodulation is not None:
         want = config.demodulation == "per-scale"
         if resuming and want != config.network.demodulate_per_scale:
@@ -479,8 +479,8 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
                                   f"demodulation; --demodulation {config.demodulation} cannot resume it")
         config.network = dataclasses.replace(config.network, demodulate_per_scale=want)
     model = MultiScaleDenoiser(config.network).to(ctx.device)
-    if config.init and not resuming:
-        model.load_state_dict(load_checkpoint(config.init)[0].state_dict())
+    if init_weights is not None:
+        model.load_state_dict(init_weights)
     for k in config.freeze_scales:            # frozen UNets get no gradient; Adam skips them
         model.unets[k - 1].requires_grad_(False)
     if config.channels_last:

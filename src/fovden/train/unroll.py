@@ -121,6 +121,19 @@ def warped_history(frame: FrameInputs, prev: RecurrentState | None) -> tuple[tor
     return reproject(packed, frame.motion, frame.depth, frame.normal)
 
 
+def scale_features(model, frame: FrameInputs, history: torch.Tensor, valid: torch.Tensor
+                   ) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """Every scale's compressed features for ``frame``, demodulated as ``model``'s config says.
+
+    Returns ``(pyramid, d)``: ``[scale1, ..., scaleN]`` (N, 10, h_i, w_i) and the (N, 3, H, W)
+    demodulation factor.
+    """
+    per_scale = model.config.demodulate_per_scale
+    feats, d = linear_features(frame.color, frame.albedo, frame.normal, frame.depth, history, valid,
+                               frame.depth_scale, eps=model.config.demod_eps, demodulate=not per_scale)
+    return feature_pyramid(feats, model.config.n_scales, d if per_scale else None), d
+
+
 def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None, detach_coarse: bool = False
                  ) -> tuple[torch.Tensor, list[ScaleOutput], RecurrentState]:
     """Denoise one frame at every scale, full size (training / ``--full`` inference).
@@ -136,10 +149,7 @@ def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None, d
         per-scale :class:`ScaleOutput` list (index 0 = layer 1), and the state for frame t+1.
     """
     history, valid = warped_history(frame, prev_state)
-    per_scale = model.config.demodulate_per_scale
-    feats, d = linear_features(frame.color, frame.albedo, frame.normal, frame.depth, history, valid,
-                               frame.depth_scale, eps=model.config.demod_eps, demodulate=not per_scale)
-    pyramid = feature_pyramid(feats, model.config.n_scales, d if per_scale else None)
+    pyramid, d = scale_features(model, frame, history, valid)
     outs = model(pyramid, detach_coarse=detach_coarse)           # coarse-to-fine, [layer1..layerN]
     radiance = to_radiance(outs[0].result.float(), d)               # re-modulate by the albedo
     return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d)
