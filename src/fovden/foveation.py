@@ -21,6 +21,9 @@ Conventions
 * Compositing runs from the coarsest layer to the finest (alpha blending, paper Sec. 2.1):
   ``out = L_N``; for i = N-1 .. 1: ``out = lerp(out, L_i, w_i)``, with every ``L_i`` already
   upsampled to full resolution.
+
+Pictures of a layout are drawn by :mod:`fovden.foveation_plot`; picture files are read and
+written by :mod:`fovden.images`.
 """
 
 from __future__ import annotations
@@ -29,7 +32,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
-import numpy as np
 import torch
 
 from .errors import FovdenError
@@ -370,7 +372,7 @@ def composite(layers_fullres: Sequence[torch.Tensor], layout: FoveationLayout) -
 
 
 # --------------------------------------------------------------------------------------------
-# Report and layer map
+# Report
 # --------------------------------------------------------------------------------------------
 def foveation_report(layout: FoveationLayout, display: Display, align: int = 1) -> dict:
     """JSON-ready description of a layout: display, w*, e_i, r_i, sizes, core boxes, coverage."""
@@ -416,96 +418,6 @@ def foveation_report(layout: FoveationLayout, display: Display, align: int = 1) 
     }
 
 
-#: Layer colours of the layer map (RGB in [0, 1]): layer 1 red .. layer 4 blue.
-LAYER_COLOURS = np.array([[0.90, 0.25, 0.20], [0.95, 0.70, 0.15], [0.30, 0.75, 0.35],
-                          [0.25, 0.45, 0.90]], dtype=np.float32)
-
-
-def draw_layer_map(layout: FoveationLayout, background: np.ndarray | None = None,
-                   align: int = 1, opacity: float = 0.35) -> np.ndarray:
-    """Picture of the layout: layers tinted by their composite weight, rings, core boxes, gaze.
-
-    Args:
-        layout: the layout to draw.
-        background: ``(H, W, 3)`` display-referred (sRGB-encoded) float in [0, 1] at the frame
-            size, or ``None`` for a mid-grey canvas.
-        align: alignment of the drawn core boxes.
-        opacity: strength of the layer tint over the background.
-
-    Returns:
-        ``(H, W, 3)`` uint8 sRGB image of the frame's size.
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Circle, Rectangle
-
-    w, h = layout.width, layout.height
-    if background is None:
-        background = np.full((h, w, 3), 0.5, dtype=np.float32)
-    if background.shape != (h, w, 3):
-        raise ValueError(f"background must be ({h}, {w}, 3), got {background.shape}")
-    weights = torch.cat(layout.composite_weights(), dim=1)[0].permute(1, 2, 0).numpy()  # (H, W, N)
-    colours = LAYER_COLOURS[np.arange(layout.n_layers) % len(LAYER_COLOURS)]
-    tint = weights @ colours  # (H, W, 3)
-    image = (1.0 - opacity) * np.clip(background, 0.0, 1.0) + opacity * tint
-
-    dpi = 100
-    fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi)
-    canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
-    ax.imshow(image, extent=(0, w, h, 0), interpolation="nearest")
-    ax.set_xlim(0, w)
-    ax.set_ylim(h, 0)
-    ax.axis("off")
-    lw = max(0.5, min(w, h) / 400)
-    for i in range(1, layout.n_layers):
-        colour = colours[i - 1]
-        r, b = layout.radii[i - 1], layout.bands[i - 1]
-        ax.add_patch(Circle(layout.gaze, r, fill=False, color=colour, lw=lw))
-        ax.add_patch(Circle(layout.gaze, r - b, fill=False, color=colour, lw=lw * 0.5, ls="--"))
-        box = layout.core_box_frame(i, align)
-        if box is not None:
-            x0, y0, x1, y1 = box
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color=colour,
-                                   lw=lw * 0.5, ls=":"))
-        ax.text(layout.gaze[0] + r * 0.7071, layout.gaze[1] - r * 0.7071, f"L{i}", color=colour,
-                fontsize=max(4.0, min(w, h) / 60), clip_on=True)
-    ax.add_patch(Circle(layout.gaze, max(1.5, min(w, h) / 150), color=(1.0, 0.0, 0.0)))
-    canvas.draw()
-    rgba = np.asarray(canvas.buffer_rgba())
-    return np.ascontiguousarray(rgba[:h, :w, :3])
-
-
-def read_display_image(path: str) -> np.ndarray:
-    """A background picture as ``(H, W, 3)`` sRGB-encoded float32 in [0, 1].
-
-    PNG/JPEG are used as stored; an OpenEXR file (linear HDR: ``R, G, B`` or a sequence frame's
-    ``color.*``) is shown with the project's tone map (:mod:`fovden.tonemap`).
-    """
-    if path.lower().endswith(".exr"):
-        return _read_exr_display(path)
-    import imageio.v3 as iio
-
-    try:
-        img = np.asarray(iio.imread(path))
-    except (OSError, ValueError) as exc:
-        raise FovdenError(f"{path}: cannot read background image ({exc})") from None
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    scale = float(np.iinfo(img.dtype).max) if np.issubdtype(img.dtype, np.integer) else 1.0
-    return np.clip(img[..., :3].astype(np.float32) / scale, 0.0, 1.0)
-
-
-def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Resample an ``(H, W, 3)`` float image to ``(height, width, 3)`` (bilinear, antialiased)."""
-    if image.shape[:2] == (height, width):
-        return image
-    t = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float()
-    t = torch.nn.functional.interpolate(t, size=(height, width), mode="bilinear",
-                                        align_corners=False, antialias=True)
-    return t[0].permute(1, 2, 0).clamp(0.0, 1.0).numpy()
-
-
 # --------------------------------------------------------------------------------------------
 # Private helpers
 # --------------------------------------------------------------------------------------------
@@ -534,24 +446,16 @@ def _disc_rect_span(cx: float, cy: float, r: float, w: int, h: int):
     return (max(0.0, cx - hx), min(float(w), cx + hx)), (max(0.0, cy - hy), min(float(h), cy + hy))
 
 
-def _read_exr_display(path: str) -> np.ndarray:
-    """Read an EXR's R, G, B (or Y, or a sequence frame's ``color.*``) tone-mapped to sRGB floats.
+#: Names that lived here before drawing and image I/O moved out; still importable from this
+#: module (loaded on first use, so the model never imports matplotlib or imageio).
+_MOVED = {"LAYER_COLOURS": "foveation_plot", "draw_layer_map": "foveation_plot",
+          "read_display_image": "images", "resize_image": "images"}
 
-    Uses the project's one EXR reader (:func:`fovden.sequence.read_exr`) and tone map
-    (:func:`fovden.tonemap.tonemap`).
-    """
-    from .errors import SequenceError
-    from .sequence import read_exr
-    from .tonemap import tonemap
 
-    try:
-        channels, _ = read_exr(path)
-    except SequenceError as exc:
-        raise FovdenError(f"cannot read background EXR: {exc}") from None
-    for names in (("R", "G", "B"), ("color.R", "color.G", "color.B"), ("Y",) * 3):
-        if all(n in channels for n in names):
-            break
-    else:
-        raise FovdenError(f"{path}: no R, G, B, color.* or Y channel to draw (has {sorted(channels)})")
-    rgb = torch.from_numpy(np.stack([channels[n] for n in names]))
-    return tonemap(rgb).permute(1, 2, 0).numpy().astype(np.float32)
+def __getattr__(name: str):
+    """PEP 562 module attribute hook for the names of :data:`_MOVED`."""
+    if name in _MOVED:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_MOVED[name]}", __package__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

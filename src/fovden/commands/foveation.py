@@ -6,6 +6,8 @@ import argparse
 
 from .. import foveation as fov
 from ..errors import FovdenError
+from ..foveation_plot import draw_layer_map
+from ..images import read_display_image, resize_image, write_png
 from .common import add_gaze, add_json, write_json
 
 HELP = "report the foveation layout (w*, eccentricities, radii, core boxes) for a display and gaze"
@@ -44,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         width_cm=args.display_width_cm, distance_cm=args.distance_cm, width_px=args.display_width_px,
         height_px=args.display_height_px, w0_deg=args.w0, m=args.m, w_star_deg=args.w_star,
     )
-    background = fov.read_display_image(args.background) if args.background else None
+    background = read_display_image(args.background) if args.background else None
     default_h, default_w = background.shape[:2] if background is not None else (display.height_px, display.width_px)
     width = args.width if args.width is not None else default_w
     height = args.height if args.height is not None else default_h
@@ -58,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
     write_json(args.json, report)
     if args.png:
         if background is not None:
-            background = fov.resize_image(background, width, height)
-        _write_png(args.png, fov.draw_layer_map(layout, background, align=args.align))
+            background = resize_image(background, width, height)
+        write_png(args.png, draw_layer_map(layout, background, align=args.align))
     return 0
 
 
@@ -90,15 +92,3 @@ def format_report(report: dict) -> str:
     lines += ["", f"pixels: {report['full_pixels']} in all layers, {report['core_pixels']} in core boxes; "
               f"speed-up bound {report['speedup_bound']:.2f}x"]
     return "\n".join(lines)
-
-
-def _write_png(path: str, image) -> None:
-    """Write an (H, W, 3) uint8 image atomically."""
-    import os
-
-    import imageio.v3 as iio
-
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}.png"
-    iio.imwrite(tmp, image)
-    os.replace(tmp, path)
