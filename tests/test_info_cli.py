@@ -48,7 +48,8 @@ def test_info_json(tmp_path, capsys):
     assert (payload["width"], payload["height"], payload["frame_count"]) == (W, H, 2)
     assert payload["layers"] == ["color", "albedo", "normal", "depth", "motion"]
     assert payload["has_reference"] is False and payload["gaze_csv"] is False
-    assert payload["sanitized_total"] == {"color": 3} and payload["sanitized_frames"] == {"1": {"color": 3}}
+    assert payload["sanitized_total"] == {"color": 3, "albedo": 0, "normal": 0, "depth": 0, "motion": 0}
+    assert payload["sanitized_frames"] == {"1": {"color": 3}}
 
     target = tmp_path / "info.json"
     assert main(["info", str(tmp_path / "s"), "--json", str(target)]) == 0

@@ -55,7 +55,7 @@ def test_round_trip_bit_identical_at_stored_precision(tmp_path):
     assert seq.has_reference and seq.gaze is None
     assert seq.info.camera_to_world[2] == (np.eye(4) + 2).tolist()
     for frame, src in zip(seq, written):
-        assert isinstance(frame, Frame) and frame.sanitized == {"color": 0, "reference": 0}
+        assert isinstance(frame, Frame) and frame.sanitized == dict.fromkeys(LAYERS, 0)
         for name, t in src.items():
             got = frame.layers[name]
             assert got.dtype == torch.float32 and got.shape == (1, len(LAYERS[name]), H, W)
@@ -197,21 +197,22 @@ def test_nonfinite_and_negative_radiance_sanitised_and_counted(tmp_path):
     c[0, 1, 0, 0] = float("inf")       # same pixel (0, 0): counts once
     c[0, 2, 3, 4] = -0.5
     r[0, 1, 5, 7] = float("-inf")
-    layers["depth"][0, 0, 1, 1] = -2.0  # not radiance: kept as is
+    layers["depth"][0, 0, 1, 1] = -2.0  # negative depth: an escaped ray (sanitize_layer)
     w = SequenceWriter(tmp_path / "s", W, H)
     w.write_frame(0, layers)
     w.write_frame(1, _layers(1))
     w.finish()
     seq = open_sequence(tmp_path / "s")
     frame = seq.read_frame(0)
-    assert frame.sanitized == {"color": 2, "reference": 1}
+    assert frame.sanitized == {"color": 2, "albedo": 0, "normal": 0, "depth": 1, "motion": 0, "reference": 1}
     assert frame.color[0, :, 0, 0].tolist() == [0.0, 0.0, c[0, 2, 0, 0].item()]
     assert frame.color[0, 2, 3, 4].item() == 0.0 and frame.reference[0, 1, 5, 7].item() == 0.0
     assert torch.isfinite(frame.color).all() and (frame.color >= 0).all()
-    assert frame.depth[0, 0, 1, 1].item() == -2.0
+    assert frame.depth[0, 0, 1, 1].item() == 0.0
     report = seq.validate()
-    assert report.sanitized == {0: {"color": 2, "reference": 1}}
-    assert report.sanitized_total == {"color": 2, "reference": 1} and report.sanitized_pixels == 3
+    assert report.sanitized == {0: {"color": 2, "depth": 1, "reference": 1}}
+    assert report.sanitized_total == {"color": 2, "albedo": 0, "normal": 0, "depth": 1, "motion": 0, "reference": 1}
+    assert report.sanitized_pixels == 4
 
 
 def test_gaze_csv_round_trip(tmp_path):
@@ -240,11 +241,13 @@ def test_bad_gaze_csv(tmp_path, text, message):
         read_gaze_csv(tmp_path / "gaze.csv")
 
 
-def test_gaze_beyond_last_frame(tmp_path):
+def test_gaze_beyond_last_frame_is_ignored(tmp_path):
+    """One rule for gaze.csv and --gaze-file: rows past the last frame are ignored and counted."""
     _write(tmp_path / "s", frames=2)
-    write_gaze_csv(tmp_path / "s" / "gaze.csv", {5: (1.0, 1.0)})
-    with pytest.raises(SequenceError, match=r"gaze\.csv: lists frame 5 but the sequence has 2 frames"):
-        open_sequence(tmp_path / "s")
+    write_gaze_csv(tmp_path / "s" / "gaze.csv", {1: (3.0, 4.0), 5: (1.0, 1.0)})
+    seq = open_sequence(tmp_path / "s")
+    assert seq.gaze_beyond == 1
+    assert seq.gaze_for_frames((9.0, 9.0)) == [(9.0, 9.0), (3.0, 4.0)]
 
 
 def test_writer_refuses_protected_input_dir(tmp_path):

@@ -7,6 +7,8 @@ linear HDR), optionally PNGs, a video and every layer's own output.
 
 from __future__ import annotations
 
+import math
+import os
 import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,20 +31,31 @@ class GazeSource:
     per_frame: list[XY]
 
 
+def _beyond_note(table, n: int) -> str:
+    """``"; N rows past the last frame ignored"`` for a gaze table longer than the sequence."""
+    beyond = sum(1 for f in table if f >= n)
+    return f"; {beyond} row{'s' if beyond != 1 else ''} for frames past frame {n - 1} ignored" if beyond else ""
+
+
 def resolve_gaze(seq, gaze_xy: XY | None, gaze_file: str | Path | None) -> GazeSource:
     """Pick the gaze: ``--gaze`` or ``--gaze-file`` (either overrides ``gaze.csv``), else
     the sequence's ``gaze.csv``, else the frame centre. Frames a file does not list keep the
-    last listed gaze (before the first listed frame: the frame centre)."""
+    last listed gaze (before the first listed frame: the frame centre); rows for frames past the
+    sequence's last are ignored, for both files alike (:func:`fovden.sequence.gaze_for_frames`),
+    and the description says how many."""
     n, centre = len(seq), (seq.width / 2.0, seq.height / 2.0)
     if gaze_xy is not None and gaze_file is not None:
         raise FovdenError("give either --gaze or --gaze-file, not both")
     if gaze_xy is not None:
+        if not all(math.isfinite(v) for v in gaze_xy):
+            raise FovdenError(f"--gaze {gaze_xy[0]},{gaze_xy[1]}: the gaze must be finite pixel coordinates")
         return GazeSource(f"--gaze {gaze_xy[0]:g},{gaze_xy[1]:g}", [tuple(gaze_xy)] * n)
     if gaze_file is not None:
         table = read_gaze_csv(gaze_file)
-        return GazeSource(f"--gaze-file {gaze_file}", gaze_for_frames(table, n, centre))
+        return GazeSource(f"--gaze-file {gaze_file}{_beyond_note(table, n)}", gaze_for_frames(table, n, centre))
     if seq.gaze:
-        return GazeSource(f"{Path(seq.info.path) / 'gaze.csv'}", gaze_for_frames(seq.gaze, n, centre))
+        return GazeSource(f"{Path(seq.info.path) / 'gaze.csv'}{_beyond_note(seq.gaze, n)}",
+                          gaze_for_frames(seq.gaze, n, centre))
     return GazeSource(f"no gaze given: the frame centre ({centre[0]:g}, {centre[1]:g})", [centre] * n)
 
 
@@ -65,9 +78,26 @@ class DenoiseRun:
 
 
 def _check_output_dir(seq_dir: Path, out_dir: Path) -> None:
+    """Refuse an output folder that is an input, or that cannot be written; make it.
+
+    An output folder that already holds a run (``frame_NNNN.exr`` from an earlier ``fovden
+    denoise``) is reused: its files of the same names are replaced, others are left alone. A
+    folder holding a ``sequence.json`` is a sequence (an input) and is refused.
+    """
     if out_dir.resolve() == seq_dir.resolve():
         raise FovdenError(f"--out {out_dir} is the input sequence's folder; choose another folder "
                           "(inputs are never overwritten)")
+    if (out_dir / "sequence.json").exists():
+        raise FovdenError(f"--out {out_dir} holds a sequence.json: it is a sequence (an input), not an "
+                          "output folder; choose another folder (inputs are never overwritten)")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FovdenError(f"--out {out_dir} is a file, not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FovdenError(f"--out {out_dir}: cannot create the folder ({exc.strerror})") from None
+    if not os.access(out_dir, os.W_OK | os.X_OK):
+        raise FovdenError(f"--out {out_dir}: the folder is not writable; choose another or fix its permissions")
 
 
 def denoise_sequence(seq_dir: str | Path, out_dir: str | Path, *, denoiser: FoveatedDenoiser,
@@ -92,18 +122,19 @@ def denoise_sequence(seq_dir: str | Path, out_dir: str | Path, *, denoiser: Fove
 
     seq_dir, out_dir = Path(seq_dir), Path(out_dir)
     seq = open_sequence(seq_dir)
-    _check_output_dir(seq_dir, out_dir)
+    layers = ("color", "albedo", "normal", "depth", "motion")
+    seq.check_headers(layers)          # a bad frame fails the run here, before any output is written
     gaze = resolve_gaze(seq, gaze_xy, gaze_file)
+    _check_output_dir(seq_dir, out_dir)
     mode = "full" if denoiser.full else "foveated"
     log(f"fovden denoise: {len(seq)} frames {seq.width}x{seq.height}, {mode}; gaze: {gaze.description}")
-    out_dir.mkdir(parents=True, exist_ok=True)
     writer = VideoWriter(video, fps=seq.info.fps) if video else None
     times: dict[str, list[float]] = {}
     sanitized = 0
     indices = list(frames) if frames is not None else list(range(len(seq)))
     denoiser.reset()
     for idx in tqdm(indices, desc="denoise", unit="frame", disable=not progress):
-        frame = seq.read_frame(idx, layers=("color", "albedo", "normal", "depth", "motion"))
+        frame = seq.read_frame(idx, layers=layers)
         sanitized += frame.sanitized_total
         result = denoiser(frame.layers, gaze=gaze.per_frame[idx])
         for k, v in result.timings_ms.items():

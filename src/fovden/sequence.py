@@ -11,7 +11,10 @@ Conventions
   ``normal`` is camera space, OpenGL convention (+X right, +Y up, +Z towards the viewer).
 * ``color`` / ``reference`` are linear, scene-referred HDR radiance. On read, non-finite or
   negative values are replaced by 0 and the touched pixels counted (format doc, "Reading rules");
-  this is never an error.
+  this is never an error. The auxiliary layers are sanitised too (:func:`sanitize_layer`: what
+  cannot be a valid value becomes what the format writes where there is no surface or no
+  history), counted per layer the same way, so one bad pixel never turns a frame, or through
+  the history every later frame, into NaN.
 * Every file is written atomically (temporary name in the same directory, then ``os.replace``),
   and :class:`SequenceWriter` refuses to write into the directories it was told are inputs.
 
@@ -56,6 +59,13 @@ REQUIRED_LAYERS = ("color", "albedo", "normal", "depth", "motion")
 OPTIONAL_LAYERS = ("reference",)
 #: Radiance layers: sanitised on read (non-finite or negative -> 0, counted).
 RADIANCE_LAYERS = ("color", "reference")
+#: Depth at or above this (scene units) is "at infinity": read as 0, an escaped ray, like a
+#: non-finite or negative depth. Renderers that write FLT_MAX (3.4e38) for the sky are common, and
+#: a sum of such values overflows the frame's depth scale.
+DEPTH_INFINITE = 1e30
+#: Motion is clamped to +-MOTION_LIMIT pixels; a non-finite motion becomes +MOTION_LIMIT in x and
+#: y, which points off-screen (for any frame smaller than that), so the pixel gets no history.
+MOTION_LIMIT = 1e6
 #: Layers :class:`SequenceWriter` stores as HALF (noise-free [0, 1] / unit-vector data).
 #: Radiance, depth and motion stay FLOAT (precision matters for training and reprojection).
 HALF_LAYERS = ("albedo", "normal")
@@ -260,6 +270,11 @@ def write_rgb_exr(
 # Frames, sequence metadata
 # --------------------------------------------------------------------------------------------
 
+def _count_pixels(bad: torch.Tensor) -> int:
+    """Number of (H, W) positions of a ``(..., C, H, W)`` mask where any channel is set."""
+    return int(bad.reshape(-1, *bad.shape[-3:]).any(dim=-3).sum())
+
+
 def sanitize_radiance(x: torch.Tensor) -> tuple[torch.Tensor, int]:
     """Replace non-finite and negative values of radiance ``x`` (``(..., C, H, W)``) by 0.
 
@@ -269,8 +284,50 @@ def sanitize_radiance(x: torch.Tensor) -> tuple[torch.Tensor, int]:
     bad = ~torch.isfinite(x) | (x < 0)
     if not bool(bad.any()):
         return x, 0
-    pixels = int(bad.reshape(-1, *bad.shape[-3:]).any(dim=-3).sum())
-    return torch.where(bad, torch.zeros((), dtype=x.dtype), x), pixels
+    return torch.where(bad, torch.zeros((), dtype=x.dtype), x), _count_pixels(bad)
+
+
+def sanitize_layer(layer: str, x: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """Make one layer's ``(..., C, H, W)`` values usable; returns ``(clean, pixels changed)``.
+
+    The rules (what a value that cannot be valid becomes; ``x`` is not modified):
+
+    ==================  ==========================================================================
+    color, reference    non-finite or negative -> 0 (:func:`sanitize_radiance`, format doc)
+    albedo              non-finite or negative -> 0
+    normal              a pixel with any non-finite component -> (0, 0, 0), the escaped-ray value
+    depth               non-finite, negative or >= :data:`DEPTH_INFINITE` -> 0 (an escaped ray:
+                        not demodulated, never reprojected onto)
+    motion              a pixel with any non-finite component -> (+MOTION_LIMIT, +MOTION_LIMIT):
+                        off-screen, so that pixel takes no history; others clamped to
+                        +-:data:`MOTION_LIMIT` (counted only when a value changes)
+    ==================  ==========================================================================
+    """
+    if layer in RADIANCE_LAYERS:
+        return sanitize_radiance(x)
+    finite = torch.isfinite(x)
+    if layer == "albedo":
+        bad = ~finite | (x < 0)
+        fill = torch.zeros((), dtype=x.dtype)
+    elif layer == "normal":
+        bad = (~finite).any(dim=-3, keepdim=True).expand_as(x)
+        fill = torch.zeros((), dtype=x.dtype)
+    elif layer == "depth":
+        bad = ~finite | (x < 0) | (x >= DEPTH_INFINITE)
+        fill = torch.zeros((), dtype=x.dtype)
+    elif layer == "motion":
+        bad = (~finite).any(dim=-3, keepdim=True).expand_as(x) | (x.abs() > MOTION_LIMIT)
+        fill = None
+    else:
+        raise ValueError(f"unknown layer {layer!r}; known: {list(LAYERS)}")
+    if not bool(bad.any()):
+        return x, 0
+    pixels = _count_pixels(bad)
+    if fill is None:   # motion: clamp, non-finite pixels off-screen
+        nonfinite = (~finite).any(dim=-3, keepdim=True).expand_as(x)
+        clean = torch.where(nonfinite, torch.full((), MOTION_LIMIT, dtype=x.dtype), x.clamp(-MOTION_LIMIT, MOTION_LIMIT))
+        return clean, pixels
+    return torch.where(bad, fill, x), pixels
 
 
 @dataclass
@@ -278,8 +335,8 @@ class Frame:
     """One frame of a sequence.
 
     ``layers``: layer name -> ``(1, C, H, W)`` float32 tensor, C = ``len(LAYERS[name])``, channels in
-    :data:`LAYERS` order. ``sanitized``: radiance layer -> number of pixels whose non-finite or
-    negative values were replaced by 0.
+    :data:`LAYERS` order. ``sanitized``: layer -> number of pixels whose values were replaced
+    (:func:`sanitize_layer`).
     """
 
     index: int
@@ -371,7 +428,7 @@ class ValidationReport:
 
     @property
     def sanitized_pixels(self) -> int:
-        """Total number of sanitised pixels, all radiance layers and frames."""
+        """Total number of sanitised pixels, all layers and frames."""
         return sum(self.sanitized_total.values())
 
 
@@ -520,12 +577,11 @@ class Sequence:
         self.has_reference = all(n in self.channels for n in channel_names("reference"))
         gaze_path = info.path / GAZE_CSV
         self.gaze: dict[int, XY] | None = None
+        #: rows of ``gaze.csv`` for frames past the last one (ignored: :func:`gaze_for_frames`)
+        self.gaze_beyond = 0
         if gaze_path.is_file():
             self.gaze = read_gaze_csv(gaze_path)
-            beyond = [f for f in self.gaze if f >= info.frame_count]
-            if beyond:
-                raise SequenceError(
-                    f"{gaze_path}: lists frame {beyond[0]} but the sequence has {info.frame_count} frames (0..{info.frame_count - 1})")
+            self.gaze_beyond = sum(1 for f in self.gaze if f >= info.frame_count)
 
     @property
     def width(self) -> int:
@@ -549,6 +605,18 @@ class Sequence:
 
     def __repr__(self) -> str:
         return f"Sequence({str(self.path)!r}, {self.width}x{self.height}, {len(self)} frames)"
+
+    def check_headers(self, layers: Iterable[str] | None = None) -> None:
+        """Check every frame's EXR header (readable, size, data window, the channels of ``layers``,
+        default :attr:`layers`) without reading pixels; raise :class:`SequenceError` naming the
+        first bad frame. Writers call it before their first output, so that a run either fails
+        at once or completes."""
+        layers = self.layers if layers is None else list(layers)
+        for i, path in enumerate(self.paths):
+            try:
+                _check_frame_header(path, read_exr_header(path), self.info, layers)
+            except SequenceError as exc:
+                raise SequenceError(f"frame {i}: {exc}") from None
 
     def read_frame(self, index: int, layers: Iterable[str] | None = None) -> Frame:
         """Read frame ``index`` as float32 ``(1, C, H, W)`` tensors, radiance sanitised.
@@ -575,9 +643,7 @@ class Sequence:
                                         f"(subsampled?); expected {self.width}x{self.height}")
                 planes.append(plane)
             t = torch.from_numpy(np.stack(planes)[None])  # (1, C, H, W)
-            if layer in RADIANCE_LAYERS:
-                t, sanitized[layer] = sanitize_radiance(t)
-            out[layer] = t
+            out[layer], sanitized[layer] = sanitize_layer(layer, t)
         return Frame(index=index, layers=out, sanitized=sanitized)
 
     __getitem__ = read_frame
@@ -590,7 +656,7 @@ class Sequence:
         from tqdm import tqdm
 
         per_frame: dict[int, dict[str, int]] = {}
-        total = {layer: 0 for layer in RADIANCE_LAYERS if layer in self.layers}
+        total = {layer: 0 for layer in self.layers}
         for i in tqdm(range(len(self)), desc="validating", unit="frame", disable=not progress, leave=False):
             frame = self.read_frame(i)
             for layer, n in frame.sanitized.items():
@@ -669,7 +735,9 @@ def gaze_for_frames(gaze: Mapping[int, XY], frame_count: int, default_xy: XY) ->
     """Expand a sparse frame -> gaze map to one ``(x, y)`` per frame.
 
     A frame the map does not list keeps the previous frame's gaze; frames before the first listed
-    one use ``default_xy``.
+    one use ``default_xy``. Rows for frames at or past ``frame_count`` are ignored: a recorded
+    trace may be longer than the sequence (a live viewer records as long as it runs). The same
+    rule holds for a sequence's ``gaze.csv`` and for ``fovden denoise --gaze-file``.
     """
     out: list[XY] = []
     current = (float(default_xy[0]), float(default_xy[1]))

@@ -34,7 +34,8 @@ def run(args) -> int:
 
     device = common.resolve_device(args.device)
     den = FoveatedDenoiser(weights=args.weights, device=device, full=args.full, band=args.band, half=args.half,
-                           halo=args.halo, half_history=not args.fp32_history)
+                           halo=args.halo, half_history=not args.fp32_history,
+                           sanitize=False)   # denoise_sequence reads frames with read_frame: sanitised
     gaze_xy = None
     if args.gaze is not None:
         from ..sequence import read_sequence_json
@@ -51,6 +52,7 @@ def run(args) -> int:
         parts = ", ".join(f"{k} {v:.1f}" for k, v in result.median_ms.items() if k != "total")
         print(f"median ms per frame: total {result.median_ms.get('total', 0):.1f} ({parts})")
         if result.sanitized_pixels:
-            print(f"sanitised {result.sanitized_pixels} non-finite/negative input pixels")
+            print(f"sanitised {result.sanitized_pixels} input pixels (non-finite or out-of-range values; "
+                  "`fovden info` lists them per frame and layer)")
     common.write_json(args.json, result.to_dict())
     return 0

@@ -52,7 +52,8 @@ def _text(p: dict) -> str:
         f"gaze.csv   {'yes (%d frames listed)' % p['gaze_frames'] if p['gaze_csv'] else 'no'}",
     ]
     per_layer = ", ".join(f"{k} {v}" for k, v in p["sanitized_total"].items())
-    lines.append(f"sanitised  {p['sanitized_pixels']} pixels (non-finite or negative radiance set to 0: {per_layer})")
+    lines.append(f"sanitised  {p['sanitized_pixels']} pixels (values that cannot be valid replaced, "
+                 f"fovden.sequence.sanitize_layer; per layer: {per_layer})")
     for i, counts in p["sanitized_frames"].items():
         lines.append(f"  frame {i}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return "\n".join(lines)
