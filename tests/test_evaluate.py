@@ -105,8 +105,13 @@ def test_eval_cli_end_to_end(make_sequence, random_weights, tmp_path, capsys):
     rc = main(["eval", str(seq), "--weights", str(random_weights), "--report", str(out), "--json", str(js)])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "target holds" in text or "target MISSED" in text
     data = json.loads(js.read_text())
+    t = data["target"]        # the printed verdict is the JSON's, with its rule and miss count
+    if t["holds"]:
+        assert f"target holds: {t['rule']}" in text and not t["misses"]
+    else:
+        assert f"target MISSED: {t['rule']}; {len(t['misses'])} miss(es)" in text
+    assert ("target holds" in text) != ("target MISSED" in text)
     r = data["sequences"][0]
     assert set(r["metrics"]) == {"noisy", "oidn", "svgf", "full", "foveated"} and r["gaze_moving"]
     assert set(r["light"]) == set(r["metrics"]) and r["median_ms"]["svgf"] > 0

@@ -83,15 +83,14 @@ def test_computed_regions_are_core_box_plus_halo_and_nothing_else(model, halo):
 def test_moving_gaze_over_several_frames_uses_history(model):
     den = FoveatedDenoiser(model=model)
     gazes = [(60.0 + 60 * t, 60.0 + 20 * t) for t in range(5)]
-    prev = None
     for t, g in enumerate(gazes):
         out = den(_frame(seed=t, shift=1.0 if t else 0.0), gaze=g)
         assert out.radiance.shape == (1, 3, H, W)
         assert torch.isfinite(out.radiance).all() and (out.radiance >= 0).all()
         assert out.layout.gaze == g
-        if prev is not None:
-            assert den._state is not None
-        prev = out
+        # the history the next frame reads is this output, as stored (float16, saturating at 65504)
+        stored = den.history_state()[:, :3].float()
+        assert torch.equal(stored, out.radiance.clamp_max(65504.0).half().float())
     # the history changes the result: same frame, with and without history
     with_hist = den(_frame(seed=9, shift=1.0), gaze=gazes[-1]).radiance
     den.reset()
