@@ -3,9 +3,10 @@
 What is timed (issue #6): one whole denoising step on in-memory tensors, as an engine would
 call it - :class:`fovden.infer.FoveatedDenoiser` ``__call__`` (warp of the history, features,
 pyramid, every UNet, compositing), without file I/O or input generation. The denoiser is
-called on consecutive frames of one synthetic sequence so the temporal (warp) path runs;
-each mode (full, foveated centre, foveated corner) has its own history, and the modes are
-interleaved frame by frame so that drift in a shared machine's speed affects them alike. OIDN
+called on consecutive frames of one synthetic sequence (:mod:`fovden.synthetic`, scene
+``"pan"``) so the temporal (warp) path runs; each mode (full, foveated centre, foveated corner)
+has its own history, and the modes are interleaved frame by frame so that drift in a shared
+machine's speed affects them alike. OIDN
 (:class:`fovden.baselines.oidn.OIDNDenoiser`) is timed on the same frames, device and run, at
 qualities ``fast``, ``balanced``, ``high``, and so is SVGF (Schied et al. 2017,
 :class:`fovden.baselines.svgf.SVGFDenoiser`, PyTorch on the same device; mode ``svgf``), on
@@ -31,10 +32,12 @@ from typing import Any, Callable
 import torch
 
 from . import kernels
+from .boxes import box_area
 from .errors import FovdenError
 from .foveation import layer_size
-from .infer import DenoiseResult, FoveatedDenoiser, box_area
+from .infer import DenoiseResult, FoveatedDenoiser
 from .runtime import allocator_status
+from .synthetic import synthetic_frame
 
 #: Issue #6's targets (1920x1080, this machine's CPU).
 TARGET_SPEEDUP_CENTRE = 6.0    # full / foveated, gaze at the centre (paper's worst case; paper: 4.8x)
@@ -174,43 +177,6 @@ class BenchResult:
         }
 
 
-# ------------------------------------------------------------------------------ synthetic input
-
-def synthetic_frame(width: int, height: int, t: int, seed: int = 0,
-                    device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
-    """Frame ``t`` of a synthetic, slowly panning sequence with realistic buffer statistics.
-
-    A textured surface (smooth sinusoidal albedo in [0.05, 0.95]) at depth 2..3, lit by a
-    smooth gradient, panning 1.5 px/frame right and 0.5 px/frame down; normals face the
-    camera with a gentle tilt; ``color`` is the lit albedo times heavy-tailed (exponential)
-    1-spp-like noise with sparse fireflies.
-
-    Returns:
-        ``color`` (1, 3, H, W) linear HDR, ``albedo`` (1, 3, H, W) in [0, 1], ``normal``
-        (1, 3, H, W) unit camera-space (OpenGL, +Z to the viewer), ``depth`` (1, 1, H, W) > 0,
-        ``motion`` (1, 2, H, W) backward motion in pixels; float32 on ``device``.
-    """
-    vx, vy = 1.5, 0.5
-    g = torch.Generator().manual_seed(seed * 100003 + t)
-    ys = torch.arange(height, dtype=torch.float32)[:, None] + 0.5 - vy * t   # surface coordinates
-    xs = torch.arange(width, dtype=torch.float32)[None, :] + 0.5 - vx * t
-    albedo = torch.stack([0.5 + 0.45 * torch.sin(xs / 23.0) * torch.cos(ys / 31.0),
-                          0.5 + 0.45 * torch.sin((xs + ys) / 41.0),
-                          0.5 + 0.45 * torch.cos(xs / 57.0 - ys / 17.0)])[None]     # (1, 3, H, W)
-    light = (1.0 + 0.8 * torch.sin(xs / 97.0) * torch.sin(ys / 71.0))[None, None]   # (1, 1, H, W)
-    noise = torch.empty(1, 3, height, width).exponential_(1.0, generator=g)
-    fireflies = (torch.rand(1, 1, height, width, generator=g) < 1e-3).float() * 50.0
-    color = albedo * light * (noise + fireflies)
-    tilt_x = 0.2 * torch.sin(xs / 61.0).expand(height, width)
-    tilt_y = 0.2 * torch.cos(ys / 43.0).expand(height, width)
-    normal = torch.nn.functional.normalize(torch.stack([tilt_x, tilt_y, torch.ones(height, width)])[None], dim=1)
-    depth = (2.5 + 0.5 * torch.sin(xs / 131.0) * torch.cos(ys / 89.0))[None, None]
-    motion = torch.empty(1, 2, height, width)
-    motion[:, 0], motion[:, 1] = -vx, -vy     # backward: the surface at p was at p - v last frame
-    frame = {"color": color, "albedo": albedo, "normal": normal, "depth": depth, "motion": motion}
-    return {k: v.to(device).contiguous() for k, v in frame.items()}
-
-
 # ---------------------------------------------------------------------------------- timing
 
 def _sync(device: torch.device) -> None:
@@ -238,7 +204,7 @@ def _time_mode(step: Callable[[dict[str, torch.Tensor]], Any], cfg: BenchConfig,
     """
     times = []
     for t in range(cfg.warmup + cfg.frames):
-        frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, device)
+        frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, scene="pan", device=device)
         _sync(device)
         t0 = time.perf_counter()
         out = step(frame)
@@ -261,7 +227,7 @@ def _time_interleaved(steps: dict[str, Callable[[dict[str, torch.Tensor]], Any]]
     names = list(steps)
     times: dict[str, list[float]] = {n: [] for n in names}
     for t in range(cfg.warmup + cfg.frames):
-        frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, device)
+        frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, scene="pan", device=device)
         k = t % len(names)
         for name in names[k:] + names[:k]:
             _sync(device)

@@ -63,6 +63,7 @@ from .denoise import resolve_gaze
 from .errors import SequenceError
 from .foveation import Display, FoveationLayout, make_layout
 from .infer import DenoiseResult
+from .report_format import finite_mean as _mean, format_number as _fmt
 from .sequence import REQUIRED_LAYERS, open_sequence
 from .tonemap import to_srgb8, tonemap
 from .warp import validity_mask
@@ -270,14 +271,6 @@ def _sync(device: str | torch.device) -> None:
     device = torch.device(device)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def _mean(values: Iterable[float | None]) -> float | None:
-    """Mean of the finite values; inf if any is +inf (PSNR of identical frames); None if empty."""
-    vals = [v for v in values if v is not None and not math.isnan(v)]
-    if not vals:
-        return None
-    return math.inf if any(math.isinf(v) for v in vals) else float(statistics.fmean(vals))
 
 
 def _is_moving(per_frame: Seq[XY]) -> bool:
@@ -916,16 +909,6 @@ def comparison_strip(frames: Mapping[str, torch.Tensor], path: str | Path, min_w
     path.parent.mkdir(parents=True, exist_ok=True)
     canvas.save(path)
     return path
-
-
-def _fmt(v, digits: int = 4) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float) and math.isinf(v):
-        return "inf"
-    if isinstance(v, float) and (abs(v) < 1e-3 and v != 0):
-        return f"{v:.3e}"
-    return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 
 
 def _layer_table(per_layer: Mapping[int, Mapping[str, float]]) -> list[str]:

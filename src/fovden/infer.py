@@ -34,7 +34,8 @@ import torch
 import torch.nn.functional as F
 
 from .errors import FovdenError
-from .foveation import Display, FoveationLayout, box_area, layer_scale, layer_size, make_layout  # noqa: F401 (box_area re-exported)
+from .boxes import Box, box_area, expand_box  # noqa: F401 (box_area re-exported)
+from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout
 from . import kernels
 from .model.channels import HISTORY_LENGTH_MAX
 from .model.features import (compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
@@ -43,7 +44,6 @@ from .model.network import MultiScaleDenoiser, default_weights_path, load_checkp
 from .pyramid import build_pyramid, downsample_to_layer
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject, reproject_history_length
 
-Box = tuple[int, int, int, int]
 FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
 
 #: Default context (pixels at each layer's resolution) computed around layers 1..N-1's exact
@@ -114,14 +114,6 @@ class DenoiseResult:
 
 
 # ------------------------------------------------------------------------------- box helpers
-
-def expand_box(box: Box, margin: int, size: tuple[int, int], align: int = 1) -> Box:
-    """Grow ``box`` by ``margin`` on every side, snap outward to multiples of ``align``, clip to ``size=(w, h)``."""
-    x0, y0, x1, y1 = box[0] - margin, box[1] - margin, box[2] + margin, box[3] + margin
-    x0, y0 = (x0 // align) * align, (y0 // align) * align
-    x1, y1 = -(-x1 // align) * align, -(-y1 // align) * align
-    return (max(0, x0), max(0, y0), min(size[0], x1), min(size[1], y1))
-
 
 def union_box(a: Box | None, b: Box | None) -> Box | None:
     """Smallest box containing both (None is the empty box)."""

@@ -22,12 +22,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="seed of the first sequence: scene layout/motion (procedural) and Monte-Carlo noise")
     src.add_argument("--camera-motion", choices=CAMERA_MOTIONS + ("random",), default=None,
                      help="camera path (default: drawn from the seed for procedural, orbit otherwise); "
-                          "random: kind, speed (0.5-8 px/frame) and direction drawn from each sequence's seed "
-                          "(--scene-file)")
+                          "random: kind, nominal speed (0.5-8 px/frame, see --camera-speed) and direction "
+                          "drawn from each sequence's seed (--scene-file)")
     src.add_argument("--camera-speed", type=float, default=None, metavar="PX",
-                     help="camera speed in pixels per frame (default: drawn for procedural, 2 otherwise)")
+                     help="nominal camera speed in px/frame at the rendered width: what a pan turns at the "
+                          "image centre, how fast an orbit moves content at infinity (its target stays put), "
+                          "a truck content at the target's depth, a dolly the image edge there; the median "
+                          "pixel can move much less (docs/rendering.md) (default: drawn for procedural, "
+                          "2 otherwise)")
     src.add_argument("--object-speed", type=float, default=None, metavar="PX",
-                     help="speed of moving objects in pixels per frame (cornell: moves the tall box)")
+                     help="nominal speed of moving objects in px/frame, converted at the camera's distance to its "
+                          "target (cornell: to the tall box, which it moves sideways)")
     src.add_argument("--textured", action="store_true", help="cornell: textured floor, back wall and boxes")
     src.add_argument("--max-depth", type=int, default=None,
                      help="path tracer's maximum path length (default: 8; --scene-file: the file's own, "
