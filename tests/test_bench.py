@@ -5,8 +5,9 @@ import math
 
 import torch
 
-from fovden.bench import BenchConfig, format_report, run_bench, synthetic_frame
+from fovden.bench import BenchConfig, format_report, run_bench
 from fovden.cli import main
+from fovden.synthetic import synthetic_frame
 from fovden.warp import backward_warp
 
 W, H = 128, 72

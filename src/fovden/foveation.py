@@ -34,6 +34,7 @@ from typing import Sequence
 
 import torch
 
+from .boxes import Box, box_area, expand_box
 from .errors import FovdenError
 
 #: The paper's number of layers (scales), Sec. 2.
@@ -42,8 +43,6 @@ N_LAYERS = 4
 #: Default width of the smoothstep fade as a fraction of each layer's radius; see
 #: :func:`make_layout` for why it is relative.
 BAND_FRACTION = 0.25
-
-Box = tuple[int, int, int, int]
 
 
 # --------------------------------------------------------------------------------------------
@@ -282,11 +281,8 @@ class FoveationLayout:
         if span is None:
             return None
         (ax, bx), (ay, by) = span
-        x0, x1 = math.floor(ax) - margin, math.ceil(bx) + margin
-        y0, y1 = math.floor(ay) - margin, math.ceil(by) + margin
-        x0, y0 = (x0 // align) * align, (y0 // align) * align
-        x1, y1 = -(-x1 // align) * align, -(-y1 // align) * align
-        return (max(0, x0), max(0, y0), min(wi, x1), min(hi, y1))
+        tight = (math.floor(ax), math.floor(ay), math.ceil(bx), math.ceil(by))
+        return expand_box(tight, margin, (wi, hi), align)
 
     def core_box_frame(self, i: int, align: int = 1, margin: int = 0) -> Box | None:
         """:meth:`core_box` mapped to frame pixels (times ``s_i``, clipped to the frame)."""
@@ -424,11 +420,6 @@ def foveation_report(layout: FoveationLayout, display: Display, align: int = 1) 
 def _check_layers(n_layers: int) -> None:
     if n_layers < 2:
         raise FovdenError(f"foveation needs at least 2 layers, got {n_layers}")
-
-
-def box_area(box: Box | None) -> int:
-    """Pixel count of a half-open ``(x0, y0, x1, y1)`` box (0 for None)."""
-    return 0 if box is None else (box[2] - box[0]) * (box[3] - box[1])
 
 
 def _disc_rect_span(cx: float, cy: float, r: float, w: int, h: int):

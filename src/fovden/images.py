@@ -8,7 +8,10 @@ Linear HDR frames (OpenEXR) are tone-mapped on reading with the project's one to
 
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -47,14 +50,24 @@ def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
-    """Write an ``(H, W, 3)`` uint8 sRGB image as PNG, atomically (temporary name, then rename)."""
-    import imageio.v3 as iio
+    """Write an ``(H, W, 3)`` uint8 sRGB image as PNG, atomically.
 
-    path = os.fspath(path)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}.png"
-    iio.imwrite(tmp, image)
-    os.replace(tmp, path)
+    The image goes to a temporary file in the target folder (created if missing), which is then
+    renamed over ``path``, so a reader never sees a partial PNG; a failed write leaves nothing.
+    """
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            Image.fromarray(np.ascontiguousarray(image)).save(f, format="PNG")
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def _read_exr_display(path: str) -> np.ndarray:

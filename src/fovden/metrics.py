@@ -13,7 +13,7 @@ Arguments named ``*_tm`` are display-encoded sRGB in [0, 1] produced by
   differences against the reference's, on valid pixels.
 * :func:`fovvideovdp` - linear HDR, tone-mapped inside: FovVideoVDP (Mantiuk et al. 2021),
   foveated at the gaze, standard SDR display photometry.
-* :func:`downsample_to_layer` - the paper's Fig. 3 per-layer downsampling.
+* :func:`downsample_to_layer` - the paper's Fig. 3 per-layer downsampling (:mod:`fovden.pyramid`'s).
 * :func:`peak_ratio`, :func:`energy_excess`, :func:`light_bounds` - linear HDR: issue 12's bounds
   on output that creates light (peak against the noisy input nearby; frame and sequence means).
 
@@ -32,8 +32,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import pyramid
 from .errors import FovdenError
+from .pyramid import downsample_to_layer
 from .tonemap import tonemap
 
 __all__ = [
@@ -338,18 +338,6 @@ def fovvideovdp(
         "ppd": float(geometry.get_ppd()), "fps": float(fps), "frames": n,
         "width_cm": display_width_cm, "distance_cm": display_distance_cm, "foveated": True,
     }
-
-
-def downsample_to_layer(x: torch.Tensor, i: int) -> torch.Tensor:
-    """``x`` (N, C, H, W) reduced to layer ``i``'s size by repeated 2x2 averaging.
-
-    Layer i (1 = full resolution) has size ceil(H / 2^(i-1)) x ceil(W / 2^(i-1)); odd sizes
-    replicate the last row/column (:func:`fovden.pyramid.downsample2x`). This is the
-    "bilinear downsampling at factor 2" of the paper's Fig. 3 tests.
-    """
-    if i < 1:
-        raise ValueError(f"downsample_to_layer: layers are numbered from 1, got {i}")
-    return pyramid.downsample_to_layer(x, i)
 
 
 # ------------------------------------------------------------------ output that creates no light

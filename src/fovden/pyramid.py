@@ -50,7 +50,16 @@ def upsample2x(x: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Te
 
 
 def downsample_to_layer(x: torch.Tensor, layer: int) -> torch.Tensor:
-    """Repeated :func:`downsample2x` from layer 1 to ``layer`` (1 = unchanged)."""
+    """``x`` (N, C, H, W) reduced to layer ``layer``'s size: repeated :func:`downsample2x`.
+
+    Layer 1 is ``x`` unchanged; layer i has size ``ceil(H / 2^(i-1)) x ceil(W / 2^(i-1))``. This
+    is the "bilinear downsampling at factor 2" of the paper's Fig. 3 per-layer tests.
+
+    Raises:
+        ValueError: ``layer < 1`` (layers are numbered from 1).
+    """
+    if layer < 1:
+        raise ValueError(f"downsample_to_layer: layers are numbered from 1, got {layer}")
     for _ in range(layer - 1):
         x = downsample2x(x)
     return x

@@ -41,6 +41,7 @@ import torch.nn as nn
 from ..errors import CheckpointError, FovdenError
 from ..model.network import (MultiScaleDenoiser, NetworkConfig, load_checkpoint, read_checkpoint, save_checkpoint,
                              with_history_length)
+from ..report_format import format_number
 from .data import SequenceClips, find_sequences
 from .losses import LossConfig, clip_loss
 from .unroll import FrameInputs, unroll
@@ -353,13 +354,13 @@ class CsvLog:
 
     def write(self, row: dict[str, Any]) -> None:
         with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, LOG_FIELDS).writerow({k: _fmt(row.get(k)) for k in LOG_FIELDS})
+            csv.DictWriter(f, LOG_FIELDS).writerow({k: _csv_cell(row.get(k)) for k in LOG_FIELDS})
 
 
-def _fmt(v: Any) -> Any:
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return "" if v is None else v
+def _csv_cell(v: Any) -> str:
+    """A ``log.csv`` cell: 6 significant digits, ``nan``/``inf`` as such (a diverged loss stays
+    visible and ``float()`` reads every cell back), an empty cell for a missing value."""
+    return "" if v is None else format_number(v, 6, "g")
 
 
 # ----------------------------------------------------------------------------- steps

@@ -30,12 +30,14 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Sequence as Seq
 
 import torch
 
 from ..errors import FovdenError
+from ..report_format import finite_mean, format_number
 from ..sequence import Sequence, open_sequence
 from .data import find_sequences
 
@@ -56,9 +58,9 @@ class SequenceScores:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def _mean(values: Seq[float]) -> float:
-    finite = [v for v in values if math.isfinite(v)]
-    return sum(finite) / len(finite) if finite else math.nan
+#: Mean over sequences (or log rows): NaN (not measured) is skipped, an infinite value wins,
+#: NaN when nothing is left (the table's numbers are floats).
+_mean = partial(finite_mean, empty=math.nan)
 
 
 @torch.no_grad()
@@ -128,8 +130,8 @@ def evaluate(paths: Seq[str | Path], model, max_frames: int | None = None, oidn_
 
 # ----------------------------------------------------------------------------- the record
 
-def _fmt(v: float, digits: int = 4) -> str:
-    return "n/a" if not math.isfinite(v) else f"{v:.{digits}g}"
+#: The record prints significant digits: its figures span 1e-4 (relMSE) to 1e2 (PSNR).
+_fmt = partial(format_number, notation="g")
 
 
 def markdown_table(table: ValidationTable) -> str:
