@@ -80,3 +80,29 @@ def test_written_sequence_without_reference(tmp_path):
         write_synthetic_sequence(tmp_path / "p", W, H, 2, scene="pan")
     assert not open_sequence(write_synthetic_sequence(tmp_path / "q", W, H, 2, scene="pan",
                                                       reference=False)).has_reference
+
+
+@pytest.mark.parametrize("scene", sorted(SCENES))
+def test_generating_frames_leaves_the_global_rng_alone(scene):
+    torch.manual_seed(1234)
+    before = torch.get_rng_state()
+    synthetic_frame(W, H, 1, 3, scene=scene)
+    assert torch.equal(torch.get_rng_state(), before)
+    # ... so the caller's random stream goes on as if no frame had been generated
+    expected = torch.rand(4, generator=torch.Generator().manual_seed(1234))
+    assert torch.equal(torch.rand(4), expected)
+
+
+def test_writing_a_sequence_leaves_the_global_rng_alone(tmp_path):
+    torch.manual_seed(99)
+    before = torch.get_rng_state()
+    write_synthetic_sequence(tmp_path / "s", W, H, 3)
+    assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_frames_do_not_depend_on_the_global_rng():
+    torch.manual_seed(0)
+    a = synthetic_frame(W, H, 1, scene="square")
+    torch.manual_seed(12345)
+    b = synthetic_frame(W, H, 1, scene="square")
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -20,7 +20,8 @@ Both follow the sequence format's conventions (``docs/sequence-format.md``): lay
 seen at pixel p in frame t was at ``p + motion(p)`` in frame t - 1. Pixel centres are at
 ``(i + 0.5, j + 0.5)``, x right, y down.
 
-A frame's randomness is seeded from ``(seed, t)``, so a frame is the same whenever it is generated.
+Randomness comes only from ``torch.Generator`` objects seeded from ``(seed, t)``, so a frame is
+the same whenever it is generated, and the global RNG (``torch.manual_seed``) is never touched.
 """
 
 from __future__ import annotations
@@ -78,19 +79,15 @@ def write_synthetic_sequence(path: str | os.PathLike, width: int = 32, height: i
     writer = SequenceWriter(path, width, height, spp=options.get("spp", 1),
                             reference_spp=options.get("reference_spp", 64) if reference else None,
                             scene=f"synthetic-{scene}-{seed}")
-    state = torch.random.get_rng_state()
-    try:
-        for t in range(frames):
-            layers = synthetic_frame(width, height, t, seed, scene=scene, **options)
-            if t == 0:
-                layers["motion"] = torch.zeros_like(layers["motion"])
-            if not reference:
-                layers.pop("reference", None)
-            elif "reference" not in layers:
-                raise FovdenError(f"synthetic scene {scene!r} has no reference layer; pass reference=False")
-            writer.write_frame(t, layers)
-    finally:
-        torch.random.set_rng_state(state)
+    for t in range(frames):
+        layers = synthetic_frame(width, height, t, seed, scene=scene, **options)
+        if t == 0:
+            layers["motion"] = torch.zeros_like(layers["motion"])
+        if not reference:
+            layers.pop("reference", None)
+        elif "reference" not in layers:
+            raise FovdenError(f"synthetic scene {scene!r} has no reference layer; pass reference=False")
+        writer.write_frame(t, layers)
     writer.finish(frames)
     if gaze is not None:
         write_gaze_csv(Path(path) / "gaze.csv", gaze)
@@ -128,6 +125,17 @@ def _texture(u: torch.Tensor, v: torch.Tensor, phase: float) -> torch.Tensor:
     return torch.stack(chans)
 
 
+def _gamma_noise(k: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Samples of Gamma(k, rate k), mean 1 and variance 1/k, for the concentrations ``k`` given.
+
+    What ``torch.distributions.Gamma(k, k).sample()`` computes (its clamp to the smallest
+    positive float included), drawn from ``generator``: ``Distribution.sample`` offers no
+    generator argument, ``torch._standard_gamma`` does.
+    """
+    value = torch._standard_gamma(k, generator=generator) / k
+    return value.clamp_(min=torch.finfo(value.dtype).tiny)
+
+
 def _square(width: int, height: int, t: int, seed: int, bg_velocity=(1.0, 0.5), fg_velocity=(-1.5, 0.0),
             spp: int = 1, reference_spp: int = 64) -> Layers:
     """The ``"square"`` scene (module docstring), on the CPU."""
@@ -161,13 +169,11 @@ def _square(width: int, height: int, t: int, seed: int, bg_velocity=(1.0, 0.5), 
     shading = 0.2 + 2.5 * (normal * light).sum(0, keepdim=True).clamp_min(0.0)
     shading = shading * (1.0 + 0.5 * torch.sin(0.05 * (xs + ys) + 0.3 * t))   # slow lighting change
     clean = albedo * shading
-    # unbiased multiplicative noise: Gamma(k, 1/k) has mean 1 and variance 1/k
-    noise = torch.distributions.Gamma(torch.full_like(clean, float(spp)), torch.full_like(clean, float(spp)))
-    ref_noise = torch.distributions.Gamma(torch.full_like(clean, float(reference_spp)),
-                                          torch.full_like(clean, float(reference_spp)))
-    torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
-    color = clean * noise.sample()
-    reference = clean * ref_noise.sample()
+    # unbiased multiplicative noise: Gamma(k, 1/k) has mean 1 and variance 1/k. The noise has its
+    # own generator, seeded from the frame's (the numbers of the global-RNG version it replaces).
+    noise_gen = torch.Generator().manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
+    color = clean * _gamma_noise(torch.full_like(clean, float(spp)), noise_gen)
+    reference = clean * _gamma_noise(torch.full_like(clean, float(reference_spp)), noise_gen)
     return {k: v[None].float() for k, v in dict(color=color, albedo=albedo, normal=normal, depth=depth,
                                                   motion=motion, reference=reference).items()}
 
