@@ -257,7 +257,7 @@ def _fovden_modes(plan: list[tuple[str, tuple[float, float] | None, bool]], den:
     for name, gaze, full in plan:
         d = FoveatedDenoiser(model=den.model, display=den.display, device=den.device, full=full,
                              band=den.band, channels_last=den.channels_last, fused=den.fused, halo=den.halo,
-                             half_history=den.half_history)
+                             half_history=den.half_history, sanitize=den.sanitize)
         stats[name] = []
 
         def step(frame, d=d, gaze=gaze, rows=stats[name]):
@@ -313,7 +313,9 @@ def make_denoiser(cfg: BenchConfig, device: torch.device, log: Callable[[str], N
     from .model import MultiScaleDenoiser
     from .model.network import default_weights_path
 
-    opts = dict(device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history)
+    # sanitize=False: the frames are clean, as `fovden denoise` has them after reading (read_frame
+    # sanitises), and the benchmark times what `fovden denoise` runs
+    opts = dict(device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history, sanitize=False)
     if cfg.weights is not None:
         return FoveatedDenoiser(weights=cfg.weights, **opts), str(cfg.weights)
     path = default_weights_path()

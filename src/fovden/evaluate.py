@@ -520,10 +520,11 @@ def make_denoisers(weights: str | Path | None, device: str | torch.device = "cpu
     """``(full, foveated)`` :class:`~fovden.infer.FoveatedDenoiser` pair sharing one network."""
     from .infer import FoveatedDenoiser
 
+    # sanitize=False: eval reads its frames with Sequence.read_frame, which sanitises them
     full = FoveatedDenoiser(weights=weights, display=display, device=device, full=True, band=band,
-                            half_history=half_history)
+                            half_history=half_history, sanitize=False)
     fov = FoveatedDenoiser(model=full.model, display=display, device=device, full=False, band=band, halo=halo,
-                           half_history=half_history)
+                           half_history=half_history, sanitize=False)
     return full, fov
 
 
@@ -534,7 +535,7 @@ def make_gaze_denoisers(full, names: Iterable[str], display: Display | None = No
     from .infer import FoveatedDenoiser
 
     return {g: FoveatedDenoiser(model=full.model, display=display, device=full.device, full=False, band=band,
-                                halo=halo, half_history=half_history) for g in names}
+                                halo=halo, half_history=half_history, sanitize=False) for g in names}
 
 
 def evaluate(seq_paths: Seq[str | Path], *, weights: str | Path | None = None,

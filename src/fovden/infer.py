@@ -25,6 +25,7 @@ Boxes are ``(x0, y0, x1, y1)``, half-open, in the pixels of the layer they belon
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,9 +43,10 @@ from .model.features import (compress, demodulate, demodulation_factor, unmodula
                              to_radiance)
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
+from .sequence import LAYERS, sanitize_layer
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject, reproject_history_length
 
-FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")
+FRAME_LAYERS = ("color", "albedo", "normal", "depth", "motion")   # channels: fovden.sequence.LAYERS
 
 #: Default context (pixels at each layer's resolution) computed around layers 1..N-1's exact
 #: boxes: none, as in the paper (finer layers are computed "only within" their eccentricities).
@@ -168,6 +170,13 @@ class FoveatedDenoiser:
             depth is stored relative to that frame's mean depth (:data:`HALF_MAX`); n is a small
             integer, exact in float16.
             Both paths round the same way. False keeps float32, the training path's precision.
+        sanitize: replace the values of a frame's buffers that cannot be valid (non-finite
+            anything, negative radiance / albedo / depth, motion beyond
+            :data:`fovden.sequence.MOTION_LIMIT`) as :func:`fovden.sequence.sanitize_layer`
+            does on reading a file, so a bad pixel never reaches the network or the history.
+            Frames read by :meth:`fovden.sequence.Sequence.read_frame` are already sanitised:
+            ``fovden denoise``, ``eval`` and ``bench`` pass False and skip the extra pass over
+            the frame (the benchmark times what ``fovden denoise`` runs).
 
     Example::
 
@@ -180,8 +189,10 @@ class FoveatedDenoiser:
     def __init__(self, weights: str | Path | None = None, display: Display | None = None,
                  device: str | torch.device = "cpu", full: bool = False, band: float | None = None,
                  channels_last: bool = True, half: bool = False, model: MultiScaleDenoiser | None = None,
-                 fused: bool = True, halo: int | None = None, half_history: bool = True):
+                 fused: bool = True, halo: int | None = None, half_history: bool = True,
+                 sanitize: bool = True):
         self.device = torch.device(device)
+        self.sanitize = bool(sanitize)
         if model is None:
             path = Path(weights) if weights is not None else default_weights_path()
             if weights is None and not path.is_file():
@@ -270,6 +281,9 @@ class FoveatedDenoiser:
         layout = None
         if not full:
             gx, gy = gaze if gaze is not None else (w / 2.0, h / 2.0)
+            if not (math.isfinite(float(gx)) and math.isfinite(float(gy))):
+                raise FovdenError(f"gaze ({gx}, {gy}) is not finite; pass continuous pixel coordinates "
+                                  f"inside the {w}x{h} frame (or None for its centre)")
             layout = self.layout(w, h, (float(gx), float(gy)))
         regions = self._whole_regions(w, h) if full else self.regions(layout)
         fused = self._use_fused(f)
@@ -304,9 +318,18 @@ class FoveatedDenoiser:
             if name not in frame:
                 raise FovdenError(f"frame has no '{name}' buffer (needs {', '.join(FRAME_LAYERS)})")
             t = frame[name]
+            if not isinstance(t, torch.Tensor):
+                raise FovdenError(f"frame buffer '{name}' is a {type(t).__name__}, expected a torch.Tensor")
             if t.dim() == 3:
                 t = t[None]
-            out[name] = t.to(self.device, torch.float32).contiguous()   # NCHW planes, as the kernels read
+            channels = len(LAYERS[name])
+            if t.dim() != 4 or t.shape[1] != channels:
+                raise FovdenError(f"frame buffer '{name}' has shape {tuple(frame[name].shape)}; expected "
+                                  f"(1, {channels}, H, W) or ({channels}, H, W): {name}.{'/'.join(LAYERS[name])}")
+            t = t.to(self.device, torch.float32)
+            if self.sanitize:
+                t = sanitize_layer(name, t)[0]
+            out[name] = t.contiguous()   # NCHW planes, as the kernels read
         shape = out["color"].shape[-2:]
         for name, t in out.items():
             if t.shape[-2:] != shape:
