@@ -14,7 +14,7 @@ from fovden.model import channels as ch
 from fovden.model.features import feature_pyramid, frame_depth_scale, linear_features
 from fovden.model.network import CHECKPOINT_VERSION, default_weights_path
 from fovden.train.losses import LossConfig, clip_loss
-from fovden.train.synthetic import synthetic_frame
+from fovden.synthetic import synthetic_frame
 from fovden.train.unroll import FrameInputs, unroll
 
 TINY = NetworkConfig(widths=(8, 12), convs_per_level=1)
@@ -124,8 +124,10 @@ def test_coarse_to_fine_chain_on_crops_equals_full_run(config):
 
 def test_gradient_reaches_every_parameter():
     model = MultiScaleDenoiser(NetworkConfig()).train()
-    frames = [FrameInputs.from_full_frame(**{k: v for k, v in synthetic_frame(t, 32, 32).items() if k != "reference"},
-                                          reference=synthetic_frame(t, 32, 32)["reference"]) for t in range(4)]
+    frames = [FrameInputs.from_full_frame(**{k: v for k, v in synthetic_frame(32, 32, t, scene="square").items()
+                                             if k != "reference"},
+                                          reference=synthetic_frame(32, 32, t, scene="square")["reference"])
+              for t in range(4)]
     clip = {"reference": torch.stack([f.reference for f in frames], 1),
             "motion": torch.stack([f.motion for f in frames], 1)}
     loss = clip_loss(unroll(model, frames), clip, LossConfig()).total
