@@ -1,11 +1,13 @@
-"""fovden bench (fovden.bench): synthetic input consistency and a tiny smoke run (no timing assertions)."""
+"""fovden bench (fovden.bench): synthetic input, the targets on known timings, a tiny smoke run."""
 
 import json
 import math
 
+import pytest
 import torch
 
-from fovden.bench import BenchConfig, format_report, run_bench
+from fovden.bench import (TARGET_OIDN_FRACTION, TARGET_SPEEDUP_CENTRE, TARGET_SPEEDUP_CORNER, BenchConfig,
+                          ModeResult, evaluate_targets, format_report, run_bench)
 from fovden.cli import main
 from fovden.synthetic import synthetic_frame
 from fovden.warp import backward_warp
@@ -42,8 +44,39 @@ def test_run_bench_smoke_reports_every_mode_and_bounds():
     # the corner gaze computes fewer pixels than the centre gaze
     assert res.modes["foveated-corner"].computed_px < res.modes["foveated-centre"].computed_px
     assert [t.name for t in res.targets][0].startswith("speedup") and len(res.targets) == 3
-    assert "| full |" in format_report(res) and ("PASS" in format_report(res) or "MISS" in format_report(res))
-    assert "| svgf |" in format_report(res) and res.to_dict()["speedups"]["svgf_over_foveated_centre"] > 0
+    # each target's value, verdict and report row, worked out again from the modes' medians
+    med = {k: v.median_ms for k, v in res.modes.items()}
+    expected = [(med["full"] / med["foveated-centre"], TARGET_SPEEDUP_CENTRE, ">="),
+                (med["full"] / med["foveated-corner"], TARGET_SPEEDUP_CORNER, ">="),
+                (med["foveated-centre"] / med["oidn-fast"], TARGET_OIDN_FRACTION, "<=")]
+    report = format_report(res)
+    for t, (value, goal, op) in zip(res.targets, expected):
+        met = value >= goal if op == ">=" else value <= goal
+        assert t.value == pytest.approx(value, rel=1e-12) and t.passed == met
+        row = next(line for line in report.splitlines() if line.startswith(f"| {t.name} |"))
+        assert row.endswith("| PASS |" if met else "| MISS |"), row
+    assert "| full |" in report and "| svgf |" in report
+    assert res.to_dict()["speedups"]["svgf_over_foveated_centre"] == pytest.approx(med["svgf"] / med["foveated-centre"])
+
+
+def _mode(name, ms):
+    return ModeResult(name, median_ms=ms, min_ms=ms, max_ms=ms, frames=1)
+
+
+def test_targets_known_answers():
+    # full 60 ms, centre 10 ms (6.0x: exactly the goal, met), corner 5 ms (12x < 15x: missed),
+    # OIDN fast 40 ms (centre / OIDN = 0.25: exactly the goal, met)
+    modes = {m.name: m for m in (_mode("full", 60.0), _mode("foveated-centre", 10.0),
+                                 _mode("foveated-corner", 5.0), _mode("oidn-fast", 40.0))}
+    targets = evaluate_targets(modes)
+    assert [(t.value, t.passed) for t in targets] == [(6.0, True), (12.0, False), (0.25, True)]
+    assert [t.goal for t in targets] == [">= 6x", ">= 15x", "<= 0.25"]
+    # one slower foveated frame turns the centre and OIDN targets into misses
+    modes["foveated-centre"] = _mode("foveated-centre", 10.5)
+    assert [t.passed for t in evaluate_targets(modes)] == [False, False, False]
+    # without OIDN there is no OIDN target
+    assert [t.name for t in evaluate_targets({k: modes[k] for k in ("full", "foveated-corner")})] == [
+        "speedup full/foveated, gaze corner"]
 
 
 def test_cli_writes_json(tmp_path, capsys):

@@ -111,19 +111,63 @@ def test_band_clamped_to_radius():
     assert layout.bands == (3.0, 5.0, 5.0)
 
 
+def hand_weights(layout, height, width):
+    """Composite contributions c_1..c_N, float64 numpy, written out from the formulas.
+
+    w_i = 1 - (3 t^2 - 2 t^3), t = clamp((d - (r_i - b_i)) / b_i, 0, 1) (a hard step d < r_i for
+    b_i = 0), d = distance of the pixel centre to the gaze; the lerp chain out = L_N,
+    out = lerp(out, L_i, w_i) for i = N-1 .. 1 unrolls to c_i = w_i prod_{j<i} (1 - w_j),
+    c_N = prod_{j<N} (1 - w_j).
+    """
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64) + 0.5
+    d = np.hypot(xs - layout.gaze[0], ys - layout.gaze[1])
+    ws = []
+    for r, b in zip(layout.radii, layout.bands):
+        if b > 0:
+            t = np.clip((d - (r - b)) / b, 0.0, 1.0)
+            ws.append(1.0 - (3 * t**2 - 2 * t**3))
+        else:
+            ws.append((d < r).astype(np.float64))
+    c, remaining = [], np.ones_like(d)
+    for w in ws:
+        c.append(remaining * w)
+        remaining = remaining * (1.0 - w)
+    return c + [remaining]
+
+
 @pytest.mark.parametrize("gaze", [(48.0, 27.0), (0.0, 0.0), (95.9, 53.2), (-30.0, -20.0), (400.0, 27.0)])
-def test_composite_weights_sum_to_one(gaze):
+def test_composite_weights_match_the_formulas(gaze):
     layout = fov.make_layout(96, 54, gaze)
     c = layout.composite_weights()
+    expected = hand_weights(layout, 54, 96)
     assert len(c) == 4
-    total = sum(c)
-    assert torch.allclose(total, torch.ones_like(total), atol=1e-6)
-    assert all(float(ci.min()) >= 0.0 for ci in c)
-    # the reference composite equals the weighted sum of its layers
-    torch.manual_seed(0)
-    layers = [torch.rand(2, 3, 54, 96) for _ in range(4)]
-    expected = sum(ci * li for ci, li in zip(c, layers))
-    assert torch.allclose(fov.composite(layers, layout), expected, atol=1e-5)
+    for ci, ei in zip(c, expected):
+        assert ci.shape == (1, 1, 54, 96)
+        assert np.allclose(ci[0, 0].numpy(), ei, atol=1e-6)
+    assert np.allclose(sum(expected), 1.0)
+    # the reference composite of random layers is the hand-weighted sum of the layers
+    rng = np.random.default_rng(0)
+    layers = [rng.random((2, 3, 54, 96)) for _ in range(4)]
+    out = fov.composite([torch.from_numpy(x).float() for x in layers], layout).numpy()
+    assert np.allclose(out, sum(e * x for e, x in zip(expected, layers)), atol=1e-5)
+
+
+def test_composite_weights_known_values():
+    # radii 4, 8, 16 px with 4 px bands: layer 1 fades over d in [0, 4], layer 2 over [4, 8],
+    # layer 3 over [12, 16]. On row 4 the pixel centres lie d = |x - 10| px from the gaze.
+    layout = fov.FoveationLayout(40, 8, gaze=(10.5, 4.5), radii=(4.0, 8.0, 16.0), band=4.0)
+    c = [ci[0, 0, 4] for ci in layout.composite_weights()]
+    s_quarter, s_three_quarters = 3 / 16 - 2 / 64, 27 / 16 - 54 / 64  # smoothstep at t = 1/4, 3/4
+    hi, lo = 1 - s_quarter, 1 - s_three_quarters                     # 0.84375, 0.15625
+    expected = {10: [1, 0, 0, 0],                 # d = 0: pure layer 1
+                11: [hi, lo, 0, 0],               # d = 1: w_1 = 1 - smoothstep(1/4)
+                13: [lo, hi, 0, 0],               # d = 3: w_1 = 1 - smoothstep(3/4)
+                15: [0, hi, lo, 0],               # d = 5: layer 2's fade, t = 1/4
+                23: [0, 0, hi, lo],               # d = 13: layer 3's fade, t = 1/4
+                25: [0, 0, lo, hi],               # d = 15: t = 3/4
+                30: [0, 0, 0, 1]}                 # d = 20: beyond r_3, the base layer alone
+    for x, want in expected.items():
+        assert [float(ci[x]) for ci in c] == pytest.approx(want, abs=1e-6), x
 
 
 def test_composite_is_pure_layer1_at_gaze_and_base_far_away():
@@ -153,6 +197,15 @@ def test_core_box_hand_worked():
     assert layout.core_box_frame(2) == (80, 30, 122, 72)
 
 
+def test_core_box_holds_a_disc_that_covers_no_pixel_centre():
+    # the disc (radius 0.5 around (-0.3, 25.5)) reaches into column 0 but not to its centre
+    # x = 0.5 (0.8 px away): no weight is nonzero, yet the box keeps the pixel the disc overlaps.
+    # x in [0, 0.2); y: dx = 0.3, half-height sqrt(0.25 - 0.09) = 0.4 -> (25.1, 25.9)
+    layout = fov.FoveationLayout(50, 50, gaze=(-0.3, 25.5), radii=(0.5, 10.0, 20.0), band=0)
+    assert torch.all(layout.weight(1) == 0.0)
+    assert layout.core_box(1) == (0, 25, 1, 26) and layout.coverage(1) == pytest.approx(1 / 2500)
+
+
 def test_core_box_misses_frame():
     # the disc's bounding box overlaps the corner but the disc itself does not (8*sqrt(2) > 10)
     layout = fov.FoveationLayout(50, 50, gaze=(-8.0, -8.0), radii=(10.0, 10.0, 10.0), band=0)
@@ -163,7 +216,7 @@ def test_core_box_misses_frame():
     assert far.core_box(4) == (0, 0, 12, 7)
 
 
-@pytest.mark.parametrize("gaze", [(48.0, 27.0), (0.0, 0.0), (90.3, 3.7), (-10.0, 60.0)])
+@pytest.mark.parametrize("gaze", [(48.0, 27.0), (0.0, 0.0), (90.3, 3.7), (-10.0, 60.0), (-60.0, 27.0)])
 @pytest.mark.parametrize("align", [1, 4])
 def test_core_box_contains_nonzero_weights(gaze, align):
     layout = fov.make_layout(96, 54, gaze, display=fov.Display(width_px=480, height_px=270))
@@ -172,8 +225,12 @@ def test_core_box_contains_nonzero_weights(gaze, align):
         wi, hi = layout.layer_size(i)
         ys, xs = torch.nonzero(layout.weight(i)[0, 0] > 0, as_tuple=True)
         box = layout.core_box(i, align)
+        # by hand: the open disc (centre gaze / s, radius r_i / s) misses the layer's rectangle
+        # iff the rectangle's nearest point to the centre is at least r_i / s away
+        cx, cy, r = layout.gaze[0] / s, layout.gaze[1] / s, layout.radii[i - 1] / s
+        misses = math.hypot(max(0.0, -cx, cx - wi), max(0.0, -cy, cy - hi)) >= r
+        assert (box is None) == misses
         if len(xs) == 0:
-            assert box is None or layout.coverage(i) < 1
             continue
         x0, y0, x1, y1 = box
         assert 0 <= x0 < x1 <= wi and 0 <= y0 < y1 <= hi  # clipped

@@ -204,19 +204,64 @@ def test_cli_scene_file_and_errors(tmp_path, capsys):
     assert xml.read_text().startswith("<scene")                           # input untouched
 
 
-def test_scalar_variant_matches_llvm(tmp_path):
+def _wall_truck_render(tmp_path, variant: str | None, speed: float):
+    """Frame 1 of a camera trucking past a flat wall of colour WALL_RGB that fills the view (12 px)."""
+    wall = SceneObject("wall", {"type": "rectangle"}, translation([0, 0, WALL_Z]) @ scaling([6, 6, 1]),
+                       _twosided({"type": "diffuse", "reflectance": {"type": "rgb", "value": list(WALL_RGB)}}))
+    spec = SceneSpec("wall", CameraPath((0, 0, CAM_Z), (0, 0, 0), FOV, "truck", speed, 12), [wall],
+                     {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}})
+    out = tmp_path / (variant or "default")
+    render_sequence(spec, out, RenderConfig(12, 12, 2, 1, 0, variant=variant), progress=False)
+    return spec, open_sequence(out).read_frame(1)
+
+
+@pytest.mark.parametrize("which", ["scalar_rgb", "selected"])
+def test_gbuffer_and_motion_known_answer_per_variant(tmp_path, variant, which):
+    """Every backend renders the closed-form G-buffer of a fronto-parallel wall and a trucking camera.
+
+    The camera moves sideways by ``speed`` px/frame measured at the target's distance (5), so the
+    wall at distance 8 moves ``speed * 5 / 8`` px/frame, the same at every pixel (pinhole
+    projection of a plane parallel to the image); the camera moves right, so the content moves
+    left and the backward motion (previous minus current position) is ``+speed * 5 / 8`` in x.
+    """
+    import mitsuba as mi
+
+    if which == "scalar_rgb" and "scalar_rgb" not in mi.variants():
+        pytest.skip("no scalar_rgb variant")
+    if which == "selected" and variant == "scalar_rgb":
+        pytest.skip("the selected variant is scalar_rgb (no LLVM/CUDA): covered by the scalar case")
+    speed = 2.0
+    try:
+        spec, f = _wall_truck_render(tmp_path, "scalar_rgb" if which == "scalar_rgb" else None, speed)
+    finally:
+        select_variant(variant)
+    shift = speed * (CAM_Z - 0.0) / (CAM_Z - WALL_Z)                                   # 1.25 px
+    assert torch.allclose(f.depth, torch.full_like(f.depth, CAM_Z - WALL_Z), atol=1e-3)
+    assert torch.allclose(f.normal, torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1).expand_as(f.normal), atol=2e-3)
+    assert torch.allclose(f.albedo, torch.tensor(WALL_RGB).view(1, 3, 1, 1).expand_as(f.albedo), atol=2e-3)
+    assert torch.allclose(f.motion[:, 0], torch.full_like(f.motion[:, 0], shift), atol=2e-3)
+    assert torch.allclose(f.motion[:, 1], torch.zeros_like(f.motion[:, 1]), atol=2e-3)
+    # the same shift from the renderer-independent pinhole model of the two cameras
+    point = np.array([0.3, -0.2, WALL_Z])
+    (u1, v1), _ = PinholeCamera(spec.camera.camera_to_world(1), FOV, 12, 12).project(point)
+    (u0, v0), _ = PinholeCamera(spec.camera.camera_to_world(0), FOV, 12, 12).project(point)
+    assert (u0 - u1, v0 - v1) == pytest.approx((shift, 0.0), abs=1e-9)
+
+
+def test_scalar_variant_matches_llvm(tmp_path, variant):
     """The slow scalar fallback produces the same G-buffer and motion (object + camera motion)."""
     import mitsuba as mi
 
     if "scalar_rgb" not in mi.variants():
         pytest.skip("no scalar_rgb variant")
+    if variant == "scalar_rgb":
+        pytest.skip("no LLVM/CUDA variant to compare the scalar one with (the known-answer test covers it)")
     spec = cornell_scene(12, camera_motion="truck", camera_speed=2.0, object_speed=3.0, textured=True)
     cfg = RenderConfig(12, 12, 2, 1, 0)
-    main_variant = mi.variant()
     try:
         render_sequence(spec, tmp_path / "s", RenderConfig(12, 12, 2, 1, 0, variant="scalar_rgb"), progress=False)
     finally:
-        select_variant(main_variant)
+        select_variant(variant)
     render_sequence(spec, tmp_path / "j", cfg, progress=False)
     a, b = open_sequence(tmp_path / "s").read_frame(1), open_sequence(tmp_path / "j").read_frame(1)
     assert float(b.motion.abs().max()) > 1.0
