@@ -435,18 +435,3 @@ def _disc_rect_span(cx: float, cy: float, r: float, w: int, h: int):
     hx = math.sqrt(r * r - dy * dy)
     hy = math.sqrt(r * r - dx * dx)
     return (max(0.0, cx - hx), min(float(w), cx + hx)), (max(0.0, cy - hy), min(float(h), cy + hy))
-
-
-#: Names that lived here before drawing and image I/O moved out; still importable from this
-#: module (loaded on first use, so the model never imports matplotlib or imageio).
-_MOVED = {"LAYER_COLOURS": "foveation_plot", "draw_layer_map": "foveation_plot",
-          "read_display_image": "images", "resize_image": "images"}
-
-
-def __getattr__(name: str):
-    """PEP 562 module attribute hook for the names of :data:`_MOVED`."""
-    if name in _MOVED:
-        import importlib
-
-        return getattr(importlib.import_module(f".{_MOVED[name]}", __package__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

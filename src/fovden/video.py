@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FovdenError
-from .foveation import FoveationLayout, draw_layer_map
+from .foveation import FoveationLayout
+from .foveation_plot import draw_layer_map
 
 
 def overlay(image: np.ndarray, layout: FoveationLayout | None, layers: bool = True) -> np.ndarray:
