@@ -24,11 +24,9 @@ def test_layer_map_tints_each_region_with_its_layer_colour():
     assert foveation_plot.draw_layer_map(layout, background=black, opacity=0.0)[30, 60].max() <= 1
 
 
-def test_moved_names_still_import_from_the_model_module():
-    assert fov.draw_layer_map is foveation_plot.draw_layer_map
-    assert fov.LAYER_COLOURS is foveation_plot.LAYER_COLOURS
-    assert fov.read_display_image is images.read_display_image
-    assert fov.resize_image is images.resize_image
+def test_drawing_and_image_io_are_not_in_the_model_module():
+    for name in ("draw_layer_map", "LAYER_COLOURS", "read_display_image", "resize_image"):
+        assert not hasattr(fov, name), name
 
 
 def test_the_model_imports_no_drawing_or_image_library():
