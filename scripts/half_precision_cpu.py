@@ -31,10 +31,10 @@ from fovden.tonemap import tonemap
 class _CpuHalfDenoiser(FoveatedDenoiser):
     """The UNets under CPU float16 autocast (the CUDA path's ``half=True``, emulated)."""
 
-    def _run_scale(self, scale, feats, coarse):
-        with torch.autocast("cpu", dtype=torch.float16):
-            out = self.model.run_scale(scale, self._prep(feats), coarse)
-        return out.result.float()
+    def _backend(self, f):
+        backend = super()._backend(f)     # features and finish as usual (fused kernels on CPU)
+        backend.autocast = "cpu"           # Backend.run_scale: UNets under float16 autocast
+        return backend
 
 
 def compare(seq_dir: str, full: bool, gaze) -> dict[str, float]:

@@ -134,18 +134,19 @@ def main() -> None:
     f = den._frame_to_device(frames[2])
     layout = None if gaze is None else den.layout(w, h, gaze)
     regions = den._whole_regions(w, h) if gaze is None else den.regions(layout)
-    pyr, demod, scale = den._features_fused(f, regions)
-    layers = den._run_layers(pyr, regions, (w, h), demod, {})
     state, state_scale = den._state, den._state_scale
+    backend = den._backend(f)                        # FusedBackend (den.fused)
+    feats = backend.features(f, state, state_scale, regions)
+    layers = den._run_layers(backend, feats, regions, (w, h), {})
     times = {0: ([], []), 1: ([], [])}
     for i in range(args.calls):
         for k in (0, 1) if i % 2 == 0 else (1, 0):   # alternate the order too
             den._fused = mods[k]
-            den._state, den._state_interleaved, den._state_scale = state, True, state_scale
+            backend = den._backend(f)
             t0 = time.perf_counter()
-            den._features_fused(f, regions)
+            backend.features(f, state, state_scale, regions)
             t1 = time.perf_counter()
-            den._finish_fused(layers, layout, f, demod, scale)
+            backend.finish(layers, layout, f, feats, den.history_dtype)
             t2 = time.perf_counter()
             times[k][0].append((t1 - t0) * 1e3)
             times[k][1].append((t2 - t1) * 1e3)

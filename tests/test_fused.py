@@ -265,7 +265,7 @@ def test_fovden_fused_0_selects_the_reference_path(monkeypatch):
 
 @pytest.mark.parametrize("half_history", [False, True])
 def test_history_survives_a_switch_between_fused_and_reference_paths(fused, half_history):
-    """The fused path keeps its history pixel-interleaved; the reference path reads it converted."""
+    """Both paths keep the history in one layout (pixel-interleaved); either reads the other's."""
     torch.manual_seed(0)
     model = MultiScaleDenoiser().eval()
     frames = [_frame(72, 128, seed=t, shift=(1.0, 0.5) if t else (0.0, 0.0)) for t in range(3)]

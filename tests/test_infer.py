@@ -224,7 +224,7 @@ def test_foveated_crops_read_the_history_length_like_the_full_run(model):
         n = full.history_state()[:, 7]
         assert float(n.min()) == 1 and float(n.max()) == 2 and 0.2 < float((n == 1).float().mean()) < 0.8
         fov = FoveatedDenoiser(model=model, halo=model.halo, fused=fused)
-        fov._state, fov._state_interleaved, fov._state_scale = full._state.clone(), full._state_interleaved, full._state_scale
+        fov._state, fov._state_scale = full._state.clone(), full._state_scale   # one layout on both paths
         gaze = (150.3, 100.7)
         out_fov, out_full = fov(frames[2], gaze=gaze), full(frames[2])
         for i in (1, 2, 3):

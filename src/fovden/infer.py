@@ -20,6 +20,13 @@ Per frame (Milef & Kalantari 2021, Sec. 2.1 and 3):
 Within the part of layer i's core box that the halo covers, every value equals the
 non-foveated run of the same network (up to float rounding): tests/test_infer.py proves it.
 
+Steps 1, 2 (each scale's UNet and combine) and 3 are the stages of a :class:`Backend`:
+:class:`TorchBackend` (PyTorch ops, any device and batch) or :class:`FusedBackend` (the fused
+CPU kernels of :mod:`fovden.kernels`, batch 1), the same values to float rounding
+(tests/test_fused.py). :meth:`FoveatedDenoiser._backend` picks one per frame; the denoiser keeps
+the history between frames in one layout for both (the pixel-interleaved history state, see
+:class:`Backend`).
+
 Boxes are ``(x0, y0, x1, y1)``, half-open, in the pixels of the layer they belong to.
 """
 
@@ -64,6 +71,35 @@ DEFAULT_HALO = 0
 HALF_MAX = 65504.0
 
 
+class Demodulation:
+    """A frame's (N, 3, H, W) demodulation factor ``d`` (:func:`fovden.model.features.demodulation_factor`:
+    albedo + eps, 1 + eps where the ray escaped), computed on first use of :attr:`tensor`.
+
+    The PyTorch backend has ``d`` from its features already (:meth:`of`); the fused kernels never
+    write it, so there it is computed only if a layer's own radiance is asked for
+    (:attr:`LayerResult.radiance`).
+    """
+
+    __slots__ = ("_albedo", "_depth", "_eps", "_value")
+
+    def __init__(self, albedo: torch.Tensor | None, depth: torch.Tensor | None, eps: float,
+                 value: torch.Tensor | None = None):
+        self._albedo, self._depth, self._eps, self._value = albedo, depth, eps, value
+
+    @classmethod
+    def of(cls, value: torch.Tensor) -> "Demodulation":
+        """An already computed (N, 3, H, W) factor."""
+        return cls(None, None, 0.0, value)
+
+    @property
+    def tensor(self) -> torch.Tensor:
+        """(N, 3, H, W) float32 ``d``; the frame's albedo and depth are dropped once it is computed."""
+        if self._value is None:
+            self._value = demodulation_factor(self._albedo, self._depth, self._eps)
+            self._albedo = self._depth = None
+        return self._value
+
+
 class LayerResult:
     """One layer's own output for a frame.
 
@@ -71,15 +107,15 @@ class LayerResult:
         scale: layer index, 1 (finest) .. 4.
         log_illum: (1, 3, h, w) denoised log-illumination over ``box``.
         radiance: (1, 3, h, w) the same re-modulated by the layer's downsampled albedo; computed
-            on first access from ``demod`` (the frame's full-resolution demodulation factor, or
-            a callable returning it) unless given.
+            on first access from ``demod`` (the frame's full-resolution :class:`Demodulation`)
+            unless given.
         box: the exact (core) region of this layer that ``log_illum`` covers, layer pixels.
         computed: the region the UNet actually ran on (box + halo, clipped), layer pixels.
         size: ``(width, height)`` of the whole layer.
     """
 
     def __init__(self, scale: int, log_illum: torch.Tensor, radiance: torch.Tensor | None, box: Box,
-                 computed: Box, size: tuple[int, int], demod: torch.Tensor | None = None):
+                 computed: Box, size: tuple[int, int], demod: Demodulation | None = None):
         self.scale, self.log_illum, self.box, self.computed, self.size = scale, log_illum, box, computed, size
         self._radiance, self._demod = radiance, demod
 
@@ -88,7 +124,7 @@ class LayerResult:
         if self._radiance is None:
             s = layer_scale(self.scale)
             x0, y0, x1, y1 = self.box
-            demod = self._demod() if callable(self._demod) else self._demod
+            demod = self._demod.tensor
             h, w = demod.shape[-2:]
             d = downsample_to_layer(demod[..., y0 * s:min(h, y1 * s), x0 * s:min(w, x1 * s)], self.scale)
             self._radiance = to_radiance(self.log_illum.float(), d).contiguous()
@@ -142,6 +178,241 @@ def sub_box(inner: Box, outer: Box) -> Box:
     return (inner[0] - outer[0], inner[1] - outer[1], inner[2] - outer[0], inner[3] - outer[1])
 
 
+# ---------------------------------------------------------------------------------- backends
+
+@dataclass
+class FrameFeatures:
+    """What :meth:`Backend.features` computes for a frame, for the UNets and :meth:`Backend.finish`.
+
+    Attributes:
+        per_scale: scale -> (N, C, h, w) log-compressed features over the scale's computed box
+            (C = 10, or 11 with ``history_length``), None where the scale is skipped.
+        demod: the frame's :class:`Demodulation` (full resolution).
+        depth_scale: the frame's mean depth (:func:`fovden.model.features.frame_depth_scale`; of a
+            batch, its first frame's); the new history state keeps depth divided by it.
+        length: (N, 1, H, W) float32 this frame's history length n, for the new state; None
+            for a network without ``history_length`` (the state then keeps 0).
+    """
+
+    per_scale: dict[int, torch.Tensor | None]
+    demod: Demodulation
+    depth_scale: float
+    length: torch.Tensor | None
+
+
+class Backend:
+    """The per-frame stages of :class:`FoveatedDenoiser`, on one kind of ops.
+
+    Two backends compute the same values (to float rounding, ``tests/test_fused.py``):
+    :class:`TorchBackend` (PyTorch ops, any device and batch; the ops training uses) and
+    :class:`FusedBackend` (the fused CPU kernels of :mod:`fovden.kernels`, batch 1). The
+    denoiser picks one per frame (:meth:`FoveatedDenoiser._backend`) and keeps the history
+    between frames in one layout for both: the **history state**, a contiguous pixel-interleaved
+    (N, H, W, 8) tensor of :attr:`FoveatedDenoiser.history_dtype` holding, per pixel,
+    ``[radiance RGB, depth / depth_scale, normal XYZ, n]`` (n the history length,
+    :func:`fovden.warp.reproject_history_length`, 0 for a network without ``history_length``;
+    float16 saturating at :data:`HALF_MAX`).
+
+    Stages, in order:
+
+    1. :meth:`features`: warp the previous state, test validity, carry the history length, and
+       build each scale's features over its computed box;
+    2. :meth:`run_scale` per scale, coarse to fine (:meth:`FoveatedDenoiser._run_layers`);
+    3. :meth:`finish`: composite, re-modulate, and pack the next history state.
+
+    Attributes:
+        model: the network (its ``config`` decides the features, demodulation and history length).
+        channels_last: feed the UNets channels-last tensors.
+        autocast: device type to run the UNets under float16 autocast on (``"cuda"`` with
+            ``half=True``), or None for float32.
+    """
+
+    #: run_scale's ``fused`` flag: the kernel-prediction combine in the fused kernels
+    fused_combine = False
+
+    def __init__(self, model: MultiScaleDenoiser, channels_last: bool, autocast: str | None = None):
+        self.model, self.channels_last, self.autocast = model, channels_last, autocast
+
+    def accepts(self, f: dict[str, torch.Tensor]) -> bool:
+        """Whether this backend can run the frame ``f`` (:meth:`FoveatedDenoiser._frame_to_device`'s)."""
+        return True
+
+    def features(self, f: dict[str, torch.Tensor], prev: torch.Tensor | None, prev_scale: float,
+                 regions: dict[int, tuple[Box | None, Box | None]]) -> FrameFeatures:
+        """Stage 1. ``prev``: the history state (N, H, W, 8) as stored, or None (first frame, cut);
+        ``prev_scale``: the depth scale its depth is divided by; ``regions``: scale ->
+        ``(exact, computed)`` boxes (:meth:`FoveatedDenoiser.regions`). Features are of the whole
+        frame, so a crop reads the full-resolution history and history length like the full run."""
+        raise NotImplementedError
+
+    def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None) -> torch.Tensor:
+        """Stage 2: the UNet and combine of one scale over a computed box.
+
+        Args:
+            features: (N, C, h, w) the scale's features over the box (:attr:`FrameFeatures.per_scale`).
+            coarse: (N, 3, ceil(h/2), ceil(w/2)) the next coarser result under the box, or None
+                at the coarsest scale.
+
+        Returns:
+            (N, 3, h, w) float32 denoised log-illumination.
+        """
+        x = self._prep(features)
+        if self.autocast is not None:   # float16 UNets; their combine stays PyTorch ops
+            with torch.autocast(self.autocast, dtype=torch.float16):
+                out = self.model.run_scale(scale, x, coarse)
+            return out.result.float()
+        return self.model.run_scale(scale, x, coarse, fused=self.fused_combine).result
+
+    def finish(self, layers: dict[int, LayerResult], layout: FoveationLayout | None, f: dict[str, torch.Tensor],
+               feats: FrameFeatures, state_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """Stage 3: composite the layers (``layout`` None: full mode, layer 1 alone), invert the
+        compression, re-modulate with the full-resolution ``d``.
+
+        Returns:
+            ``(radiance, state)``: (N, 3, H, W) float32 linear HDR radiance, a new buffer every
+            frame (results handed out are never overwritten), and the next history state,
+            (N, H, W, 8) contiguous, ``state_dtype`` (see the class docstring).
+        """
+        raise NotImplementedError
+
+    def _prep(self, x: torch.Tensor) -> torch.Tensor:
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x.contiguous()
+
+
+class TorchBackend(Backend):
+    """The stages as PyTorch ops (:mod:`fovden.warp`, :mod:`fovden.model.features`,
+    :mod:`fovden.pyramid`): any device, any batch. Reads the interleaved history state through
+    a permuted (N, 8, H, W) view (no copy)."""
+
+    def features(self, f, prev, prev_scale, regions) -> FrameFeatures:
+        cfg = self.model.config
+        state = None if prev is None else prev.permute(0, 3, 1, 2)   # (N, 8, H, W) view of (N, H, W, 8)
+        if state is None:
+            history = torch.zeros_like(f["color"])
+            valid = torch.zeros_like(f["depth"])
+        else:
+            history, valid = reproject(state[:, :7].float(), f["motion"], f["depth"], f["normal"],
+                                       prev_depth_scale=prev_scale)
+        length = None
+        if cfg.history_length:
+            length = reproject_history_length(None if state is None else state[:, 7:8], f["motion"], valid,
+                                              HISTORY_LENGTH_MAX)
+        scale = frame_depth_scale(f["depth"])
+        per_scale = cfg.demodulate_per_scale
+        lin, d = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
+                                 scale, eps=cfg.demod_eps, demodulate=not per_scale, length=length)
+        lin_pyr = build_pyramid(lin, self.model.n_scales)
+        d_pyr = build_pyramid(d, self.model.n_scales) if per_scale else None
+
+        def level(i: int, box: Box) -> torch.Tensor:   # scale i's features over box, compressed
+            x = crop(lin_pyr[i - 1], box)
+            return compress(demodulate(x, crop(d_pyr[i - 1], box)) if per_scale else x)
+        pyr = {i: None if computed is None else level(i, computed) for i, (_, computed) in regions.items()}
+        # a batch stores every depth / the first frame's scale
+        return FrameFeatures(pyr, Demodulation.of(d), float(scale.flatten()[0]), length)
+
+    def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
+        d = feats.demod.tensor
+        n, _, h, w = d.shape
+        # [radiance (3), depth / depth_scale (1), normal (3), n (1)], planar, then interleaved
+        planar = d.new_empty(n, 8, h, w)
+        torch.mul(torch.expm1(log_out.float()).clamp_min_(0.0), d, out=planar[:, 0:3])
+        torch.mul(f["depth"], 1.0 / feats.depth_scale, out=planar[:, 3:4])
+        planar[:, 4:7] = f["normal"]
+        if feats.length is None:
+            planar[:, 7:8] = 0.0
+        else:
+            planar[:, 7:8] = feats.length
+        state = d.new_empty(n, h, w, 8, dtype=state_dtype)
+        state.permute(0, 3, 1, 2).copy_(planar.clamp_max(HALF_MAX) if state_dtype == torch.float16 else planar)
+        return planar[:, 0:3], state
+
+    def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout) -> torch.Tensor:
+        """Coarse-to-fine alpha blend at full resolution, region-wise (paper Sec. 2.1)."""
+        n, h, w = self.model.n_scales, layout.height, layout.width
+        out = _upsample_to(layers[n].log_illum, layer_scale(n), (h, w))     # (1, 3, H, W)
+        for i in range(n - 1, 0, -1):
+            if i not in layers:
+                continue
+            s = layer_scale(i)
+            region = layout.core_box_frame(i)        # where w_i may be nonzero, frame pixels
+            if region is None:
+                continue
+            lr = layers[i]
+            up = _upsample_to(lr.log_illum, s, None)                         # covers lr.box * s
+            x0, y0 = lr.box[0] * s, lr.box[1] * s
+            up = up[..., region[1] - y0:region[3] - y0, region[0] - x0:region[2] - x0]
+            wgt = layout.weight(i, device=out.device, box=region).to(out.dtype)
+            target = crop(out, region)
+            out[..., region[1]:region[3], region[0]:region[2]] = torch.lerp(target, up, wgt)
+        return out
+
+
+class FusedBackend(Backend):
+    """The stages in the fused CPU kernels (:mod:`fovden.kernels`): ``prepare`` (stage 1 in one
+    pass), ``kernel_combine`` after each UNet with kernel prediction, ``composite_finish``
+    (stage 3 in one pass). They read and write the interleaved history state directly; ``d`` is
+    computed only on demand (:class:`Demodulation`). CPU float32 frames of batch 1 only
+    (:meth:`accepts`)."""
+
+    fused_combine = True
+
+    def __init__(self, module, model: MultiScaleDenoiser, channels_last: bool):
+        super().__init__(model, channels_last)
+        #: the compiled extension (:func:`fovden.kernels.load`)
+        self.kernels = module
+
+    def accepts(self, f) -> bool:
+        c = f["color"]
+        return c.shape[0] == 1 and c.device.type == "cpu" and c.dtype == torch.float32
+
+    def features(self, f, prev, prev_scale, regions) -> FrameFeatures:
+        cfg = self.model.config
+        n = self.model.n_scales
+        boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
+        scale = self.kernels.depth_scale(f["depth"])
+        outs = self.kernels.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
+                                    prev, prev_scale, scale, cfg.demod_eps,
+                                    DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True,
+                                    HISTORY_LENGTH_MAX if cfg.history_length else 0,
+                                    cfg.demodulate_per_scale)
+        # level i: (1, h, w, C) -> a channels-last (1, C, h, w) view; outs[n]: this frame's n (1, 1, H, W)
+        pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
+        return FrameFeatures(pyr, Demodulation(f["albedo"], f["depth"], cfg.demod_eps), scale,
+                             outs[n] if cfg.history_length else None)
+
+    def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        n = self.model.n_scales
+        _, _, h, w = f["color"].shape
+        radiance = f["color"].new_empty(1, 3, h, w)
+        state = f["color"].new_empty(1, h, w, 8, dtype=state_dtype)
+        finer, boxes, scales, regions, radii, bands = [], [], [], [], [], []
+        if layout is None:
+            base, base_scale, gaze = layers[1].log_illum, 1, (0.0, 0.0)
+        else:
+            base, base_scale, gaze = layers[n].log_illum, layer_scale(n), layout.gaze
+            for i in range(n - 1, 0, -1):
+                region = layout.core_box_frame(i)
+                if i not in layers or region is None:
+                    continue
+                lr, s = layers[i], layer_scale(i)
+                inside = (lr.box[0] * s <= region[0] and lr.box[1] * s <= region[1]
+                          and region[2] <= lr.box[2] * s and region[3] <= lr.box[3] * s)
+                if not inside:
+                    raise RuntimeError(f"layer {i}: blend region {region} is not covered by its box {lr.box}")
+                finer.append(lr.log_illum.float())
+                boxes.append(list(lr.box))
+                scales.append(s)
+                regions.append(list(region))
+                radii.append(layout.radii[i - 1])
+                bands.append(layout.bands[i - 1])
+        self.kernels.composite_finish(radiance, state, base.float(), base_scale, finer, boxes, scales, regions, radii,
+                                      bands, float(gaze[0]), float(gaze[1]), f["albedo"], f["normal"], f["depth"],
+                                      self.model.config.demod_eps, feats.depth_scale, feats.length)
+        return radiance, state
+
+
 # ---------------------------------------------------------------------------------- denoiser
 
 class FoveatedDenoiser:
@@ -162,8 +433,9 @@ class FoveatedDenoiser:
             blend weight is small, for fewer pixels (see :data:`DEFAULT_HALO` for the measured cost).
         fused: on CPU, run the per-frame fixed work (reprojection, features, pyramid, compositing,
             re-modulation, and with kernel prediction each scale's combine after its UNet) in the
-            fused kernels of :mod:`fovden.kernels` (same values as the PyTorch path, to float
-            rounding); falls back to PyTorch ops if they cannot be built.
+            fused kernels of :mod:`fovden.kernels` (:class:`FusedBackend`; same values as the
+            PyTorch path, :class:`TorchBackend`, to float rounding); falls back to PyTorch ops if
+            they cannot be built.
         half_history: keep the temporal history (the previous output, depth, normal and, for a
             network with ``history_length``, the history length n; 8 values a pixel) in
             float16, 16 instead of 32 bytes a pixel, as engines keep TAA history buffers; its
@@ -208,11 +480,11 @@ class FoveatedDenoiser:
         self.display = display or Display()
         self.full = full
         self.band = band
-        self._state: torch.Tensor | None = None   # previous [radiance, depth / scale, normal, n], see _history
-        self._next_length: torch.Tensor | None = None   # this frame's n, from the features to the state
-        self._state_interleaved = False
+        self._state: torch.Tensor | None = None   # the history state (N, H, W, 8), see Backend
         self._state_scale = 1.0                   # the depth scale the state's depth is divided by
         self.half_history = bool(half_history)
+        self._torch = TorchBackend(self.model, channels_last, "cuda" if half else None)
+        self._fused_backend: FusedBackend | None = None
         self._fused = kernels.load() if fused and self.device.type == "cpu" else None
         if halo is not None and halo < 0:
             raise FovdenError(f"--halo must be >= 0 pixels, got {halo}")
@@ -223,7 +495,7 @@ class FoveatedDenoiser:
     def reset(self) -> None:
         """Forget the temporal history (call on a camera cut or a new sequence); the history
         length starts again at 1."""
-        self._state, self._state_scale, self._next_length = None, 1.0, None
+        self._state, self._state_scale = None, 1.0
 
     def layout(self, width: int, height: int, gaze: tuple[float, float]) -> FoveationLayout:
         """The foveation layout this denoiser uses for a frame size and gaze."""
@@ -286,12 +558,13 @@ class FoveatedDenoiser:
                                   f"inside the {w}x{h} frame (or None for its centre)")
             layout = self.layout(w, h, (float(gx), float(gy)))
         regions = self._whole_regions(w, h) if full else self.regions(layout)
-        fused = self._use_fused(f)
-        pyr, demod, depth_scale = (self._features_fused if fused else self._features_reference)(f, regions)
+        backend = self._backend(f)
+        feats = backend.features(f, self._history(f), self._state_scale, regions)
         timings = {"prepare": self._clock() - t0}
-        layers = self._run_layers(pyr, regions, (w, h), demod, timings)
+        layers = self._run_layers(backend, feats, regions, (w, h), timings)
         t = self._clock()
-        radiance = (self._finish_fused if fused else self._finish_reference)(layers, layout, f, demod, depth_scale)
+        radiance, self._state = backend.finish(layers, layout, f, feats, self.history_dtype)
+        self._state_scale = feats.depth_scale
         timings["composite"] = self._clock() - t
         timings["total"] = self._clock() - t0
         return DenoiseResult(radiance, layers, layout, timings)
@@ -304,7 +577,18 @@ class FoveatedDenoiser:
     @property
     def fused(self) -> bool:
         """Whether CPU frames of batch 1 run the fused kernels (:mod:`fovden.kernels`)."""
-        return self._fused is not None
+        return self._fused_backend is not None
+
+    @property
+    def _fused(self):
+        """The fused kernels' module (:func:`fovden.kernels.load`) the :class:`FusedBackend` runs, or
+        None. Setting it (tests, ``scripts/kernel_ab.py``) switches the backend of later frames;
+        the history carries over, being one layout for both."""
+        return None if self._fused_backend is None else self._fused_backend.kernels
+
+    @_fused.setter
+    def _fused(self, module) -> None:
+        self._fused_backend = None if module is None else FusedBackend(module, self.model, self.channels_last)
 
     # ----------------------------------------------------------------------------- internals
     def _clock(self) -> float:
@@ -352,106 +636,25 @@ class FoveatedDenoiser:
         network with ``history_length``, else 0; values as stored, e.g. float16-rounded), or None."""
         if self._state is None:
             return None
-        state = self._stored_planar().float().clone()
+        state = self._state.permute(0, 3, 1, 2).to(torch.float32, memory_format=torch.contiguous_format, copy=True)
         state[:, 3:4] *= self._state_scale
         return state
 
-    def _stored_planar(self) -> torch.Tensor:
-        """The state as stored (dtype, depth / scale) viewed as (1, 8, H, W)."""
-        return self._state if not self._state_interleaved else self._state.permute(0, 3, 1, 2)
-
-    def _history(self, f: dict[str, torch.Tensor], interleaved: bool) -> torch.Tensor | None:
-        """The previous state, as stored (its dtype; depth / :attr:`_state_scale`), in the layout a
-        path reads, or None on the first frame / after a size change (a cut). The fused path keeps
-        it pixel-interleaved, (1, H, W, 8); the reference path packed NCHW, (1, 8, H, W); a switch
-        between them converts. The 8 values: radiance RGB, depth / scale, normal XYZ, n (0 for a
-        network without ``history_length``)."""
-        if self._state is None:
+    def _history(self, f: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """The history state as stored (N, H, W, 8) (:class:`Backend`; its dtype, depth /
+        :attr:`_state_scale`), or None on the first frame / after a size change (a cut)."""
+        if self._state is None or self._state.shape[1:3] != f["color"].shape[-2:]:
             return None
-        state = self._stored_planar()
-        if state.shape[-2:] != f["color"].shape[-2:]:
-            return None
-        if not interleaved:
-            return state.contiguous()
-        if self._state_interleaved:
-            return self._state
-        return state.permute(0, 2, 3, 1).contiguous()
+        return self._state
 
-    def _use_fused(self, f: dict[str, torch.Tensor]) -> bool:
-        return self._fused is not None and f["color"].shape[0] == 1
+    def _backend(self, f: dict[str, torch.Tensor]) -> Backend:
+        """The backend for frame ``f``, the one place it is chosen: the fused kernels where they are
+        loaded and take the frame (CPU float32, batch 1), else PyTorch ops."""
+        fused = self._fused_backend
+        return fused if fused is not None and fused.accepts(f) else self._torch
 
-    # --- features: reference (PyTorch ops) and fused (one C++ pass) paths, same values
-    def _features_reference(self, f: dict[str, torch.Tensor], regions):
-        """Warp, validity, history length, linear features, pyramid, then log compression of each
-        computed crop (features of the whole frame, so a crop reads the full-resolution state's
-        history and history length like the full run).
-
-        Returns ``({scale: (1, C, h, w) features over its computed box, or None}, d, depth_scale)``
-        with ``d`` the (1, 3, H, W) demodulation factor and ``depth_scale`` the frame's mean depth;
-        this frame's history length n goes to :attr:`_next_length` (None without
-        ``history_length``), for :meth:`_finish` to keep.
-        """
-        state = self._history(f, interleaved=False)
-        if state is None:
-            history = torch.zeros_like(f["color"])
-            valid = torch.zeros_like(f["depth"])
-        else:
-            history, valid = reproject(state[:, :7].float(), f["motion"], f["depth"], f["normal"],
-                                       prev_depth_scale=self._state_scale)
-        length = None
-        if self.model.config.history_length:
-            length = reproject_history_length(None if state is None else state[:, 7:8], f["motion"], valid,
-                                              HISTORY_LENGTH_MAX)
-        self._next_length = length
-        scale = frame_depth_scale(f["depth"])
-        per_scale = self.model.config.demodulate_per_scale
-        lin, d = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
-                                 scale, eps=self.model.config.demod_eps, demodulate=not per_scale, length=length)
-        lin_pyr = build_pyramid(lin, self.model.n_scales)
-        d_pyr = build_pyramid(d, self.model.n_scales) if per_scale else None
-
-        def level(i: int, box: Box) -> torch.Tensor:   # scale i's features over box, compressed
-            x = crop(lin_pyr[i - 1], box)
-            return compress(demodulate(x, crop(d_pyr[i - 1], box)) if per_scale else x)
-        pyr = {i: None if computed is None else level(i, computed) for i, (_, computed) in regions.items()}
-        return pyr, d, float(scale.flatten()[0])   # a batch stores every depth / the first frame's scale
-
-    def _features_fused(self, f: dict[str, torch.Tensor], regions):
-        """As :meth:`_features_reference` in one pass of ``fused.prepare``; ``d`` is computed lazily."""
-        eps = self.model.config.demod_eps
-        n = self.model.n_scales
-        boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
-        scale = self._fused.depth_scale(f["depth"])
-        with_length = self.model.config.history_length
-        outs = self._fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
-                                   self._history(f, interleaved=True), self._state_scale, scale, eps,
-                                   DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True,
-                                   HISTORY_LENGTH_MAX if with_length else 0,
-                                   self.model.config.demodulate_per_scale)
-        self._next_length = outs[n] if with_length else None   # (1, 1, H, W) n, for composite_finish
-        pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
-        cache: list[torch.Tensor] = []
-
-        def demod() -> torch.Tensor:
-            if not cache:
-                cache.append(demodulation_factor(f["albedo"], f["depth"], eps))
-            return cache[0]
-        return pyr, demod, scale
-
-    # --- the UNets, coarse to fine, each over its computed region
-    def _prep(self, x: torch.Tensor) -> torch.Tensor:
-        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x.contiguous()
-
-    def _run_scale(self, scale: int, feats: torch.Tensor, coarse: torch.Tensor | None):
-        if self.half:
-            with torch.autocast("cuda", dtype=torch.float16):
-                out = self.model.run_scale(scale, self._prep(feats), coarse)
-            return out.result.float()
-        # fused (CPU only): kernel prediction's combine after the UNet in fovden.kernels too
-        # (only ``result`` is computed there)
-        return self.model.run_scale(scale, self._prep(feats), coarse, fused=self.fused).result
-
-    def _run_layers(self, pyr, regions, size: tuple[int, int], demod, timings: dict[str, float]):
+    def _run_layers(self, backend: Backend, feats: FrameFeatures, regions, size: tuple[int, int],
+                    timings: dict[str, float]) -> dict[int, LayerResult]:
         """Layer N over the whole frame, then N-1 .. 1 over their computed boxes.
 
         Each layer reads the next coarser result over the coarse crop under its computed box.
@@ -473,94 +676,12 @@ class FoveatedDenoiser:
                     raise RuntimeError(f"layer {i} needs layer {i + 1}, which was not computed")
                 size_c = layer_size(size[0], size[1], i + 1)
                 coarse = crop(coarse_full, sub_box(coarser_box(computed, size_c), coarse_box))
-            res = self._run_scale(i, pyr[i], coarse)       # (1, 3, h_c, w_c) over `computed`
+            res = backend.run_scale(i, feats.per_scale[i], coarse)       # (1, 3, h_c, w_c) over `computed`
             timings[f"layer{i}"] = self._clock() - t
             log_exact = crop(res, sub_box(exact, computed))
-            layers[i] = LayerResult(i, log_exact, None, exact, computed, layer_size(size[0], size[1], i), demod)
+            layers[i] = LayerResult(i, log_exact, None, exact, computed, layer_size(size[0], size[1], i), feats.demod)
             coarse_full, coarse_box = res, computed
         return layers
-
-    # --- composite + re-modulation: reference and fused paths
-    def _finish_reference(self, layers, layout, f, d: torch.Tensor, depth_scale: float) -> torch.Tensor:
-        log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
-        return self._finish(log_out, d, f, depth_scale)
-
-    def _finish_fused(self, layers, layout, f, demod, depth_scale: float) -> torch.Tensor:
-        """Composite, ``expm1``, re-modulation and history packing in one ``fused.composite_finish`` pass."""
-        n = self.model.n_scales
-        _, _, h, w = f["color"].shape
-        radiance = f["color"].new_empty(1, 3, h, w)
-        state = f["color"].new_empty(1, h, w, 8, dtype=self.history_dtype)
-        finer, boxes, scales, regions, radii, bands = [], [], [], [], [], []
-        if layout is None:
-            base, base_scale, gaze = layers[1].log_illum, 1, (0.0, 0.0)
-        else:
-            base, base_scale, gaze = layers[n].log_illum, layer_scale(n), layout.gaze
-            for i in range(n - 1, 0, -1):
-                region = layout.core_box_frame(i)
-                if i not in layers or region is None:
-                    continue
-                lr, s = layers[i], layer_scale(i)
-                inside = (lr.box[0] * s <= region[0] and lr.box[1] * s <= region[1]
-                          and region[2] <= lr.box[2] * s and region[3] <= lr.box[3] * s)
-                if not inside:
-                    raise RuntimeError(f"layer {i}: blend region {region} is not covered by its box {lr.box}")
-                finer.append(lr.log_illum.float())
-                boxes.append(list(lr.box))
-                scales.append(s)
-                regions.append(list(region))
-                radii.append(layout.radii[i - 1])
-                bands.append(layout.bands[i - 1])
-        self._fused.composite_finish(radiance, state, base.float(), base_scale, finer, boxes, scales, regions, radii, bands,
-                                     float(gaze[0]), float(gaze[1]), f["albedo"], f["normal"], f["depth"],
-                                     self.model.config.demod_eps, depth_scale, self._next_length)
-        self._next_length = None
-        self._state, self._state_interleaved, self._state_scale = state, True, depth_scale
-        return radiance
-
-    def _finish(self, log_out: torch.Tensor, d: torch.Tensor, f: dict[str, torch.Tensor],
-                depth_scale: float) -> torch.Tensor:
-        """Re-modulate the final log-illumination and keep it, packed, as the next frame's history.
-
-        The state is ``[radiance (3), depth / depth_scale (1), normal (3), n (1)]``, the first 7
-        for one-pass reprojection (:func:`fovden.warp.reproject`), n the history length
-        (:func:`fovden.warp.reproject_history_length`; 0 without ``history_length``), float16
-        (saturating at 65504) with ``half_history``. The returned radiance is a new buffer every
-        frame (with a float32 state, a view of it), so results handed out are never overwritten.
-        """
-        n, _, h, w = d.shape
-        state = d.new_empty(n, 8, h, w)
-        torch.mul(torch.expm1(log_out.float()).clamp_min_(0.0), d, out=state[:, 0:3])
-        torch.mul(f["depth"], 1.0 / depth_scale, out=state[:, 3:4])
-        state[:, 4:7] = f["normal"]
-        if self._next_length is None:
-            state[:, 7:8] = 0.0
-        else:
-            state[:, 7:8] = self._next_length
-        self._next_length = None
-        kept = state.clamp_max(HALF_MAX).to(torch.float16) if self.half_history else state
-        self._state, self._state_interleaved, self._state_scale = kept, False, depth_scale
-        return state[:, 0:3]
-
-    def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout) -> torch.Tensor:
-        """Coarse-to-fine alpha blend at full resolution, region-wise (paper Sec. 2.1)."""
-        n, h, w = self.model.n_scales, layout.height, layout.width
-        out = _upsample_to(layers[n].log_illum, layer_scale(n), (h, w))     # (1, 3, H, W)
-        for i in range(n - 1, 0, -1):
-            if i not in layers:
-                continue
-            s = layer_scale(i)
-            region = layout.core_box_frame(i)        # where w_i may be nonzero, frame pixels
-            if region is None:
-                continue
-            lr = layers[i]
-            up = _upsample_to(lr.log_illum, s, None)                         # covers lr.box * s
-            x0, y0 = lr.box[0] * s, lr.box[1] * s
-            up = up[..., region[1] - y0:region[3] - y0, region[0] - x0:region[2] - x0]
-            wgt = layout.weight(i, device=out.device, box=region).to(out.dtype)
-            target = crop(out, region)
-            out[..., region[1]:region[3], region[0]:region[2]] = torch.lerp(target, up, wgt)
-        return out
 
 
 def _upsample_to(x: torch.Tensor, s: int, size: tuple[int, int] | None) -> torch.Tensor:
