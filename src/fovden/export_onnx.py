@@ -1,0 +1,580 @@
+"""Export the per-scale UNets to ONNX, with a manifest that rebuilds the per-frame step (issue 15).
+
+What is exported is only what an engine cannot write in a few lines itself: each scale's UNet
+(:class:`fovden.model.unet.UNet`), as one ONNX graph per scale with dynamic batch, height and
+width, from the (padded) input channels to the raw output channels. Everything around the
+UNets - demodulation, the feature pyramid, the combine step (kernels or direct), the
+compositor, the temporal blend, re-modulation and the history - is small per-pixel arithmetic,
+and the JSON manifest (``manifest.json``) states it as formulas, for the checkpoint's own
+configuration (``NetworkConfig``: prediction mode, demodulation rules, history length). The
+walk-through for a user of another engine is ``docs/onnx.md``.
+
+The export also writes **test vectors** per UNet (``vectors/``): the exact input the code fed
+the UNet and its raw output, plus the scale's features, coarse input and result, and one
+frame's buffers with its previous state and final radiance, all from frame 1 of a small
+built-in sequence (:func:`fovden.synthetic.synthetic_frame`, scene ``"square"``, so part of
+the history is valid and part disoccluded). They are raw little-endian float32 in C order
+(NCHW), described (file, shape) in the manifest; numpy reads one with
+``np.fromfile(path, "<f4").reshape(shape)``.
+
+Layout: float32 NCHW everywhere, as inside the library; the ONNX graphs have the input
+``input`` (N, C_in, H, W) and the output ``output`` (N, C_out, H, W) with H, W multiples of the
+scale's alignment.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from . import __version__
+from .errors import FovdenError
+from .model import channels as ch
+from .model.features import BLANK_ALBEDO
+from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
+from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
+
+#: Manifest format name and version; bump the version when a field changes meaning.
+MANIFEST_FORMAT = "fovden-onnx"
+MANIFEST_VERSION = 1
+#: ONNX opset of the graphs: 18 is read by ONNX Runtime >= 1.14 (and OpenVINO, TensorRT >= 8.6);
+#: the UNets use only Conv, Relu, MaxPool, Resize (nearest) and Concat.
+DEFAULT_OPSET = 18
+#: Frame size (width, height) of the test vectors: scales 44x36, 22x18, 11x9 and 6x5, so the
+#: coarse scales exercise the padding to the UNets' alignment and the odd-size pyramid rule.
+VECTOR_SIZE = (44, 36)
+#: Sequence seed of the test vectors' frames (``synthetic_frame(..., scene="square")``).
+VECTOR_SEED = 0
+#: Names of the ONNX graphs' tensors.
+INPUT_NAME, OUTPUT_NAME = "input", "output"
+#: What the frame-level test vectors hold, in the order written (see :func:`vectors`).
+FRAME_VECTORS = ("color", "albedo", "normal", "depth", "motion",
+                 "prev_radiance", "prev_depth", "prev_normal", "prev_length",
+                 "history", "valid", "length", "d", "depth_scale", "radiance")
+
+
+@dataclass
+class ExportResult:
+    """What :func:`export_onnx` wrote.
+
+    Attributes:
+        out_dir: the output folder.
+        manifest: the manifest's content (also ``out_dir / "manifest.json"``).
+        files: every file written, relative to ``out_dir``.
+        max_abs_diff: per scale, the largest |ONNX Runtime - PyTorch| on the scale's test
+            vector, where onnxruntime is installed (else empty).
+    """
+
+    out_dir: Path
+    manifest: dict[str, Any]
+    files: list[str] = field(default_factory=list)
+    max_abs_diff: dict[int, float] = field(default_factory=dict)
+
+
+def export_onnx(out_dir: str | os.PathLike, weights: str | os.PathLike | None = None,
+                opset: int = DEFAULT_OPSET, vector_size: tuple[int, int] = VECTOR_SIZE,
+                check: bool = True) -> ExportResult:
+    """Write every scale's UNet as ONNX, the test vectors and ``manifest.json`` to ``out_dir``.
+
+    Args:
+        out_dir: output folder (created; files of an earlier export are overwritten).
+        weights: a fovden checkpoint; None: the shipped weights (``fovden/weights/default.pt``).
+        opset: ONNX opset of the graphs.
+        vector_size: (width, height) of the test vectors' frame.
+        check: run each exported graph in ONNX Runtime on its test vector (when onnxruntime is
+            installed) and record the largest difference to PyTorch.
+
+    Raises:
+        FovdenError: the ONNX exporter's packages are missing, or the export failed.
+        CheckpointError: ``weights`` cannot be loaded.
+    """
+    _require_exporter()
+    path = Path(weights) if weights is not None else default_weights_path()
+    model, payload = load_checkpoint(path)
+    out = Path(out_dir)
+    (out / "vectors").mkdir(parents=True, exist_ok=True)
+    result = ExportResult(out, {})
+    unet_files = {}
+    for scale in range(1, model.n_scales + 1):
+        name = f"unet_scale{scale}.onnx"
+        export_unet(model, scale, out / name, opset)
+        unet_files[scale] = name
+        result.files.append(name)
+    scales, frame = vectors(model, *vector_size)
+    vector_info = write_vectors(out / "vectors", scales, frame)
+    result.files += [v["file"] for group in vector_info.values() for v in group.values()]
+    result.manifest = manifest(model, payload, path, unet_files, vector_info, opset)
+    if check:
+        result.max_abs_diff = check_with_onnxruntime(out, result.manifest)
+        if result.max_abs_diff:
+            result.manifest["onnxruntime_check"] = _check_record(result.max_abs_diff, scales)
+    _write_json(out / "manifest.json", result.manifest)
+    result.files.append("manifest.json")
+    return result
+
+
+def _require_exporter() -> None:
+    """Raise a FovdenError naming the install command when torch.onnx's packages are missing."""
+    missing = [m for m in ("onnx", "onnxscript") if not _importable(m)]
+    if missing:
+        raise FovdenError(f"fovden export onnx needs the Python packages {', '.join(missing)} "
+                          "(torch.onnx's exporter): pip install 'fovden[export]'")
+
+
+def _importable(module: str) -> bool:
+    try:
+        __import__(module)
+    except ImportError:
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def _quiet_exporter():
+    """Silence torch.onnx's progress lines and its notes on absent torchvision operators."""
+    logger = logging.getLogger("torch.onnx")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def export_unet(model: MultiScaleDenoiser, scale: int, path: str | os.PathLike, opset: int = DEFAULT_OPSET) -> None:
+    """Export scale ``scale``'s UNet of ``model`` to ``path`` (one self-contained .onnx file).
+
+    The graph takes ``input`` (N, C_in, H, W) float32, the scale's input channels
+    (:func:`fovden.model.channels.input_channels`) with H and W multiples of the UNet's
+    alignment, and returns ``output`` (N, C_out, H, W), the raw output channels
+    (``NetworkConfig.output_channels``). Batch, height and width are dynamic. The channel names
+    are stored in the model's metadata (``fovden.inputs``, ``fovden.outputs``).
+    """
+    import onnx
+    from torch.export import Dim
+
+    c = model.config
+    unet = model.unets[scale - 1].eval()
+    inputs = ch.input_channels(scale < model.n_scales, c.history_length)
+    align = unet.alignment
+    example = torch.zeros(2, len(inputs), 2 * align, 3 * align)   # batch 2: not specialised to 1
+    dims = {0: Dim("batch"), 2: align * Dim(f"height_div{align}"), 3: align * Dim(f"width_div{align}")}
+    try:
+        with _quiet_exporter(), torch.no_grad():
+            torch.onnx.export(unet, (example,), str(path), input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                              dynamic_shapes={"x": dims}, opset_version=opset, dynamo=True, verbose=False,
+                              external_data=False)
+    except Exception as exc:   # the exporter's own errors are many types; name the scale and opset
+        raise FovdenError(f"scale {scale}: torch.onnx.export failed at opset {opset} "
+                          f"({exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from exc
+    graph = onnx.load(str(path))
+    meta = {"fovden.scale": str(scale), "fovden.inputs": ",".join(inputs),
+            "fovden.outputs": ",".join(c.output_channels), "fovden.alignment": str(align),
+            "fovden.prediction": c.prediction}
+    del graph.metadata_props[:]
+    for key, value in meta.items():
+        graph.metadata_props.add(key=key, value=value)
+    graph.doc_string = (f"fovden scale {scale} UNet ({c.prediction} prediction); pipeline and channel "
+                        "transforms: manifest.json and docs/onnx.md")
+    onnx.checker.check_model(graph)
+    onnx.save(graph, str(path))
+
+
+# ----------------------------------------------------------------------------- test vectors
+
+def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECTOR_SEED
+            ) -> tuple[dict[int, dict[str, np.ndarray]], dict[str, np.ndarray]]:
+    """Test vectors from frame 1 of the built-in ``"square"`` sequence, denoised full-frame.
+
+    Frame 0 is denoised first (no history), frame 1 with frame 0's output as history, on the
+    training path (:func:`fovden.train.unroll.denoise_step`'s steps, float32 state), so part of
+    frame 1's history is valid and part disoccluded.
+
+    Returns:
+        ``(scales, frame)``. ``scales[i]`` holds, for scale i, float32 NCHW arrays:
+        ``unet_input`` (1, C_in, H_pad, W_pad), exactly what the UNet was fed (padded),
+        ``unet_output`` (1, C_out, H_pad, W_pad), its raw output, ``features`` (1, C, h, w),
+        ``coarse`` (1, 3, ceil(h/2), ceil(w/2)) the coarser scale's result (not at the
+        coarsest scale) and ``result`` (1, 3, h, w), the scale's log-illumination result.
+        ``frame`` holds :data:`FRAME_VECTORS` (``prev_length`` and ``length``, the history
+        length n, only for a network with ``history_length``): frame 1's buffers (``color`` ..
+        ``motion``), frame 0's output and G-buffer (``prev_*``), and what the step computed from
+        them (the warped ``history``, ``valid``, ``length``, ``d``, ``depth_scale`` (1, 1, 1, 1)
+        and the final ``radiance``).
+    """
+    from .synthetic import synthetic_frame
+    from .train.unroll import FrameInputs, history_length, scale_features, warped_history
+    from .model.features import to_radiance
+
+    keys = ("color", "albedo", "normal", "depth", "motion")
+    frames = [FrameInputs.from_full_frame(*(f[k] for k in keys))
+              for f in (synthetic_frame(width, height, t, seed, scene="square") for t in (0, 1))]
+    captured: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def hook(scale):
+        def store(_module, args, output):
+            captured[scale] = (args[0].detach().clone(), output.detach().clone())
+        return store
+
+    state = None
+    with torch.no_grad():
+        for frame in frames:
+            history, valid = warped_history(frame, state)
+            length = history_length(frame, state, valid)
+            pyramid, d = scale_features(model, frame, history, valid, length)
+            handles = [u.register_forward_hook(hook(i)) for i, u in enumerate(model.unets, start=1)]
+            try:
+                outs = model(pyramid)
+            finally:
+                for handle in handles:
+                    handle.remove()
+            radiance = to_radiance(outs[0].result, d)
+            prev, state_next = state, (radiance, frame.depth, frame.normal, length)
+            state = _State(*state_next)
+    scales = {}
+    for i in range(1, model.n_scales + 1):
+        unet_in, unet_out = captured[i]
+        entry = {"unet_input": unet_in, "unet_output": unet_out, "features": pyramid[i - 1],
+                 "result": outs[i - 1].result}
+        if i < model.n_scales:
+            entry["coarse"] = outs[i].result
+        scales[i] = {k: _f32(v) for k, v in entry.items()}
+    frame = frames[1]
+    values = {"color": frame.color, "albedo": frame.albedo, "normal": frame.normal, "depth": frame.depth,
+              "motion": frame.motion, "prev_radiance": prev.radiance, "prev_depth": prev.depth,
+              "prev_normal": prev.normal, "prev_length": prev.length, "history": history, "valid": valid,
+              "length": length, "d": d, "depth_scale": frame.depth_scale, "radiance": radiance}
+    names = [k for k in FRAME_VECTORS if model.config.history_length or k not in ("prev_length", "length")]
+    return scales, {k: _f32(values[k]) for k in names}
+
+
+@dataclass
+class _State:
+    """The previous frame as :func:`fovden.train.unroll.warped_history` and ``history_length`` read it."""
+
+    radiance: torch.Tensor
+    depth: torch.Tensor
+    normal: torch.Tensor
+    length: torch.Tensor
+
+
+def _f32(x: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().cpu().float().numpy())
+
+
+def write_vectors(folder: Path, scales: dict[int, dict[str, np.ndarray]], frame: dict[str, np.ndarray]
+                  ) -> dict[str, dict[str, dict[str, Any]]]:
+    """Write the vectors as raw little-endian float32 files; returns their manifest entries.
+
+    The entries map a group (``"scale1"`` .. ``"scaleN"``, ``"frame"``) to ``{name: {"file",
+    "shape"}}``, ``file`` relative to the export folder.
+    """
+    info: dict[str, dict[str, dict[str, Any]]] = {}
+    groups = {f"scale{i}": arrays for i, arrays in scales.items()}
+    groups["frame"] = frame
+    for group, arrays in groups.items():
+        info[group] = {}
+        for name, arr in arrays.items():
+            rel = f"vectors/{group}_{name}.f32"
+            arr.astype("<f4").tofile(folder.parent / rel)
+            info[group][name] = {"file": rel, "shape": list(arr.shape)}
+    return info
+
+
+def read_vector(out_dir: str | os.PathLike, entry: dict[str, Any]) -> np.ndarray:
+    """A test vector from its manifest entry (``{"file", "shape"}``) as a float32 array."""
+    return np.fromfile(Path(out_dir) / entry["file"], dtype="<f4").reshape(entry["shape"])
+
+
+def check_with_onnxruntime(out_dir: str | os.PathLike, manifest: dict[str, Any]) -> dict[int, float]:
+    """Run each exported UNet in ONNX Runtime on its test vector; ``{scale: max |ORT - PyTorch|}``.
+
+    Empty where onnxruntime is not installed.
+    """
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return {}
+    out_dir = Path(out_dir)
+    diffs = {}
+    for entry in manifest["scales"]:
+        vec = manifest["test_vectors"][f"scale{entry['scale']}"]
+        session = ort.InferenceSession(str(out_dir / entry["file"]), providers=["CPUExecutionProvider"])
+        got = session.run([OUTPUT_NAME], {INPUT_NAME: read_vector(out_dir, vec["unet_input"])})[0]
+        diffs[entry["scale"]] = float(np.abs(got - read_vector(out_dir, vec["unet_output"])).max())
+    return diffs
+
+
+def _check_record(diffs: dict[int, float], scales: dict[int, dict[str, np.ndarray]]) -> dict[str, Any]:
+    import onnxruntime as ort
+
+    return {"onnxruntime": ort.__version__, "provider": "CPUExecutionProvider",
+            "max_abs_diff": {f"scale{i}": d for i, d in diffs.items()},
+            "output_max_abs": {f"scale{i}": float(np.abs(scales[i]["unet_output"]).max()) for i in diffs}}
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------- the manifest
+
+def manifest(model: MultiScaleDenoiser, payload: dict[str, Any], weights: Path, unet_files: dict[int, str],
+             vector_info: dict[str, Any], opset: int) -> dict[str, Any]:
+    """The manifest: everything but the UNets, as formulas for ``model``'s configuration.
+
+    Notation of the formulas: per-pixel arithmetic on NCHW float32 arrays; ``x[c]`` is channel
+    ``c`` by name; ``down``, ``down_i``, ``up``, ``low_pass``, ``warp`` and ``warp_nearest`` are
+    defined under ``operators``; ``max(x, 0)`` is elementwise.
+    """
+    c = model.config
+    n = model.n_scales
+    return {
+        "format": MANIFEST_FORMAT,
+        "format_version": MANIFEST_VERSION,
+        "fovden_version": __version__,
+        "docs": "docs/onnx.md",
+        "weights": {"file": weights.name, "sha256": _sha256(weights),
+                    "step": (payload.get("meta") or {}).get("step")},
+        "network_config": c.to_dict(),
+        "prediction": c.prediction,
+        "n_scales": n,
+        "opset": opset,
+        "tensor_layout": "float32, NCHW, batch first; pixel (x, y) covers [x, x+1) x [y, y+1), x right, "
+                         "y down, origin top-left; scale i (1 = full resolution) has size "
+                         "ceil(H / 2^(i-1)) x ceil(W / 2^(i-1))",
+        "constants": _constants(c),
+        "frame_inputs": _frame_inputs(),
+        "operators": _operators(),
+        "definitions": _definitions(c),
+        "feature_channels": [{"index": k, "name": name, "transform": _feature_transform(name, c)}
+                             for k, name in enumerate(c.feature_channels)],
+        "coarse_channels": [{"name": name, "transform": f"up(result_(i+1))[{name[-1]}] (log domain)"}
+                            for name in c.coarse_channels],
+        "output_channels": _output_channels(c),
+        "scales": [_scale_entry(model, i, unet_files[i]) for i in range(1, n + 1)],
+        "combine": _combine(c),
+        "final": {
+            "radiance": "max(expm1(result_1), 0) * d",
+            "layer_radiance": "layer i alone: max(expm1(result_i), 0) * down_i(d)",
+        },
+        "history_state": _history_state(c),
+        "crops": {"alignment": model.alignment, "halo": model.halo,
+                  "rule": "a crop of scale i at offsets that are multiples of `alignment`, with `halo` "
+                          "context pixels at that scale on every side, reproduces the full-frame result "
+                          "inside (foveated inference, docs/method.md)"},
+        "test_vectors": vector_info,
+        "test_vectors_about": {
+            "source": f"frame 1 of fovden.synthetic.synthetic_frame(W, H, t, seed={VECTOR_SEED}, scene='square'), "
+                      "after frame 0 (float32 state, the training path)",
+            "encoding": "raw little-endian float32, C order, shape as listed (NCHW); "
+                        "numpy: np.fromfile(file, '<f4').reshape(shape)",
+            "scale": "unet_input / unet_output: what the UNet was fed (padded to its alignment) and "
+                     "returned; features, coarse (scales 1..N-1), result: the scale step's input and output",
+            "frame": "the frame's buffers, the previous output and G-buffer, and what the step computes "
+                     "from them: history, valid, length (n), d, depth_scale and the final radiance",
+            "tolerance": "float32 rounding: |ONNX - vector| <= 1e-4 * max|vector| for the UNets",
+        },
+    }
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _constants(c) -> dict[str, Any]:
+    out = {"demod_eps": c.demod_eps, "depth_rel_tol": DEPTH_REL_TOL, "normal_cos_tol": NORMAL_COS_TOL}
+    if c.unmodulated_blank_albedo:
+        out["blank_albedo"] = BLANK_ALBEDO
+    if c.history_length:
+        out["history_length_max"] = ch.HISTORY_LENGTH_MAX
+    if c.prediction == "kernel":
+        out.update(kernel_size=c.kernel_size, history_kernel_size=c.history_kernel_size, masked_kernel_eps=1e-6)
+    return out
+
+
+def _frame_inputs() -> dict[str, str]:
+    return {
+        "color": "(1, 3, H, W) noisy radiance, linear scene-referred HDR, >= 0",
+        "albedo": "(1, 3, H, W) first-hit albedo in [0, 1], 0 where the ray escaped",
+        "normal": "(1, 3, H, W) camera-space unit normal, OpenGL axes (+X right, +Y up, +Z towards the "
+                  "viewer), 0 where the ray escaped",
+        "depth": "(1, 1, H, W) linear view depth, 0 where the ray escaped",
+        "motion": "(1, 2, H, W) backward motion in pixels: the surface at pixel centre p = (x + 0.5, y + 0.5) "
+                  "was at p + motion in the previous frame (x right, y down)",
+    }
+
+
+def _operators() -> dict[str, str]:
+    return {
+        "down": "2x2 box average, (h, w) -> (ceil(h/2), ceil(w/2)): an odd last row / column is "
+                "replicated first; down(x)[Y, X] = mean of x[2Y + a, 2X + b], a, b in {0, 1}",
+        "down_i": "down applied i - 1 times (down_1 = identity); always on the linear values, before log1p",
+        "up": "bilinear 2x upsampling, align_corners=False, cropped to the finer scale's size: output "
+              "row y reads source row s = max((y + 0.5) / 2 - 0.5, 0), i.e. rows k-1, k with weights "
+              "0.25, 0.75 for y = 2k and rows k, k+1 with weights 0.75, 0.25 for y = 2k+1, indices "
+              "clamped to [0, h-1] (edge replicated); the same along x, applied separably",
+        "low_pass": "low_pass(x) = up(down(x)) cropped to x's size (Vogels et al. 2018, Sec. 5)",
+        "warp": "warp(P)[x, y] = bilinear sample of the previous frame's P at pixel-index position "
+                "(x + motion.X, y + motion.Y) (its continuous position p + motion minus the half-pixel "
+                "centre offset), coordinates clamped to [0, W-1] x [0, H-1] before taking the 4 taps "
+                "(torch grid_sample, bilinear, padding_mode='border', align_corners=False)",
+        "warp_nearest": "as warp but the nearest pixel: index round-half-to-even of the clamped position "
+                        "(grid_sample mode='nearest')",
+        "in_bounds": "1 where 0 <= x + 0.5 + motion.X <= W and 0 <= y + 0.5 + motion.Y <= H, else 0",
+        "sigmoid": "1 / (1 + exp(-x))",
+        "softmax": "over the channels of one kernel at each pixel: exp(l_j - max_k l_k) / sum_m exp(l_m - max_k l_k)",
+    }
+
+
+def _definitions(c) -> dict[str, str]:
+    blank = (f"albedo' = 1 where depth > 0 and max(albedo.R, albedo.G, albedo.B) < {BLANK_ALBEDO} "
+             "(a hit with blank albedo is not demodulated), else albedo" if c.unmodulated_blank_albedo
+             else "albedo' = albedo")
+    out = {
+        "albedo_prime": blank,
+        "d": f"demodulation factor, per RGB channel: albedo' + {c.demod_eps} where depth > 0, "
+             f"{1 + c.demod_eps} where depth <= 0 (escaped ray); full resolution",
+        "depth_scale": "mean of depth over the pixels of the WHOLE frame with depth > 0 (1 if there is none); "
+                       "never per crop",
+        "history": "warp(prev_radiance), where prev_radiance is the previous frame's final radiance "
+                   "(linear, not demodulated); 0 on the first frame",
+        "valid": "in_bounds * ((prev_hit * hit * (|wd - depth| < depth_rel_tol * depth) * "
+                 "(dot(wn, normal) > normal_cos_tol)) OR (not hit AND not prev_hit)), with wd = warp(prev_depth), "
+                 "wn = warp(prev_normal) (the bilinear mix, not renormalised), hit = depth > 0, "
+                 "prev_hit = wd > 0; 0 everywhere on the first frame",
+    }
+    if c.history_length:
+        out["n"] = (f"history length: n = min(warp_nearest(prev_n) + 1, {ch.HISTORY_LENGTH_MAX}) where "
+                    "valid = 1, else 1; n = 1 everywhere on the first frame; kept at full resolution")
+    return out
+
+
+def _feature_transform(name: str, c) -> str:
+    """The formula of feature channel ``name`` at scale i for config ``c``."""
+    comp = name.split(".")[-1]
+    if name.startswith(("illum.", "history.")) and comp in "RGB":
+        src = "color" if name.startswith("illum.") else "history"
+        if c.demodulate_per_scale:
+            return f"log1p(max(down_i({src}.{comp}) / down_i(d.{comp}), 0))"
+        return f"log1p(max(down_i({src}.{comp} / d.{comp}), 0))"
+    return {
+        "normal.X": "down_i(normal.X)",
+        "normal.Y": "down_i(normal.Y)",
+        "depth.Z": "down_i(depth / depth_scale)",
+        "history.valid": "down_i(valid)",
+        "history.length": "down_i(1 / n)",
+    }[name]
+
+
+def _output_channels(c) -> list[dict[str, str]]:
+    if c.prediction == "direct":
+        meaning = {"out.R": "f.R before the residual (log-illumination)", "out.G": "f.G before the residual",
+                   "out.B": "f.B before the residual", "compositor.a": "logit of a (sigmoid)",
+                   "temporal.alpha": "logit of alpha (sigmoid)"}
+        if not c.residual_input:
+            meaning.update({k: f"f.{k[-1]} (log-illumination)" for k in ("out.R", "out.G", "out.B")})
+        return [{"index": k, "name": name, "meaning": meaning[name]} for k, name in enumerate(c.output_channels)]
+    out = []
+    for k, name in enumerate(c.output_channels):
+        kind, *rest = name.split(".")
+        if kind in ("kernel", "hkernel"):
+            dy, dx = rest
+            what = "noisy illumination L_in" if kind == "kernel" else "warped history L_hist"
+            meaning = f"logit of the weight of {what} at (x {int(dx):+d}, y {int(dy):+d})"
+        else:
+            meaning = "logit of a (sigmoid)" if kind == "compositor" else "logit of alpha (sigmoid)"
+        out.append({"index": k, "name": name, "meaning": meaning})
+    return out
+
+
+def _scale_entry(model: MultiScaleDenoiser, scale: int, file: str) -> dict[str, Any]:
+    c = model.config
+    unet = model.unets[scale - 1]
+    return {
+        "scale": scale,
+        "file": file,
+        "input": INPUT_NAME,
+        "output": OUTPUT_NAME,
+        "input_channels": list(ch.input_channels(scale < model.n_scales, c.history_length)),
+        "output_channel_count": len(c.output_channels),   # names: the top-level output_channels
+        "alignment": unet.alignment,
+        "padding": f"pad the input (features, then coarse) at the bottom and right to multiples of "
+                   f"{unet.alignment} by repeating the last row / column (replicate), run, and crop the "
+                   "output back to the scale's h x w",
+        "widths": list(c.widths_of(scale)),
+        "convs_per_level": c.convs_of(scale),
+        "receptive_radius": unet.receptive_radius,
+    }
+
+
+def _combine(c) -> dict[str, Any]:
+    """The per-scale combine step: from the raw UNet output to the scale's result."""
+    if c.prediction == "direct":
+        f = "raw[out.RGB] + features[illum.RGB]" if c.residual_input else "raw[out.RGB]"
+        return {
+            "domain": "log-illumination",
+            "steps": [
+                f"f = {f}",
+                "a = sigmoid(raw[compositor.a])                    (scales 1..N-1)",
+                "c = f - a * low_pass(f) + a * coarse_up            (scales 1..N-1; Vogels et al. 2018, Sec. 5)",
+                "c = f                                              (coarsest scale N: no compositor)",
+                "alpha = sigmoid(raw[temporal.alpha]) * features[history.valid]",
+                "result_i = c + alpha * (features[history.RGB] - c)   (Hasselgren et al. 2020)",
+            ],
+            "coarse_up": "up(result_(i+1)), the UNet's coarse.R/G/B input",
+        }
+    k, kh = c.kernel_size, c.history_kernel_size
+    return {
+        "domain": "linear demodulated illumination; result_i back in log1p",
+        "steps": [
+            "L_in = max(expm1(features[illum.RGB]), 0)",
+            f"w = softmax(raw[kernel.*])                         ({k * k} taps)",
+            f"F = sum_j w_j * L_in(x + dx_j, y + dy_j)           ({k}x{k}, coordinates clamped to the scale: "
+            "replicate borders; Bako et al. 2017)",
+            "a = sigmoid(raw[compositor.a])                      (scales 1..N-1)",
+            "C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0), 0)   (scales 1..N-1; Vogels et al. 2018)",
+            "C = F                                               (coarsest scale N)",
+            "v = features[history.valid]",
+            "L_hist = max(expm1(features[history.RGB]), 0)",
+            f"wh = softmax(raw[hkernel.*])                       ({kh * kh} taps)",
+            f"H = sum_j wh_j * v(p_j) * L_hist(p_j) / max(sum_j wh_j * v(p_j), 1e-6),  p_j = (x + dx_j, y + dy_j) "
+            f"clamped ({kh}x{kh}; Hasselgren et al. 2020)",
+            "alpha = sigmoid(raw[temporal.alpha]) * v",
+            "result_i = log1p(C + alpha * (H - C))",
+        ],
+        "coarse_up": "up(result_(i+1)), the UNet's coarse.R/G/B input (upsampled in the log domain)",
+        "kernel_taps": f"kernel.<dy>.<dx> (and hkernel.<dy>.<dx>): row-major, dy then dx, each from -r to r "
+                       f"(r = {k // 2}, {kh // 2}); channel j of a kernel is tap (dy, dx) = (j // k - r, j % k - r)",
+    }
+
+
+def _history_state(c) -> dict[str, Any]:
+    keep = ["radiance (3): the final radiance", "depth (1)", "normal (3)"]
+    if c.history_length:
+        keep.append("n (1): the history length")
+    return {
+        "keep": keep,
+        "first_frame": "no state: history = 0, valid = 0" + (", n = 1" if c.history_length else ""),
+        "reset": "drop the state on a cut or a change of size",
+        "precision": "float32 in training; fovden's inference keeps it in float16 (depth stored as "
+                     "depth / depth_scale, radiance saturating at 65504): validation metrics moved by <= 6e-6 relative",
+    }

@@ -1,0 +1,308 @@
+"""``fovden export onnx`` (issue 15): the ONNX UNets round-trip through ONNX Runtime, and the
+manifest's formulas, written out here in numpy, rebuild a scale step and a whole frame.
+
+Two exports: a small randomly initialised kernel-predicting network (per-scale widths with
+alignments 4, 2, 2, 1, the history length, blank-albedo rule) and the shipped weights (direct
+prediction, 10 features). The numpy code below reads only the manifest, the ONNX files and the
+test vectors, as an engine would; docs/onnx.md is its prose.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+ort = pytest.importorskip("onnxruntime", reason="onnxruntime is not installed (pip install 'fovden[export]')")
+pytest.importorskip("onnxscript", reason="onnxscript, torch.onnx's exporter, is not installed "
+                    "(pip install 'fovden[export]')")
+
+from fovden.cli import main  # noqa: E402
+from fovden.export_onnx import read_vector  # noqa: E402
+from fovden.model import MultiScaleDenoiser, NetworkConfig, load_checkpoint, save_checkpoint  # noqa: E402
+from fovden.model.network import default_weights_path  # noqa: E402
+
+#: |ONNX Runtime - PyTorch| allowed, relative to the largest magnitude of the compared output.
+REL_TOL = 1e-4
+
+
+class Export:
+    """One export folder with its manifest, ONNX Runtime sessions and the PyTorch network."""
+
+    def __init__(self, out, weights):
+        self.out = out
+        self.manifest = json.loads((out / "manifest.json").read_text())
+        self.model, _ = load_checkpoint(weights)
+        self.sessions = {s["scale"]: ort.InferenceSession(str(out / s["file"]), providers=["CPUExecutionProvider"])
+                         for s in self.manifest["scales"]}
+
+    def vector(self, group, name):
+        return read_vector(self.out, self.manifest["test_vectors"][group][name])
+
+    def unet(self, scale, x):
+        """Run scale's ONNX UNet on an aligned (N, C, H, W) float32 array."""
+        s = self.manifest["scales"][scale - 1]
+        return self.sessions[scale].run([s["output"]], {s["input"]: x.astype(np.float32)})[0]
+
+
+@pytest.fixture(scope="module")
+def exports(tmp_path_factory):
+    root = tmp_path_factory.mktemp("onnx")
+    torch.manual_seed(0)
+    config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)))
+    small = root / "small.pt"
+    save_checkpoint(small, MultiScaleDenoiser(config), meta={"note": "random init for tests"})
+    assert main(["export", "onnx", "--weights", str(small), "--out", str(root / "small")]) == 0
+    assert main(["export", "onnx", "--out", str(root / "shipped")]) == 0   # default: the shipped weights
+    return {"small": Export(root / "small", small), "shipped": Export(root / "shipped", default_weights_path())}
+
+
+@pytest.fixture(params=["small", "shipped"])
+def export(request, exports):
+    return exports[request.param]
+
+
+def _close(got, want, rel=REL_TOL):
+    err = float(np.abs(np.asarray(got, np.float64) - np.asarray(want, np.float64)).max())
+    scale = max(float(np.abs(want).max()), 1e-6)
+    assert err <= rel * scale, f"max |diff| {err:.3e} > {rel:g} * {scale:.3e}"
+    return err
+
+
+# ----------------------------------------------------------------------------- the manifest
+
+def test_manifest_describes_the_checkpoint(export):
+    import onnx
+
+    m, model = export.manifest, export.model
+    c = model.config
+    assert m["format"] == "fovden-onnx" and m["network_config"] == c.to_dict() and m["prediction"] == c.prediction
+    assert [f["name"] for f in m["feature_channels"]] == list(c.feature_channels)
+    assert [o["name"] for o in m["output_channels"]] == list(c.output_channels)
+    for s, unet in zip(m["scales"], model.unets):
+        has_coarse = s["scale"] < c.n_scales
+        assert s["input_channels"] == list(c.feature_channels) + (list(c.coarse_channels) if has_coarse else [])
+        assert s["alignment"] == unet.alignment
+        graph = onnx.load(str(export.out / s["file"]))
+        assert graph.opset_import[0].version == m["opset"]
+        dims = graph.graph.input[0].type.tensor_type.shape.dim
+        assert dims[1].dim_value == len(s["input_channels"]) and all(d.dim_param for d in (dims[0], dims[2], dims[3]))
+        meta = {p.key: p.value for p in graph.metadata_props}
+        assert meta["fovden.inputs"].split(",") == s["input_channels"]
+    if c.prediction == "kernel":
+        assert m["constants"]["kernel_size"] == c.kernel_size and "blank_albedo" in m["constants"]
+        assert "n" in m["definitions"]
+    else:
+        assert "kernel_size" not in m["constants"] and "n" not in m["definitions"]
+
+
+def test_small_export_has_per_scale_alignments(exports):
+    assert [s["alignment"] for s in exports["small"].manifest["scales"]] == [4, 2, 2, 1]
+
+
+# ----------------------------------------------------------------------------- UNets: ORT == PyTorch
+
+def test_onnx_unets_match_pytorch_on_test_vectors_and_another_size(export):
+    rng = np.random.default_rng(1)
+    for s in export.manifest["scales"]:
+        i, a = s["scale"], s["alignment"]
+        x = export.vector(f"scale{i}", "unet_input")
+        assert x.shape[-2] % a == 0 and x.shape[-1] % a == 0
+        _close(export.unet(i, x), export.vector(f"scale{i}", "unet_output"))
+        # dynamic batch, height and width: another size than the export's example and the vectors'
+        y = rng.standard_normal((2, x.shape[1], 5 * a, 9 * a)).astype(np.float32)
+        with torch.no_grad():
+            want = export.model.unets[i - 1](torch.from_numpy(y)).numpy()
+        _close(export.unet(i, y), want)
+
+
+# ----------------------------------------------------------------------------- the manifest's formulas
+
+def down(x):
+    """2x2 box average; odd sizes replicate the last row / column first (manifest operators.down)."""
+    if x.shape[-2] % 2:
+        x = np.concatenate((x, x[..., -1:, :]), axis=-2)
+    if x.shape[-1] % 2:
+        x = np.concatenate((x, x[..., -1:]), axis=-1)
+    return 0.25 * (x[..., 0::2, 0::2] + x[..., 1::2, 0::2] + x[..., 0::2, 1::2] + x[..., 1::2, 1::2])
+
+
+def _up_axis(x, axis):
+    n = x.shape[axis]
+    k = np.arange(n)
+    prev, nxt = np.take(x, np.maximum(k - 1, 0), axis), np.take(x, np.minimum(k + 1, n - 1), axis)
+    even, odd = 0.25 * prev + 0.75 * x, 0.75 * x + 0.25 * nxt       # rows 2k, 2k + 1
+    out = np.stack((even, odd), axis=axis + 1)
+    return out.reshape(x.shape[:axis] + (2 * n,) + x.shape[axis + 1:])
+
+
+def up(x, size):
+    """Bilinear 2x, align_corners=False, cropped to ``size`` (manifest operators.up)."""
+    return _up_axis(_up_axis(x, 2), 3)[..., :size[0], :size[1]]
+
+
+def low_pass(x):
+    return up(down(x), x.shape[-2:])
+
+
+def sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def softmax(logits):
+    e = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def taps(x, k):
+    """The k*k shifted copies of x, row-major (dy, then dx), replicate borders."""
+    r = k // 2
+    h, w = x.shape[-2:]
+    xp = np.pad(x, ((0, 0), (0, 0), (r, r), (r, r)), mode="edge")
+    return [xp[..., dy:dy + h, dx:dx + w] for dy in range(k) for dx in range(k)]
+
+
+def channel(names, name):
+    return names.index(name)
+
+
+def scale_step(export, scale, features, coarse):
+    """One scale from the manifest: UNet input, padding, ONNX UNet, combine (numpy, float64)."""
+    m = export.manifest
+    s = m["scales"][scale - 1]
+    feats = [f["name"] for f in m["feature_channels"]]
+    outs = [o["name"] for o in m["output_channels"]]
+    h, w = features.shape[-2:]
+    x = features
+    coarse_up = None
+    if coarse is not None:
+        coarse_up = up(coarse.astype(np.float64), (h, w))
+        x = np.concatenate((features, coarse_up), axis=1)
+    a_ = s["alignment"]
+    x = np.pad(x, ((0, 0), (0, 0), (0, (-h) % a_), (0, (-w) % a_)), mode="edge")
+    raw = export.unet(scale, x)[..., :h, :w].astype(np.float64)
+    f64 = features.astype(np.float64)
+    illum = f64[:, [channel(feats, f"illum.{c}") for c in "RGB"]]
+    hist = f64[:, [channel(feats, f"history.{c}") for c in "RGB"]]
+    v = f64[:, [channel(feats, "history.valid")]]
+    alpha = sigmoid(raw[:, [channel(outs, "temporal.alpha")]]) * v
+    a = sigmoid(raw[:, [channel(outs, "compositor.a")]])
+    if m["prediction"] == "direct":
+        f = raw[:, [channel(outs, f"out.{c}") for c in "RGB"]]
+        if m["network_config"]["residual_input"]:
+            f = f + illum
+        c = f if coarse_up is None else f - a * low_pass(f) + a * coarse_up
+        return c + alpha * (hist - c)
+    k, kh = m["constants"]["kernel_size"], m["constants"]["history_kernel_size"]
+    kern = softmax(raw[:, [i for i, n in enumerate(outs) if n.startswith("kernel.")]])
+    hkern = softmax(raw[:, [i for i, n in enumerate(outs) if n.startswith("hkernel.")]])
+    l_in = np.maximum(np.expm1(illum), 0.0)
+    F = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l_in, k)))
+    C = F if coarse_up is None else np.maximum(F - a * low_pass(F) + a * np.maximum(np.expm1(coarse_up), 0.0), 0.0)
+    l_hist = np.maximum(np.expm1(hist), 0.0)
+    num = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(l_hist * v, kh)))
+    den = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(v, kh)))
+    H = num / np.maximum(den, m["constants"]["masked_kernel_eps"])
+    return np.log1p(C + alpha * (H - C))
+
+
+def test_one_scale_step_from_the_manifest_matches_run_scale(export):
+    n = export.manifest["n_scales"]
+    for scale in range(1, n + 1):
+        feats = export.vector(f"scale{scale}", "features")
+        coarse = export.vector(f"scale{scale}", "coarse") if scale < n else None
+        with torch.no_grad():
+            want = export.model.run_scale(scale, torch.from_numpy(feats),
+                                          None if coarse is None else torch.from_numpy(coarse)).result.numpy()
+        _close(want, export.vector(f"scale{scale}", "result"), rel=1e-6)   # the vectors are run_scale's
+        _close(scale_step(export, scale, feats, coarse), want)
+
+
+def warp(p, motion, mode="bilinear"):
+    """Gather the previous frame's p at (x + motion.X, y + motion.Y), clamped (manifest operators.warp)."""
+    _, _, h, w = p.shape
+    ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    sx = np.clip(xs + motion[0, 0].astype(np.float64), 0, w - 1)
+    sy = np.clip(ys + motion[0, 1].astype(np.float64), 0, h - 1)
+    if mode == "nearest":
+        return p[:, :, np.rint(sy).astype(int), np.rint(sx).astype(int)]
+    x0, y0 = np.floor(sx).astype(int), np.floor(sy).astype(int)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = sx - x0, sy - y0
+    return ((1 - fy) * ((1 - fx) * p[:, :, y0, x0] + fx * p[:, :, y0, x1])
+            + fy * ((1 - fx) * p[:, :, y1, x0] + fx * p[:, :, y1, x1]))
+
+
+def test_whole_frame_step_from_the_manifest_matches_the_network(export):
+    m = export.manifest
+    cfg, k = m["network_config"], m["constants"]
+    v = {name: export.vector("frame", name).astype(np.float64) for name in m["test_vectors"]["frame"]}
+    color, albedo, normal, depth, motion = (v[n] for n in ("color", "albedo", "normal", "depth", "motion"))
+    _, _, hh, ww = color.shape
+    hit = depth > 0
+    # demodulation factor and depth scale (manifest definitions)
+    if "blank_albedo" in k:
+        albedo = np.where(hit & (albedo.max(axis=1, keepdims=True) < k["blank_albedo"]), 1.0, albedo)
+    d = np.where(hit, albedo + k["demod_eps"], 1.0 + k["demod_eps"])
+    _close(d, v["d"], rel=1e-6)
+    depth_scale = depth[hit].mean() if hit.any() else 1.0
+    _close(depth_scale, v["depth_scale"], rel=1e-6)
+    # reprojection: history, validity, history length
+    history = warp(v["prev_radiance"], motion)
+    wd, wn = warp(v["prev_depth"], motion), warp(v["prev_normal"], motion)
+    ys, xs = np.meshgrid(np.arange(hh) + 0.5, np.arange(ww) + 0.5, indexing="ij")
+    px, py = xs + motion[0, 0], ys + motion[0, 1]
+    in_bounds = (px >= 0) & (px <= ww) & (py >= 0) & (py <= hh)
+    surface = hit & (wd > 0) & (np.abs(wd - depth) < k["depth_rel_tol"] * depth) \
+        & ((wn * normal).sum(axis=1, keepdims=True) > k["normal_cos_tol"])
+    valid = (in_bounds & (surface | (~hit & (wd <= 0)))).astype(np.float64)
+    assert 0 < valid.mean() < 1                                   # part valid, part disoccluded
+    assert (valid == v["valid"]).all()
+    _close(history, v["history"], rel=1e-5)
+    parts = [color, normal[:, :2], depth / depth_scale, history, valid]
+    if cfg["history_length"]:
+        n = np.where(valid > 0, np.minimum(warp(v["prev_length"], motion, "nearest") + 1,
+                                           k["history_length_max"]), 1.0)
+        assert (n == v["length"]).all()
+        parts.append(1.0 / n)
+    # feature pyramid: average the linear values, demodulate per scale, log1p
+    lin, dd = np.concatenate(parts, axis=1), d                   # the manifest's feature order
+    feats = [f["name"] for f in m["feature_channels"]]
+    assert feats[:6] == ["illum.R", "illum.G", "illum.B", "normal.X", "normal.Y", "depth.Z"]
+    illum, hist = [feats.index(f"illum.{c}") for c in "RGB"], [feats.index(f"history.{c}") for c in "RGB"]
+    if not cfg["demodulate_per_scale"]:
+        lin[:, illum] /= d
+        lin[:, hist] /= d
+    pyramid = []
+    for i in range(1, cfg["n_scales"] + 1):
+        f = lin.copy()
+        if cfg["demodulate_per_scale"]:
+            f[:, illum] /= dd
+            f[:, hist] /= dd
+        f[:, illum], f[:, hist] = np.log1p(np.maximum(f[:, illum], 0)), np.log1p(np.maximum(f[:, hist], 0))
+        _close(f, export.vector(f"scale{i}", "features"), rel=1e-5)
+        pyramid.append(f.astype(np.float32))
+        lin, dd = down(lin), down(dd)
+    # scales coarse to fine, then re-modulation
+    coarse = None
+    for i in range(cfg["n_scales"], 0, -1):
+        coarse = scale_step(export, i, pyramid[i - 1], coarse)
+        _close(coarse, export.vector(f"scale{i}", "result"))
+    radiance = np.maximum(np.expm1(coarse), 0.0) * d
+    _close(radiance, v["radiance"])
+
+
+# ----------------------------------------------------------------------------- user errors
+
+def test_missing_exporter_packages_and_bad_vector_size_are_one_line_errors(tmp_path, capsys, monkeypatch):
+    from fovden import export_onnx
+
+    assert main(["export", "onnx", "--out", str(tmp_path / "x"), "--vector-size", "4x4"]) == 2
+    assert "at least 8x8" in capsys.readouterr().err
+    monkeypatch.setattr(export_onnx, "_importable", lambda module: False)
+    assert main(["export", "onnx", "--out", str(tmp_path / "y")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "pip install 'fovden[export]'" in err and "onnxscript" in err
+    assert not (tmp_path / "y").exists()
