@@ -9,12 +9,16 @@ export DRJIT_LIBLLVM_PATH ?= /usr/lib/x86_64-linux-gnu/libLLVM-19.so
 $(VENV)/.installed: pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
 
+# make test also installs the test-only things: the viewer's web server, chromium + its driver.
+$(VENV)/.installed-test: pyproject.toml scripts/setup.sh
+	VENV=$(VENV) bash scripts/setup.sh --test
+
 setup: $(VENV)/.installed
 
 demo: $(VENV)/.installed
 	$(VENV)/bin/fovden demo --out demo_out
 
-test: $(VENV)/.installed
+test: $(VENV)/.installed-test
 	$(PY) -m pytest -q tests
 
 bench: $(VENV)/.installed

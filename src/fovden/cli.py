@@ -30,6 +30,7 @@ COMMANDS = {
     "demo": "demo",
     "eval": "evaluate",
     "bench": "bench",
+    "view": "view",
     "export": "export",
 }
 

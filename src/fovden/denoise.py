@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from .errors import FovdenError
 from .infer import FoveatedDenoiser
-from .sequence import default_frame_name, gaze_for_frames, open_sequence, read_gaze_csv, write_rgb_exr
+from .sequence import default_frame_name, gaze_for_frames, open_sequence, read_gaze_trace, write_rgb_exr
 
 XY = tuple[float, float]
 
@@ -37,12 +37,15 @@ def _beyond_note(table, n: int) -> str:
     return f"; {beyond} row{'s' if beyond != 1 else ''} for frames past frame {n - 1} ignored" if beyond else ""
 
 
-def resolve_gaze(seq, gaze_xy: XY | None, gaze_file: str | Path | None) -> GazeSource:
+def resolve_gaze(seq, gaze_xy: XY | None, gaze_file: str | Path | None, gaze_pass: int | None = None) -> GazeSource:
     """Pick the gaze: ``--gaze`` or ``--gaze-file`` (either overrides ``gaze.csv``), else
     the sequence's ``gaze.csv``, else the frame centre. Frames a file does not list keep the
     last listed gaze (before the first listed frame: the frame centre); rows for frames past the
     sequence's last are ignored, for both files alike (:func:`fovden.sequence.gaze_for_frames`),
-    and the description says how many."""
+    and the description says how many.
+
+    ``gaze_file`` is ``frame,x,y`` or a recorded ``pass,frame,x,y`` trace (``fovden view``);
+    ``gaze_pass`` picks the pass of the latter (default 0, the first loop)."""
     n, centre = len(seq), (seq.width / 2.0, seq.height / 2.0)
     if gaze_xy is not None and gaze_file is not None:
         raise FovdenError("give either --gaze or --gaze-file, not both")
@@ -50,9 +53,17 @@ def resolve_gaze(seq, gaze_xy: XY | None, gaze_file: str | Path | None) -> GazeS
         if not all(math.isfinite(v) for v in gaze_xy):
             raise FovdenError(f"--gaze {gaze_xy[0]},{gaze_xy[1]}: the gaze must be finite pixel coordinates")
         return GazeSource(f"--gaze {gaze_xy[0]:g},{gaze_xy[1]:g}", [tuple(gaze_xy)] * n)
+    if gaze_pass is not None and gaze_file is None:
+        raise FovdenError("--gaze-pass picks a pass of a recorded trace; give the trace with --gaze-file")
     if gaze_file is not None:
-        table = read_gaze_csv(gaze_file)
-        return GazeSource(f"--gaze-file {gaze_file}{_beyond_note(table, n)}", gaze_for_frames(table, n, centre))
+        passes = read_gaze_trace(gaze_file)
+        chosen = 0 if gaze_pass is None else int(gaze_pass)
+        if chosen not in passes:
+            have = ", ".join(str(p) for p in sorted(passes)) or "none"
+            raise FovdenError(f"--gaze-pass {chosen}: {gaze_file} has no rows for pass {chosen} (passes: {have})")
+        table = passes[chosen]
+        which = f" (pass {chosen} of {len(passes)})" if len(passes) > 1 or gaze_pass is not None else ""
+        return GazeSource(f"--gaze-file {gaze_file}{which}{_beyond_note(table, n)}", gaze_for_frames(table, n, centre))
     if seq.gaze:
         return GazeSource(f"{Path(seq.info.path) / 'gaze.csv'}{_beyond_note(seq.gaze, n)}",
                           gaze_for_frames(seq.gaze, n, centre))
@@ -102,14 +113,14 @@ def _check_output_dir(seq_dir: Path, out_dir: Path) -> None:
 
 def denoise_sequence(seq_dir: str | Path, out_dir: str | Path, *, denoiser: FoveatedDenoiser,
                      gaze_xy: XY | None = None, gaze_file: str | Path | None = None,
-                     png: bool = False, video: str | Path | None = None, video_overlay: bool = True,
+                     gaze_pass: int | None = None, png: bool = False, video: str | Path | None = None, video_overlay: bool = True,
                      save_layers: bool = False, frames: Seq[int] | None = None,
                      progress: bool = True, log=print) -> DenoiseRun:
     """Denoise every frame of the sequence at ``seq_dir`` into ``out_dir``.
 
     Args:
         denoiser: a fresh :class:`FoveatedDenoiser` (its mode decides full vs foveated).
-        gaze_xy / gaze_file: gaze override (see :func:`resolve_gaze`).
+        gaze_xy / gaze_file / gaze_pass: gaze override (see :func:`resolve_gaze`).
         png: also write ``frame_NNNN.png`` (tone-mapped sRGB, :mod:`fovden.tonemap`).
         video: write an MP4 of the output (with gaze marker + layer outlines if ``video_overlay``).
         save_layers: write ``layer{i}/frame_NNNN.exr``, each layer's own output at its own
@@ -124,7 +135,7 @@ def denoise_sequence(seq_dir: str | Path, out_dir: str | Path, *, denoiser: Fove
     seq = open_sequence(seq_dir)
     layers = ("color", "albedo", "normal", "depth", "motion")
     seq.check_headers(layers)          # a bad frame fails the run here, before any output is written
-    gaze = resolve_gaze(seq, gaze_xy, gaze_file)
+    gaze = resolve_gaze(seq, gaze_xy, gaze_file, gaze_pass)
     _check_output_dir(seq_dir, out_dir)
     mode = "full" if denoiser.full else "foveated"
     log(f"fovden denoise: {len(seq)} frames {seq.width}x{seq.height}, {mode}; gaze: {gaze.description}")

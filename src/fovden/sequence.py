@@ -720,6 +720,46 @@ def read_gaze_csv(path: str | os.PathLike) -> dict[int, XY]:
     return gaze
 
 
+#: Header of a recorded gaze trace (``fovden view --record``): one row per frame denoised, in order.
+GAZE_TRACE_COLUMNS = ("pass", "frame", "x", "y")
+
+
+def read_gaze_trace(path: str | os.PathLike) -> dict[int, dict[int, XY]]:
+    """Read a gaze file in either form: ``frame,x,y`` (``gaze.csv``) or ``pass,frame,x,y``.
+
+    The second form is what ``fovden view`` records: one row per frame in the order denoised,
+    ``pass`` counting the loops over the sequence (0 = the first). ``x, y`` are continuous pixel
+    coordinates as in :func:`read_gaze_csv`. Returns pass -> (frame -> ``(x, y)``); a
+    ``frame,x,y`` file is pass 0. Errors name the file and line.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise SequenceError(f"{path}: not UTF-8 text") from None
+    numbered = [(n, r) for n, r in enumerate(csv.reader(io.StringIO(text)), start=1) if any(c.strip() for c in r)]
+    header = [c.strip().lower() for c in numbered[0][1]] if numbered else []
+    if header != list(GAZE_TRACE_COLUMNS):
+        return {0: read_gaze_csv(path)}   # frame,x,y (or its error message)
+    passes: dict[int, dict[int, XY]] = {}
+    for line, row in numbered[1:]:
+        where = f"{path}: line {line}"
+        if len(row) != 4:
+            raise SequenceError(f"{where}: expected 4 values 'pass,frame,x,y', got {len(row)}: {','.join(row)!r}")
+        try:
+            pass_index, frame = int(row[0]), int(row[1])
+            x, y = float(row[2]), float(row[3])
+        except ValueError:
+            raise SequenceError(f"{where}: expected integers pass,frame and numbers x,y, got {','.join(row)!r}") from None
+        if pass_index < 0 or frame < 0 or not (math.isfinite(x) and math.isfinite(y)):
+            raise SequenceError(f"{where}: pass and frame must be >= 0 and x,y finite, got {','.join(row)!r}")
+        table = passes.setdefault(pass_index, {})
+        if frame in table:
+            raise SequenceError(f"{where}: frame {frame} of pass {pass_index} is listed twice")
+        table[frame] = (x, y)
+    return passes
+
+
 def write_gaze_csv(path: str | os.PathLike, gaze: Mapping[int, XY]) -> None:
     """Write ``gaze`` (frame -> ``(x, y)`` pixels) as ``gaze.csv`` atomically, frames ascending.
 
@@ -889,6 +929,7 @@ __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "SUPPORTED_VERSIONS", "LAYERS", "REQUIRED_LAYERS", "OPTIONAL_LAYERS",
     "RADIANCE_LAYERS", "HALF_LAYERS", "channel_names", "read_exr", "read_exr_header", "write_exr",
     "write_rgb_exr", "sanitize_radiance", "Frame", "SequenceInfo", "ValidationReport", "Sequence",
-    "open_sequence", "read_sequence_json", "read_gaze_csv", "write_gaze_csv", "gaze_for_frames",
+    "open_sequence", "read_sequence_json", "read_gaze_csv", "read_gaze_trace", "GAZE_TRACE_COLUMNS",
+    "write_gaze_csv", "gaze_for_frames",
     "SequenceWriter", "default_frame_name",
 ]

@@ -11,8 +11,10 @@ def add_arguments(p) -> None:
     p.add_argument("seq_dir", metavar="SEQ_DIR", help="input sequence folder (sequence.json + frames)")
     p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder (never the input)")
     common.add_gaze(p, default=None)
-    p.add_argument("--gaze-file", metavar="FILE", help="per-frame gaze CSV (header frame,x,y; pixels); "
-                   "overrides the sequence's gaze.csv")
+    p.add_argument("--gaze-file", metavar="FILE", help="per-frame gaze CSV (header frame,x,y; pixels), or a "
+                   "trace recorded by `fovden view` (pass,frame,x,y); overrides the sequence's gaze.csv")
+    p.add_argument("--gaze-pass", type=int, default=None, metavar="N",
+                   help="which pass (loop) of a recorded pass,frame,x,y trace to replay (default 0, the first)")
     p.add_argument("--full", action="store_true", help="no foveation: every layer at full size")
     p.add_argument("--weights", metavar="FILE", help="checkpoint (default: the shipped weights)")
     common.add_device(p)
@@ -44,6 +46,7 @@ def run(args) -> int:
         gaze_xy = args.gaze.resolve(info.width, info.height)
     quiet = args.json == "-"
     result = denoise_sequence(args.seq_dir, args.out, denoiser=den, gaze_xy=gaze_xy, gaze_file=args.gaze_file,
+                              gaze_pass=args.gaze_pass,
                               png=args.png, video=args.video, video_overlay=not args.no_overlay,
                               save_layers=args.save_layers, progress=not quiet,
                               log=(lambda *a: None) if quiet else print)
