@@ -31,6 +31,7 @@ COMMANDS = {
     "eval": "evaluate",
     "bench": "bench",
     "view": "view",
+    "gaze": "gaze",
     "export": "export",
 }
 
