@@ -275,3 +275,29 @@ def test_parse_gaze_payload():
                 {"x": 1, "y": 1, "origin": "centre"}, {"x": 1, "y": 1, "normalized": "yes"}):
         with pytest.raises(ValueError):
             parse_gaze_payload(bad, 100, 50)
+
+
+def test_session_without_full_denoiser_and_cache_outside_the_input(make_sequence, random_weights, tmp_path):
+    import torch
+
+    from fovden.errors import FovdenError
+    from fovden.infer import FoveatedDenoiser
+    from fovden.sequence import open_sequence
+    from fovden.viewer.frames import OIDNCache
+    from fovden.viewer.session import Shared, ViewerOptions, ViewerSession, unpack_frame
+
+    seq = open_sequence(make_sequence(width=32, height=32, frames=2))
+    with pytest.raises(FovdenError, match="inside the input sequence"):
+        OIDNCache(seq, seq.info.path / "cache")
+    model = FoveatedDenoiser(weights=random_weights, sanitize=False).model
+    shared = Shared(seq, model, torch.device("cpu"), OIDNCache(seq, tmp_path / "cache"), ViewerOptions(full=False))
+    try:
+        s = ViewerSession(shared, 1, paused=True)
+        assert "full" not in shared.methods and s.full is None
+        assert s.handle({"type": "view", "a": "full", "b": None}).startswith("view: choose from")
+        assert s.handle({"type": "speed", "value": 3}).startswith("speed: choose from")
+        header, images = unpack_frame(s.encode(s.advance(), ("noisy", "foveated"), 1, False))
+        assert header["views"] == ["noisy", "foveated"] and len(images) == 2 and "full" not in header["ms"]
+        assert header["gaze"] == [16.0, 16.0] and header["source"] == "none"   # no gaze yet: the centre
+    finally:
+        shared.close()

@@ -25,6 +25,8 @@ def add_arguments(p) -> None:
                    help="OIDN quality of the 'oidn' view (default high)")
     p.add_argument("--cache-dir", metavar="DIR", help="where OIDN results are cached (default $XDG_CACHE_HOME/fovden "
                    "or ~/.cache/fovden; never inside the sequence)")
+    p.add_argument("--no-full", action="store_true", help="do not run the full (non-foveated) denoiser: no 'full' "
+                   "view, and the viewer runs at the foveated denoiser's speed")
     p.add_argument("--dump-frames", metavar="DIR", help="also write every denoised frame's float radiance as EXR "
                    "(DIR/s<session>/pass<p>/{foveated,full}/frame_NNNN.exr), for tests and offline checks")
 
@@ -63,7 +65,7 @@ def run(args) -> int:
     try:
         model = FoveatedDenoiser(weights=args.weights, device=device, sanitize=False).model
         oidn = OIDNCache(seq, args.cache_dir or default_cache_dir(), args.oidn_quality, device=str(device))
-        options = ViewerOptions(jpeg_quality=args.quality, record=record, dump_frames=dump)
+        options = ViewerOptions(jpeg_quality=args.quality, record=record, dump_frames=dump, full=not args.no_full)
         shared = Shared(seq, model, device, oidn, options, trace)
     except BaseException:
         sock.close()

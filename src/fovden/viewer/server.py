@@ -142,7 +142,7 @@ class Stream:
             if s.steps:
                 s.steps -= 1
             start = loop.time()
-            out = await run(s.advance, s.choose_gaze())
+            out = await run(s.advance)
             self.sent += 1
             payload = await run(s.encode, out, s.views, self.sent, False)
             await self._send(payload)

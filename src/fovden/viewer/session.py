@@ -3,8 +3,10 @@
 A :class:`ViewerSession` denoises the sequence in order, frame 0, 1, ..., N-1, then again from 0
 (``pass`` + 1; the wrap is a camera cut, so both denoisers are ``reset()``). Every frame goes
 through the foveated *and* the full denoiser whatever the page shows, so switching views never
-changes what either computes. The gaze of a frame is taken when its denoising starts
-(:meth:`ViewerSession.choose_gaze`) and recorded as one ``pass,frame,x,y`` row.
+changes what either computes (``fovden view --no-full`` drops the full one). The full network
+runs first; the gaze of a frame is taken after it, just before the foveated denoiser runs
+(:meth:`ViewerSession.choose_gaze`), so the full network's time is not part of the
+gaze-to-display latency; it is recorded as one ``pass,frame,x,y`` row.
 
 Frames travel to the page as one binary WebSocket message (:func:`pack_frame`)::
 
@@ -54,6 +56,7 @@ class ViewerOptions:
     record: Path | None = None        # session 1 writes this file, session n its stem + "-n"
     dump_frames: Path | None = None   # float EXRs of every denoised frame, for tests / offline checks
     default_source: str = "auto"
+    full: bool = True                 # run the full (non-foveated) denoiser too, every frame
 
 
 class Shared:
@@ -71,7 +74,7 @@ class Shared:
     @property
     def methods(self) -> list[str]:
         return [m for m in METHODS if (m != "reference" or self.seq.has_reference)
-                and (m != "oidn" or not self.oidn.unavailable)]
+                and (m != "oidn" or not self.oidn.unavailable) and (m != "full" or self.options.full)]
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
@@ -149,7 +152,8 @@ class ViewerSession:
         self.id = secrets.token_hex(8)
         dev = shared.device
         self.foveated = FoveatedDenoiser(model=shared.model, device=dev, sanitize=False)
-        self.full = FoveatedDenoiser(model=shared.model, device=dev, full=True, sanitize=False)
+        self.full = FoveatedDenoiser(model=shared.model, device=dev, full=True, sanitize=False) \
+            if shared.options.full else None
         seq = shared.seq
         self.centre = (seq.width / 2.0, seq.height / 2.0)
         self.pass_index, self.next_frame, self.frames_denoised = 0, 0, 0
@@ -254,29 +258,34 @@ class ViewerSession:
         return (self.last.gaze if self.last is not None else self.centre), "none", None
 
     # ------------------------------------------------------------------- compute (worker thread)
-    def advance(self, choice: tuple[XY, str, GazeSample | None]) -> FrameOutputs:
-        """Denoise the next frame (foveated and full) with gaze ``choice``; record it."""
+    def advance(self) -> FrameOutputs:
+        """Denoise the next frame, full then foveated (with the gaze of that moment); record it."""
         with self._lock:
-            gaze, source, sample = choice
             p, k = self.pass_index, self.next_frame
             t0 = time.perf_counter()
             frame = self.shared.store.read(k)
             t1 = time.perf_counter()
             if k == 0:   # the start of a pass: a camera cut for both denoisers
                 self.foveated.reset()
-                self.full.reset()
+                if self.full is not None:
+                    self.full.reset()
             inputs = {name: frame.layers[name] for name in REQUIRED_LAYERS}
+            images = {"noisy": frame.color}
+            ms = {"read": (t1 - t0) * 1e3}
+            if self.full is not None:
+                full = self.full(inputs)
+                images["full"] = full.radiance.cpu()
+                ms["full"] = full.timings_ms.get("total", 0.0)
+            gaze, source, sample = self.choose_gaze()   # as late as possible: the freshest gaze
             fov = self.foveated(inputs, gaze=gaze)
-            full = self.full(inputs)
-            images = {"noisy": frame.color, "foveated": fov.radiance.cpu(), "full": full.radiance.cpu()}
+            images["foveated"] = fov.radiance.cpu()
+            ms["foveated"] = fov.timings_ms.get("total", 0.0)
             if frame.reference is not None:
                 images["reference"] = frame.reference
             key = (source, sample.id) if sample is not None else None
             new = key is not None and key != self._last_sample
             self._last_sample = key
-            out = FrameOutputs(p, k, (float(gaze[0]), float(gaze[1])), source, sample, new, images, frame, fov.layout,
-                               {"read": (t1 - t0) * 1e3, "foveated": fov.timings_ms.get("total", 0.0),
-                                "full": full.timings_ms.get("total", 0.0)})
+            out = FrameOutputs(p, k, (float(gaze[0]), float(gaze[1])), source, sample, new, images, frame, fov.layout, ms)
             self._record_row(out)
             self.next_frame = k + 1
             if self.next_frame == len(self.shared.seq):
@@ -293,7 +302,7 @@ class ViewerSession:
         dump = self.shared.options.dump_frames
         if dump is not None:
             base = dump / f"s{self.number}" / f"pass{out.pass_index}"
-            for method in ("foveated", "full"):
+            for method in [m for m in ("foveated", "full") if m in out.images]:
                 write_rgb_exr(base / method / default_frame_name(out.frame), out.images[method])
 
     def encode(self, out: FrameOutputs, views: tuple[str, str | None], seq_no: int, rerender: bool) -> bytes:

@@ -210,7 +210,8 @@
     const fps = a.length > 1 ? (1000 * (a.length - 1)) / (a[a.length - 1] - a[0]) : NaN;
     $('st-fps').textContent = state.playing && isFinite(fps) ? `${fps.toFixed(1)} fps` : (state.playing ? '' : 'paused');
     const ms = h.ms;
-    $('st-ms').textContent = `denoise ms: foveated ${ms.foveated.toFixed(1)} · full ${ms.full.toFixed(1)}` +
+    $('st-ms').textContent = `denoise ms: foveated ${ms.foveated.toFixed(1)}` +
+      (ms.full !== undefined ? ` · full ${ms.full.toFixed(1)}` : '') +
       (ms.oidn !== undefined ? ` · OIDN ${ms.oidn.toFixed(1)}` : '');
     const lat = median(state.latencies);
     if (h.source === 'external' && h.gaze_age_ms !== null) {
