@@ -119,7 +119,7 @@
       state.arrivals.push(now);
       if (state.arrivals.length > 30) state.arrivals.shift();
     }
-    if (h.gaze_new && h.source === 'pointer' && h.gaze_t !== null) {
+    if (state.playing && h.gaze_new && h.source === 'pointer' && h.gaze_t !== null) {   // not a step's wait
       state.latencies.push(now - h.gaze_t);   // pointer event -> this frame, which used it, on screen
       if (state.latencies.length > 30) state.latencies.shift();
     }
@@ -217,7 +217,8 @@
     if (h.source === 'external' && h.gaze_age_ms !== null) {
       $('st-lat').textContent = `tracker sample age at send ${h.gaze_age_ms.toFixed(0)} ms`;
     } else {
-      $('st-lat').textContent = isFinite(lat) ? `gaze→display ${lat.toFixed(0)} ms (median)` : 'gaze→display: move the pointer';
+      $('st-lat').textContent = isFinite(lat) ? `gaze→display ${lat.toFixed(0)} ms (median)`
+        : `gaze→display: ${state.playing ? 'move the pointer' : 'measured while playing'}`;
     }
     $('st-gaze').textContent = `gaze ${h.gaze[0].toFixed(1)}, ${h.gaze[1].toFixed(1)} (${h.source})`;
     if (h.errors && h.errors.length) message(h.errors.join('; '));
