@@ -16,7 +16,7 @@ from fovden.errors import FovdenError, SequenceError
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model import channels as ch
 from fovden.train.data import Augmentation, SequenceClips, find_sequences
-from fovden.train.losses import LossConfig, relative_l2, temporal_l2
+from fovden.train.losses import LossConfig, box_mean, relative_l2, temporal_l2
 from fovden.train.synthetic import write_synthetic_sequence
 from fovden.train.trainer import DistContext, TrainConfig, epoch_indices, train, train_step, validation_loss
 from fovden.train.unroll import FrameInputs, denoise_step, unroll
@@ -138,6 +138,28 @@ def test_relative_l2_is_unbiased_with_noisy_targets():
         relative_l2(x, target).backward()
         grads.append(float(x.grad.sum()))
     assert math.isclose(grads[0], grads[1], rel_tol=0.03)
+
+
+def test_box_mean_and_the_reference_floor_bound_a_firefly():
+    """box_mean by hand; with the floor a firefly's loss is bounded by its neighbourhood's light."""
+    x = torch.zeros(1, 1, 4, 4)
+    x[0, 0, 1, 1] = 9.0
+    m = box_mean(x, 3)
+    assert m[0, 0, 1, 1].item() == pytest.approx(1.0)          # the firefly's 3x3 window: 9 / 9
+    assert m[0, 0, 0, 0].item() == pytest.approx(1.0) and m[0, 0, 3, 3].item() == 0.0
+    corner = torch.zeros(1, 1, 4, 4)
+    corner[0, 0, 0, 0] = 9.0                                   # replicate padding repeats it at 4 taps
+    assert box_mean(corner, 3)[0, 0, 0, 0].item() == pytest.approx(4.0)
+    assert torch.equal(box_mean(x, 1), x)
+    # a dark output under a 16-spp-like firefly: Eq. 1 gives r^2 / eps, the floor r^2 / (box^2 + eps)
+    out = torch.full((1, 3, 8, 8), 0.05)
+    ref = torch.full((1, 3, 8, 8), 0.05)
+    ref[..., 4, 4] = 20.0
+    plain = relative_l2(out, ref)
+    floored = relative_l2(out, ref, scale=torch.maximum(out, box_mean(ref, 8)))
+    assert plain.item() > 10 * floored.item()
+    expected = ((20.0 - 0.05) ** 2 / ((0.05 + 19.95 / 64) ** 2 + 0.01)) / 64   # one pixel of 64, the box of 8x8
+    assert floored.item() == pytest.approx(expected, rel=1e-4)
 
 
 def test_temporal_loss_is_zero_for_motion_consistent_output_and_positive_for_flicker():

@@ -27,6 +27,16 @@ averaged to a fraction used as the weight)::
     L = sum_t [ w_s L_rel(x_t, r_t) ] / T + sum_{t >= t0} [ w_t L_temp(t) ] / (T - t0)   (layer 1)
         + coarse_weight * (the same for every layer i = 2..N)
 
+Fireflies (``reference_floor = k > 0``, issue 12): with references of few samples (16 spp for
+the real-scene sets), a dark pixel's target sometimes holds a firefly r >> x, and Eq. 1's
+``(x - r)^2 / (x^2 + eps)`` is then up to ``r^2 / eps`` (single clips reached 250x the usual
+loss): the gradient pulls dark, sparsely lit regions bright, and a bright output is penalised
+only by a bounded ``(x - r)^2 / x^2``. With the floor the brightness in the denominator is
+``max(sg(x), sg(box_k(r)))``, the k x k box mean of the reference around the pixel: a firefly
+then weighs as much as its neighbourhood's light, not 1 / eps. It depends on the target, so it
+is slightly biased (towards the local mean, i.e. a little dark where a pixel is brighter than
+its neighbourhood), the price of a bounded variance.
+
 The spatial term covers every frame, the first one too (inference starts without history);
 the temporal term starts at frame ``t0 = temporal_start`` (default 2): frame 0 has no history
 and the pair (0, 1) compares against a history-less frame, a transient that every sequence
@@ -46,6 +56,7 @@ from dataclasses import dataclass, asdict
 from typing import Mapping, Sequence
 
 import torch
+import torch.nn.functional as F
 
 from ..pyramid import downsample_to_layer
 from ..warp import backward_warp
@@ -63,6 +74,8 @@ class LossConfig:
     temporal_start: int = 2        # first frame index of the temporal term (see module docstring)
     symmetric_steps: int = 0       # warm-up steps with the bounded denominator (module docstring);
                                    # 0: NetworkConfig.residual_input already starts near the input
+    reference_floor: int = 0       # k > 0: the denominator's brightness is max(sg(x), box_k(r)),
+                                   # the k x k mean of the reference (module docstring, "Fireflies")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -96,6 +109,16 @@ def relative_l2(x: torch.Tensor, r: torch.Tensor, scale: torch.Tensor | None = N
         return err.mean()
     weight = weight.float()
     return (err * weight).sum() / (weight.sum() * x.shape[1]).clamp_min(1.0)
+
+
+def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
+    """k x k box mean of (N, C, H, W) ``x`` at every pixel (stride 1, replicate-padded borders;
+    an even k reaches one pixel further right / down)."""
+    if k <= 1:
+        return x
+    lo = (k - 1) // 2
+    xp = F.pad(x, (lo, k - 1 - lo, lo, k - 1 - lo), mode="replicate")
+    return F.avg_pool2d(xp, k, stride=1)
 
 
 def layer_motion(motion: torch.Tensor, layer: int) -> torch.Tensor:
@@ -145,6 +168,9 @@ def clip_loss(records: Sequence[StepRecord], clip: Mapping[str, torch.Tensor], c
             r = downsample_to_layer(clip["reference"][:, t], layer)
             cur.append((xs[layer - 1], r))
             scale = 0.5 * (xs[layer - 1] + r) if symmetric else None
+            if config.reference_floor > 0:
+                scale = torch.maximum(xs[layer - 1] if scale is None else scale,
+                                      box_mean(r, config.reference_floor))
             spatial = spatial + w * relative_l2(xs[layer - 1], r, scale=scale, eps=config.eps) / t_count
             if prev is not None and t >= max(config.temporal_start, 1):
                 motion = layer_motion(clip["motion"][:, t], layer)
