@@ -35,6 +35,8 @@ WINNER=${WINNER:-kernel}
 INIT=${INIT:-$RUN/ab-$WINNER/checkpoint.pt}   # long: the weights it starts from
 LONG=${LONG:-$RUN/long}                       # long: its run folder
 THREADS=${THREADS:-2}
+EXTRA=${EXTRA:-}                              # long: more `fovden train` options, e.g. "--loss-reference-floor 4"
+# long: LR (default 1e-3), the peak learning rate
 export OMP_NUM_THREADS=$THREADS
 FOVDEN=.venv/bin/fovden
 mkdir -p "$RUN"
@@ -53,8 +55,8 @@ case "$STAGE" in
         echo "[$(date -Is)] long run from $INIT: $LONG"
         $FOVDEN train "${COMMON[@]}" --out "$LONG" --resume --init "$INIT" \
             --history-length --unmodulated-blank-albedo \
-            --steps "$LONG_STEPS" --frames 16 --val-frames 12 --lr 1e-3 --warmup 25 --val-every "$VAL_EVERY" \
-            --stop-patience "$PATIENCE" --stop-min-delta 0.005 --seed 13 --no-progress ;;
+            --steps "$LONG_STEPS" --frames 16 --val-frames 12 --lr "${LR:-1e-3}" --warmup 25 --val-every "$VAL_EVERY" \
+            --stop-patience "$PATIENCE" --stop-min-delta 0.005 --seed 13 --no-progress $EXTRA ;;
     *) echo "train_real.sh: unknown stage '$STAGE' (ab, long)" >&2; exit 2 ;;
 esac
 echo "[$(date -Is)] $STAGE done"
