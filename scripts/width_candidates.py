@@ -86,6 +86,11 @@ def _markdown(rows: list[dict], machine: dict, oidn: list[float]) -> str:
 
 def main(argv=None) -> int:
     from fovden.bench import BenchConfig, run_bench
+    from fovden.runtime import keep_freed_memory
+
+    keep_freed_memory()   # as the fovden CLI does for `fovden bench` (fovden.runtime): without it
+                          # every large per-frame tensor is page-faulted again, and full frames
+                          # measured 1590 ms instead of about 1050 ms here
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="folder for the per-candidate JSONs and the summary")
