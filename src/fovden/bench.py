@@ -34,7 +34,7 @@ import torch
 from . import kernels
 from .boxes import box_area
 from .errors import FovdenError
-from .foveation import layer_size
+from .foveation import Display, layer_size, parse_display
 from .infer import DenoiseResult, FoveatedDenoiser
 from .runtime import allocator_status
 from .synthetic import synthetic_frame
@@ -67,6 +67,7 @@ class BenchConfig:
             False times the PyTorch reference path.
         halo: context pixels around the finer layers' regions (None: the network's, exact).
         half_history: keep the temporal history in float16 (the denoiser's default).
+        display: the display the frames fill the width of; sets the layer radii (the paper's).
     """
 
     width: int = 1920
@@ -82,8 +83,10 @@ class BenchConfig:
     fused: bool = True
     halo: int | None = None
     half_history: bool = True
+    display: Display = field(default_factory=Display)
 
     def __post_init__(self) -> None:
+        self.display = parse_display(self.display)   # a Display or a --display spec string
         if self.width < 16 or self.height < 16:
             raise FovdenError(f"bench frame size {self.width}x{self.height} is too small; use at least 16x16")
         if self.frames < 1 or self.warmup < 0:
@@ -315,7 +318,7 @@ def make_denoiser(cfg: BenchConfig, device: torch.device, log: Callable[[str], N
 
     # sanitize=False: the frames are clean, as `fovden denoise` has them after reading (read_frame
     # sanitises), and the benchmark times what `fovden denoise` runs
-    opts = dict(device=device, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history, sanitize=False)
+    opts = dict(device=device, display=cfg.display, fused=cfg.fused, halo=cfg.halo, half_history=cfg.half_history, sanitize=False)
     if cfg.weights is not None:
         return FoveatedDenoiser(weights=cfg.weights, **opts), str(cfg.weights)
     path = default_weights_path()

@@ -106,6 +106,122 @@ class Display:
         return math.degrees(2.0 * math.atan((1.0 / self.px_per_cm) / self.distance_cm))
 
 
+#: Named displays for :func:`parse_display`. Only set-ups whose geometry is stated in a source.
+DISPLAY_PRESETS: dict[str, Display] = {
+    # Guenther et al. 2012's desktop display, as used by the paper (Milef & Kalantari 2021,
+    # Sec. 2.1): 51 cm wide, seen from 59 cm, 1920x1080.
+    "paper": Display(),
+}
+
+#: Distance (cm) of the flat virtual image an HMD spec is converted to. Any value gives the same
+#: layout: w* and the pixel radii depend only on the field of view and the pixel count.
+HMD_DISTANCE_CM = 100.0
+
+
+def parse_display(spec: "str | Display | None") -> Display:
+    """A :class:`Display` from a ``--display`` spec (or a ``Display``, returned as is; None: the default).
+
+    Forms:
+        * a preset name: ``paper`` (see :data:`DISPLAY_PRESETS`);
+        * ``WIDTH_CM,DISTANCE_CM[,WIDTH_PX[xHEIGHT_PX]]``: a flat screen ``WIDTH_CM`` wide seen from
+          ``DISTANCE_CM``; the resolution defaults to 1920x1080, a height to the width x 9/16;
+        * ``hmd:FOV_X_DEG,WIDTH_PX[xHEIGHT_PX]``: a head-mounted display's per-eye horizontal field
+          of view (degrees) and per-eye resolution, converted to the equivalent flat image at
+          :data:`HMD_DISTANCE_CM`: a flat virtual image at distance ``D`` filling the field of
+          view is ``2 D tan(FOV_X / 2)`` wide. Lens distortion is ignored (pixels are taken as
+          equally sized across that flat image): the radii are those of an undistorted flat image
+          of the same field of view and pixel count.
+
+    The MAR model (``w0``, ``m``) keeps Guenther et al. 2012's values. Raises
+    :class:`FovdenError` (one line) for a spec that does not parse or has non-positive values.
+    """
+    if spec is None:
+        return Display()
+    if isinstance(spec, Display):
+        return spec
+    text = str(spec).strip().lower()
+    if text in DISPLAY_PRESETS:
+        return DISPLAY_PRESETS[text]
+    if text.startswith("hmd:"):
+        return _parse_hmd(spec, text[4:])
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in (2, 3) or not all(parts):
+        raise FovdenError(_display_usage(spec, "expected a preset name, WIDTH_CM,DISTANCE_CM[,WIDTH_PX[xHEIGHT_PX]] "
+                                               "or hmd:FOV_X_DEG,WIDTH_PX[xHEIGHT_PX]"))
+    width_cm = _spec_number(spec, "WIDTH_CM", parts[0])
+    distance_cm = _spec_number(spec, "DISTANCE_CM", parts[1])
+    width_px, height_px = _spec_pixels(spec, parts[2]) if len(parts) == 3 else (Display.width_px, Display.height_px)
+    return Display(width_cm=width_cm, distance_cm=distance_cm, width_px=width_px, height_px=height_px)
+
+
+def _parse_hmd(spec, body: str) -> Display:
+    parts = [p.strip() for p in body.split(",")]
+    if len(parts) != 2 or not all(parts):
+        raise FovdenError(_display_usage(spec, "expected hmd:FOV_X_DEG,WIDTH_PX[xHEIGHT_PX], e.g. hmd:90,1440x1600"))
+    fov = _spec_number(spec, "FOV_X_DEG", parts[0])
+    if fov >= 180.0:
+        raise FovdenError(_display_usage(spec, f"FOV_X_DEG must be below 180 degrees, got {fov:g}"))
+    width_px, height_px = _spec_pixels(spec, parts[1])
+    width_cm = 2.0 * HMD_DISTANCE_CM * math.tan(math.radians(fov) / 2.0)   # flat image filling the FOV
+    return Display(width_cm=width_cm, distance_cm=HMD_DISTANCE_CM, width_px=width_px, height_px=height_px)
+
+
+def _display_usage(spec, why: str) -> str:
+    presets = ", ".join(DISPLAY_PRESETS)
+    return f"--display {spec!r}: {why} (presets: {presets})"
+
+
+def _spec_number(spec, name: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise FovdenError(_display_usage(spec, f"{name} must be a positive number, got {text!r}"))
+    return value
+
+
+def _spec_pixels(spec, text: str) -> tuple[int, int]:
+    """``WIDTH_PX`` or ``WIDTH_PXxHEIGHT_PX``; a missing height is the width x 9/16 (16:9)."""
+    parts = text.split("x")
+    if len(parts) > 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise FovdenError(_display_usage(spec, f"pixels must be WIDTH_PX or WIDTH_PXxHEIGHT_PX (positive "
+                                               f"integers), got {text!r}"))
+    width = int(parts[0])
+    height = int(parts[1]) if len(parts) == 2 else max(1, round(width * 9 / 16))
+    return width, height
+
+
+def display_layout(display: Display, frame_sizes=(), n_layers: int = N_LAYERS) -> dict:
+    """JSON-ready summary of a display and the layer radii it gives (what the commands print).
+
+    ``frame_sizes``: ``(width, height)`` pairs of the frames shown full-width on it; each gets its
+    radii in frame pixels (:func:`radii_frame_px`).
+    """
+    sizes = sorted({(int(w), int(h)) for w, h in frame_sizes})
+    return {
+        "width_cm": display.width_cm, "distance_cm": display.distance_cm,
+        "width_px": display.width_px, "height_px": display.height_px,
+        "w0_deg": display.w0_deg, "m": display.m, "w_star_deg": display.w_star,
+        "eccentricities_deg": eccentricities_deg(display, n_layers),
+        "radii_display_px": radii_display_px(display, n_layers),
+        "frames": [{"width": w, "height": h, "radii_frame_px": radii_frame_px(display, w, n_layers)}
+                   for w, h in sizes],
+    }
+
+
+def format_display_layout(summary: dict, name: str | None = None) -> str:
+    """One log line of a :func:`display_layout` summary (``name``: the spec it came from)."""
+    d = summary
+    radii = lambda rs: ", ".join(f"{r:.1f}" for r in rs)  # noqa: E731
+    text = (f"display{f' {name}' if name else ''}: {d['width_cm']:.4g} cm wide at {d['distance_cm']:.4g} cm, "
+            f"{d['width_px']}x{d['height_px']} px; w* = {d['w_star_deg']:.5f} deg; layer 1..{len(d['radii_display_px'])} "
+            f"radii {radii(d['radii_display_px'])} display px")
+    for f in d["frames"]:
+        text += f"; {radii(f['radii_frame_px'])} px at {f['width']}x{f['height']}"
+    return text
+
+
 def layer_scale(i: int) -> int:
     """Downsampling factor of layer i (1-based): ``s_i = 2^(i-1)`` (paper Sec. 2.1; s_3 = 4)."""
     if i < 1:

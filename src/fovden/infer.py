@@ -43,7 +43,7 @@ import torch.nn.functional as F
 
 from .errors import FovdenError
 from .boxes import Box, box_area, expand_box  # noqa: F401 (box_area re-exported)
-from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout
+from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout, parse_display
 from . import kernels
 from .model.channels import HISTORY_LENGTH_MAX
 from .model.features import (compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
@@ -420,7 +420,8 @@ class FoveatedDenoiser:
 
     Args:
         weights: checkpoint path, or None for the weights shipped with the package.
-        display: the :class:`~fovden.foveation.Display` the frames are shown on.
+        display: the :class:`~fovden.foveation.Display` the frames are shown on, or a spec string
+            of :func:`fovden.foveation.parse_display` ("paper", "51,30,1920x1080", "hmd:90,1440x1600").
         device: "cpu", "cuda" or a ``torch.device``.
         full: default mode; True runs every layer at full size (no foveation).
         band: smoothstep fade width in frame pixels (None: the foveation model's default).
@@ -477,7 +478,7 @@ class FoveatedDenoiser:
         if half and self.device.type != "cuda":
             raise FovdenError("half precision is only supported on CUDA (--device cuda)")
         self.half = half
-        self.display = display or Display()
+        self.display = parse_display(display)   # a Display, a --display spec string, or None (the default)
         self.full = full
         self.band = band
         self._state: torch.Tensor | None = None   # the history state (N, H, W, 8), see Backend

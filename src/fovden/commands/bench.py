@@ -11,6 +11,7 @@ def add_arguments(p) -> None:
     p.add_argument("--width", type=int, default=1920, help="frame width in pixels (default: 1920)")
     p.add_argument("--height", type=int, default=1080, help="frame height in pixels (default: 1080)")
     common.add_device(p)
+    common.add_display(p)
     p.add_argument("--frames", type=int, default=10, help="timed frames per mode; the median is reported "
                    "(default: 10)")
     p.add_argument("--warmup", type=int, default=2, help="untimed warm-up frames per mode (default: 2)")
@@ -29,17 +30,21 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from ..bench import BenchConfig, format_report, run_bench
+    from ..foveation import N_LAYERS
 
     device = common.resolve_device(args.device)
+    display = common.resolve_display(args.display)
     cfg = BenchConfig(width=args.width, height=args.height, device=device.type, frames=args.frames,
                       warmup=args.warmup, weights=args.weights, threads=args.threads, oidn=not args.no_oidn,
                       svgf=not args.no_svgf,
                       fused=not args.no_fused, halo=args.halo,
-                      half_history=not args.fp32_history)
+                      half_history=not args.fp32_history, display=display)
     quiet = args.json == "-"
+    layout = common.log_display(display, args.display, [(cfg.width, cfg.height)], N_LAYERS,
+                                log=(lambda *a: None) if quiet else print)
     result = run_bench(cfg, log=(lambda *a: None) if quiet else print)
     if not quiet:
         print()
         print(format_report(result))
-    common.write_json(args.json, result.to_dict())
+    common.write_json(args.json, {**result.to_dict(), "display_layout": layout})
     return 0

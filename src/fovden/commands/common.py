@@ -7,6 +7,9 @@ Conventions (issue #2):
   ``center`` is (W/2, H/2), ``corner`` is (0, 0).
 * ``--json [FILE]``: JSON to FILE, or to standard output when no FILE is given.
 * ``--device cpu|cuda``.
+* ``--display SPEC``: the display the frames fill the width of, which sets the foveation radii:
+  a preset (``paper``), ``WIDTH_CM,DISTANCE_CM[,WIDTH_PX[xHEIGHT_PX]]`` or
+  ``hmd:FOV_X_DEG,WIDTH_PX[xHEIGHT_PX]`` (:func:`fovden.foveation.parse_display`).
 """
 
 from __future__ import annotations
@@ -72,6 +75,34 @@ def add_device(parser: argparse.ArgumentParser) -> None:
     """Add ``--device cpu|cuda`` (default: cuda when available, else cpu)."""
     parser.add_argument("--device", choices=("cpu", "cuda"), default=None,
                         help="compute device (default: cuda if available, else cpu)")
+
+
+def add_display(parser: argparse.ArgumentParser) -> None:
+    """Add ``--display SPEC`` (default ``paper``); :func:`resolve_display` parses it."""
+    parser.add_argument(
+        "--display", default="paper", metavar="SPEC",
+        help="the display the frames fill the width of, which sets the layer radii: a preset (paper = 51 cm "
+        "wide at 59 cm, 1920x1080, Guenther et al. 2012), WIDTH_CM,DISTANCE_CM[,WIDTH_PX[xHEIGHT_PX]] "
+        "(default resolution 1920x1080, height 9/16 of the width) or hmd:FOV_X_DEG,WIDTH_PX[xHEIGHT_PX] "
+        "(per-eye horizontal field of view and resolution; lens distortion ignored) (default: paper)",
+    )
+
+
+def resolve_display(spec: str | None):
+    """The :class:`fovden.foveation.Display` of a ``--display`` value (one-line FovdenError if bad)."""
+    from ..foveation import parse_display
+
+    return parse_display(spec)
+
+
+def log_display(display, spec: str | None, frame_sizes, n_layers: int, log=print) -> dict:
+    """Print the display and the layer radii it gives (one line); return that summary for the JSON."""
+    from ..foveation import display_layout, format_display_layout
+
+    summary = display_layout(display, frame_sizes, n_layers)
+    summary["spec"] = spec
+    log(format_display_layout(summary, spec))
+    return summary
 
 
 def add_halo(parser: argparse.ArgumentParser) -> None:

@@ -18,6 +18,7 @@ def add_arguments(p) -> None:
     p.add_argument("--full", action="store_true", help="no foveation: every layer at full size")
     p.add_argument("--weights", metavar="FILE", help="checkpoint (default: the shipped weights)")
     common.add_device(p)
+    common.add_display(p)
     p.add_argument("--band", type=float, default=None, help="smoothstep fade width in frame pixels "
                    "(default: a quarter of each layer radius)")
     p.add_argument("--png", action="store_true", help="also write tone-mapped sRGB PNGs")
@@ -33,18 +34,19 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from ..denoise import denoise_sequence
     from ..infer import FoveatedDenoiser
+    from ..sequence import read_sequence_json
 
     device = common.resolve_device(args.device)
-    den = FoveatedDenoiser(weights=args.weights, device=device, full=args.full, band=args.band, half=args.half,
+    display = common.resolve_display(args.display)
+    info = read_sequence_json(args.seq_dir)
+    den = FoveatedDenoiser(weights=args.weights, display=display, device=device, full=args.full, band=args.band,
+                           half=args.half,
                            halo=args.halo, half_history=not args.fp32_history,
                            sanitize=False)   # denoise_sequence reads frames with read_frame: sanitised
-    gaze_xy = None
-    if args.gaze is not None:
-        from ..sequence import read_sequence_json
-
-        info = read_sequence_json(args.seq_dir)
-        gaze_xy = args.gaze.resolve(info.width, info.height)
+    gaze_xy = args.gaze.resolve(info.width, info.height) if args.gaze is not None else None
     quiet = args.json == "-"
+    layout = common.log_display(display, args.display, [(info.width, info.height)], den.model.n_scales,
+                                log=(lambda *a: None) if quiet else print)
     result = denoise_sequence(args.seq_dir, args.out, denoiser=den, gaze_xy=gaze_xy, gaze_file=args.gaze_file,
                               gaze_pass=args.gaze_pass,
                               png=args.png, video=args.video, video_overlay=not args.no_overlay,
@@ -57,5 +59,5 @@ def run(args) -> int:
         if result.sanitized_pixels:
             print(f"sanitised {result.sanitized_pixels} input pixels (non-finite or out-of-range values; "
                   "`fovden info` lists them per frame and layer)")
-    common.write_json(args.json, result.to_dict())
+    common.write_json(args.json, {**result.to_dict(), "display_layout": layout})
     return 0

@@ -18,6 +18,7 @@ def add_arguments(p) -> None:
                    "sequence; overrides each sequence's gaze.csv (default: gaze.csv, else the frame centre)")
     p.add_argument("--weights", metavar="FILE", help="checkpoint (default: the shipped weights)")
     common.add_device(p)
+    common.add_display(p)
     p.add_argument("--band", type=float, default=None, help="smoothstep fade width in frame pixels "
                    "(default: a quarter of each layer radius)")
     common.add_halo(p)
@@ -45,13 +46,18 @@ def _gazes(text: str) -> tuple[str, ...]:
 
 def run(args) -> int:
     from ..evaluate import EvalConfig, evaluate, to_json, write_gaze_csvs, write_report
+    from ..foveation import N_LAYERS
+    from ..sequence import read_sequence_json
 
     device = common.resolve_device(args.device)
+    display = common.resolve_display(args.display)
     quiet = args.json == "-"
+    sizes = [(i.width, i.height) for i in (read_sequence_json(s) for s in args.seq_dirs)]
+    layout = common.log_display(display, args.display, sizes, N_LAYERS, log=(lambda *a: None) if quiet else print)
     gaze = (lambda w, h: args.gaze.resolve(w, h)) if args.gaze is not None else None
     config = EvalConfig(frames=args.frames, fvvdp=not args.no_fvvdp, svgf=not args.no_svgf, gazes=args.gazes)
     results = evaluate(args.seq_dirs, weights=args.weights, device=device, gaze_xy=gaze,
-                       gaze_file=args.gaze_file, band=args.band, halo=args.halo,
+                       gaze_file=args.gaze_file, display=display, band=args.band, halo=args.halo,
                        half_history=not args.fp32_history, config=config, progress=not quiet,
                        log=(lambda *a: None) if quiet else print)
     if args.report:
@@ -62,7 +68,7 @@ def run(args) -> int:
         _print_summary(results)
         if args.report:
             print(f"report: {paths['report']}")
-    common.write_json(args.json, to_json(results))
+    common.write_json(args.json, {**to_json(results), "display_layout": layout})
     return 0
 
 

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from .. import foveation as fov
 from ..errors import FovdenError
 from ..foveation_plot import draw_layer_map
 from ..images import read_display_image, resize_image, write_png
-from .common import add_gaze, add_json, write_json
+from .common import add_display, add_gaze, add_json, resolve_display, write_json
 
 HELP = "report the foveation layout (w*, eccentricities, radii, core boxes) for a display and gaze"
 
@@ -20,13 +21,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame width in pixels (default: the background's, else the display's)")
     parser.add_argument("--height", type=int, default=None,
                         help="frame height in pixels (default: the background's, else the display's)")
-    g = parser.add_argument_group("display (Guenther et al. 2012 defaults)")
-    g.add_argument("--display-width-cm", type=float, default=d.width_cm, help=f"screen width, cm ({d.width_cm})")
-    g.add_argument("--distance-cm", type=float, default=d.distance_cm, help=f"viewing distance, cm ({d.distance_cm})")
-    g.add_argument("--display-width-px", type=int, default=d.width_px, help=f"display width, px ({d.width_px})")
-    g.add_argument("--display-height-px", type=int, default=d.height_px, help=f"display height, px ({d.height_px})")
-    g.add_argument("--w0", type=float, default=d.w0_deg, help="foveal MAR w0, degrees (1/48)")
-    g.add_argument("--m", type=float, default=d.m, help=f"MAR slope m ({d.m})")
+    g = parser.add_argument_group("display (Guenther et al. 2012 defaults; the flags below override --display's values)")
+    add_display(g)
+    g.add_argument("--display-width-cm", type=float, default=None, help=f"screen width, cm ({d.width_cm})")
+    g.add_argument("--distance-cm", type=float, default=None, help=f"viewing distance, cm ({d.distance_cm})")
+    g.add_argument("--display-width-px", type=int, default=None, help=f"display width, px ({d.width_px})")
+    g.add_argument("--display-height-px", type=int, default=None, help=f"display height, px ({d.height_px})")
+    g.add_argument("--w0", type=float, default=None, help="foveal MAR w0, degrees (1/48)")
+    g.add_argument("--m", type=float, default=None, help=f"MAR slope m ({d.m})")
     g.add_argument("--w-star", type=float, default=None,
                    help="display angular resolution w*, degrees (default: 2 pixels at the screen centre)")
     parser.add_argument("--band", type=float, default=None,
@@ -42,10 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    display = fov.Display(
-        width_cm=args.display_width_cm, distance_cm=args.distance_cm, width_px=args.display_width_px,
-        height_px=args.display_height_px, w0_deg=args.w0, m=args.m, w_star_deg=args.w_star,
-    )
+    flags = dict(width_cm=args.display_width_cm, distance_cm=args.distance_cm, width_px=args.display_width_px,
+                 height_px=args.display_height_px, w0_deg=args.w0, m=args.m, w_star_deg=args.w_star)
+    display = dataclasses.replace(resolve_display(args.display), **{k: v for k, v in flags.items() if v is not None})
     background = read_display_image(args.background) if args.background else None
     default_h, default_w = background.shape[:2] if background is not None else (display.height_px, display.width_px)
     width = args.width if args.width is not None else default_w

@@ -16,6 +16,7 @@ def add_arguments(p) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1, this machine only)")
     p.add_argument("--weights", metavar="FILE", help="checkpoint (default: the shipped weights)")
     common.add_device(p)
+    common.add_display(p)
     p.add_argument("--quality", type=int, default=85, metavar="Q", help="JPEG quality of the streamed frames, 1-95 (default 85)")
     p.add_argument("--record", metavar="FILE", help="write each session's gaze, one row pass,frame,x,y per frame "
                    "denoised (session n > 1: FILE's stem + '-n'); `fovden denoise --gaze-file FILE` replays a pass")
@@ -61,11 +62,14 @@ def run(args) -> int:
     if dump is not None and (dump.resolve() == seq.info.path.resolve() or seq.info.path.resolve() in dump.resolve().parents):
         raise FovdenError(f"--dump-frames {dump} is inside the input sequence; choose another folder")
     device = common.resolve_device(args.device)
+    display = common.resolve_display(args.display)
     sock = bind_socket(args.host, args.port)   # a port in use fails here, before the network loads
     try:
-        model = FoveatedDenoiser(weights=args.weights, device=device, sanitize=False).model
+        model = FoveatedDenoiser(weights=args.weights, display=display, device=device, sanitize=False).model
         oidn = OIDNCache(seq, args.cache_dir or default_cache_dir(), args.oidn_quality, device=str(device))
-        options = ViewerOptions(jpeg_quality=args.quality, record=record, dump_frames=dump, full=not args.no_full)
+        options = ViewerOptions(jpeg_quality=args.quality, record=record, dump_frames=dump, full=not args.no_full,
+                                display=display)
+        common.log_display(display, args.display, [(seq.width, seq.height)], model.n_scales)
         shared = Shared(seq, model, device, oidn, options, trace)
     except BaseException:
         sock.close()

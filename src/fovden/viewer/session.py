@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 
 from ..errors import FovdenError
-from ..foveation import FoveationLayout
+from ..foveation import Display, FoveationLayout
 from ..foveation_plot import LAYER_COLOURS
 from ..sequence import REQUIRED_LAYERS, Frame, Sequence, default_frame_name, write_rgb_exr
 from ..tonemap import to_srgb8
@@ -57,6 +57,7 @@ class ViewerOptions:
     dump_frames: Path | None = None   # float EXRs of every denoised frame, for tests / offline checks
     default_source: str = "auto"
     full: bool = True                 # run the full (non-foveated) denoiser too, every frame
+    display: Display = field(default_factory=Display)   # sets the foveated denoiser's layer radii
 
 
 class Shared:
@@ -151,8 +152,9 @@ class ViewerSession:
         self.shared, self.number = shared, number
         self.id = secrets.token_hex(8)
         dev = shared.device
-        self.foveated = FoveatedDenoiser(model=shared.model, device=dev, sanitize=False)
-        self.full = FoveatedDenoiser(model=shared.model, device=dev, full=True, sanitize=False) \
+        display = shared.options.display
+        self.foveated = FoveatedDenoiser(model=shared.model, display=display, device=dev, sanitize=False)
+        self.full = FoveatedDenoiser(model=shared.model, display=display, device=dev, full=True, sanitize=False) \
             if shared.options.full else None
         seq = shared.seq
         self.centre = (seq.width / 2.0, seq.height / 2.0)
