@@ -275,16 +275,20 @@ def _count_pixels(bad: torch.Tensor) -> int:
     return int(bad.reshape(-1, *bad.shape[-3:]).any(dim=-3).sum())
 
 
+def _replace(x: torch.Tensor, bad: torch.Tensor, value: float) -> tuple[torch.Tensor, int]:
+    """``x`` with ``value`` where ``bad``, and the number of (H, W) positions touched (``x`` kept)."""
+    if not bool(bad.any()):
+        return x, 0
+    return torch.where(bad, torch.full((), value, dtype=x.dtype), x), _count_pixels(bad)
+
+
 def sanitize_radiance(x: torch.Tensor) -> tuple[torch.Tensor, int]:
     """Replace non-finite and negative values of radiance ``x`` (``(..., C, H, W)``) by 0.
 
     Returns ``(clean, pixels)``: ``pixels`` counts the (H, W) positions where any channel was
     replaced (format doc, "Reading rules"). ``x`` is not modified.
     """
-    bad = ~torch.isfinite(x) | (x < 0)
-    if not bool(bad.any()):
-        return x, 0
-    return torch.where(bad, torch.zeros((), dtype=x.dtype), x), _count_pixels(bad)
+    return _replace(x, ~torch.isfinite(x) | (x < 0), 0.0)
 
 
 def sanitize_layer(layer: str, x: torch.Tensor) -> tuple[torch.Tensor, int]:
@@ -303,31 +307,21 @@ def sanitize_layer(layer: str, x: torch.Tensor) -> tuple[torch.Tensor, int]:
                         +-:data:`MOTION_LIMIT` (counted only when a value changes)
     ==================  ==========================================================================
     """
-    if layer in RADIANCE_LAYERS:
+    if layer in RADIANCE_LAYERS or layer == "albedo":
         return sanitize_radiance(x)
     finite = torch.isfinite(x)
-    if layer == "albedo":
-        bad = ~finite | (x < 0)
-        fill = torch.zeros((), dtype=x.dtype)
-    elif layer == "normal":
-        bad = (~finite).any(dim=-3, keepdim=True).expand_as(x)
-        fill = torch.zeros((), dtype=x.dtype)
-    elif layer == "depth":
-        bad = ~finite | (x < 0) | (x >= DEPTH_INFINITE)
-        fill = torch.zeros((), dtype=x.dtype)
-    elif layer == "motion":
-        bad = (~finite).any(dim=-3, keepdim=True).expand_as(x) | (x.abs() > MOTION_LIMIT)
-        fill = None
-    else:
+    if layer == "depth":
+        return _replace(x, ~finite | (x < 0) | (x >= DEPTH_INFINITE), 0.0)
+    if layer not in ("normal", "motion"):
         raise ValueError(f"unknown layer {layer!r}; known: {list(LAYERS)}")
+    pixel_bad = (~finite).any(dim=-3, keepdim=True).expand_as(x)   # any component non-finite
+    if layer == "normal":
+        return _replace(x, pixel_bad, 0.0)
+    bad = pixel_bad | (x.abs() > MOTION_LIMIT)
     if not bool(bad.any()):
         return x, 0
-    pixels = _count_pixels(bad)
-    if fill is None:   # motion: clamp, non-finite pixels off-screen
-        nonfinite = (~finite).any(dim=-3, keepdim=True).expand_as(x)
-        clean = torch.where(nonfinite, torch.full((), MOTION_LIMIT, dtype=x.dtype), x.clamp(-MOTION_LIMIT, MOTION_LIMIT))
-        return clean, pixels
-    return torch.where(bad, fill, x), pixels
+    clean = torch.where(pixel_bad, torch.full((), MOTION_LIMIT, dtype=x.dtype), x.clamp(-MOTION_LIMIT, MOTION_LIMIT))
+    return clean, _count_pixels(bad)
 
 
 @dataclass
