@@ -16,7 +16,7 @@ from fovden.errors import FovdenError, SequenceError
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model import channels as ch
 from fovden.train.data import Augmentation, SequenceClips, find_sequences
-from fovden.train.losses import LossConfig, box_mean, relative_l2, temporal_l2
+from fovden.train.losses import LossConfig, box_mean, leave_one_out_mean, reference_floor, relative_l2, temporal_l2
 from fovden.train.synthetic import write_synthetic_sequence
 from fovden.train.trainer import DistContext, TrainConfig, epoch_indices, train, train_step, validation_loss
 from fovden.train.unroll import FrameInputs, denoise_step, unroll
@@ -160,6 +160,28 @@ def test_box_mean_and_the_reference_floor_bound_a_firefly():
     assert plain.item() > 10 * floored.item()
     expected = ((20.0 - 0.05) ** 2 / ((0.05 + 19.95 / 64) ** 2 + 0.01)) / 64   # one pixel of 64, the box of 8x8
     assert floored.item() == pytest.approx(expected, rel=1e-4)
+
+
+def _floor_weighted_mean(ref: torch.Tensor, config: LossConfig) -> float:
+    """The constant output minimising Eq. 1 with the floor's weights held fixed (a dark output,
+    so the floor sets every weight): sum(w r) / sum(w), w = 1 / (floor^2 + eps)."""
+    w = 1.0 / (reference_floor(ref, config) ** 2 + config.eps)
+    return float((w * ref).sum() / w.sum())
+
+
+def test_leave_one_out_floor_is_unbiased_where_the_box_floor_pulls_dark():
+    """Sparse 16-spp-like references (0 or 10, mean 1): with the centre in the box a bright sample
+    raises its own denominator and the minimiser is dark; without it the minimiser is the mean."""
+    gen = torch.Generator().manual_seed(3)
+    ref = 10.0 * (torch.rand(1, 1, 512, 512, generator=gen) < 0.1).float()
+    mean = float(ref.mean())
+    box = _floor_weighted_mean(ref, LossConfig(reference_floor=4))
+    loo = _floor_weighted_mean(ref, LossConfig(reference_floor=4, floor_exclude_centre=True))
+    assert box < 0.5 * mean                      # the bias the leave-one-out floor removes (about 0.04x)
+    assert abs(loo / mean - 1.0) < 0.06          # unbiased up to Monte-Carlo error (+-3 % over seeds)
+    x = torch.arange(16.0).reshape(1, 1, 4, 4)
+    by_hand = (box_mean(x, 3) * 9 - x) / 8
+    assert torch.allclose(leave_one_out_mean(x, 3), by_hand)
 
 
 def test_temporal_loss_is_zero_for_motion_consistent_output_and_positive_for_flicker():

@@ -67,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss-reference-floor", type=int, default=d.loss.reference_floor, metavar="K",
                         help="K > 0: the relative loss's denominator is max(output, K x K mean of the reference), "
                              "so fireflies of few-sample references do not dominate (default 0: Eq. 1 as written)")
+    parser.add_argument("--loss-floor-exclude-centre", action="store_true",
+                        help="with --loss-reference-floor: leave the pixel itself out of the box mean, so the "
+                             "loss's weight does not depend on its own noisy target (unbiased; docs/method.md)")
     parser.add_argument("--freeze-scales", type=int, nargs="+", default=(), metavar="K",
                         help="keep these scales' UNets fixed (1 = finest), e.g. to fine-tune only the coarse layers")
     parser.add_argument("--init", metavar="WEIGHTS", default=None,
@@ -140,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,
         blank_albedo=args.unmodulated_blank_albedo, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
-                        reference_floor=args.loss_reference_floor),
+                        reference_floor=args.loss_reference_floor,
+                        floor_exclude_centre=args.loss_floor_exclude_centre),
     )
     result = train(config, resume=args.resume, progress=not args.no_progress)
     if int(os.environ.get("RANK", "0")) == 0:

@@ -34,8 +34,14 @@ loss): the gradient pulls dark, sparsely lit regions bright, and a bright output
 only by a bounded ``(x - r)^2 / x^2``. With the floor the brightness in the denominator is
 ``max(sg(x), sg(box_k(r)))``, the k x k box mean of the reference around the pixel: a firefly
 then weighs as much as its neighbourhood's light, not 1 / eps. It depends on the target, so it
-is slightly biased (towards the local mean, i.e. a little dark where a pixel is brighter than
-its neighbourhood), the price of a bounded variance.
+is biased: a pixel whose own sample is bright raises its own denominator and is weighed less,
+which pulls the output dark (kernel-real-v3, trained so, is 5-35 % too dark on val-real).
+
+Leave-one-out floor (``floor_exclude_centre``, issue 12): the box mean without the pixel itself,
+``(k^2 box_k(r) - r) / (k^2 - 1)``. Reference samples are independent from pixel to pixel, so
+this weight is independent of the pixel's own target ``r`` and Eq. 1's minimiser is again
+``E[r]`` (the Noise2Noise argument above: the weight may depend on anything but the target's
+noise); the firefly's neighbours still bound its weight.
 
 The spatial term covers every frame, the first one too (inference starts without history);
 the temporal term starts at frame ``t0 = temporal_start`` (default 2): frame 0 has no history
@@ -76,6 +82,8 @@ class LossConfig:
                                    # 0: NetworkConfig.residual_input already starts near the input
     reference_floor: int = 0       # k > 0: the denominator's brightness is max(sg(x), box_k(r)),
                                    # the k x k mean of the reference (module docstring, "Fireflies")
+    floor_exclude_centre: bool = False  # the floor's box mean leaves the pixel itself out (unbiased;
+                                        # module docstring, "Leave-one-out floor")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -119,6 +127,19 @@ def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
     lo = (k - 1) // 2
     xp = F.pad(x, (lo, k - 1 - lo, lo, k - 1 - lo), mode="replicate")
     return F.avg_pool2d(xp, k, stride=1)
+
+
+def leave_one_out_mean(x: torch.Tensor, k: int) -> torch.Tensor:
+    """The k x k box mean of (N, C, H, W) ``x`` without the pixel itself: ``(k^2 box - x) / (k^2 - 1)``
+    (clamped at 0 against float rounding; k >= 2)."""
+    n = k * k
+    return ((box_mean(x, k) * n - x) / (n - 1)).clamp_min(0.0)
+
+
+def reference_floor(r: torch.Tensor, config: "LossConfig") -> torch.Tensor:
+    """The denominator's floor brightness of module docstring "Fireflies": box or leave-one-out mean."""
+    k = config.reference_floor
+    return leave_one_out_mean(r, k) if config.floor_exclude_centre and k >= 2 else box_mean(r, k)
 
 
 def layer_motion(motion: torch.Tensor, layer: int) -> torch.Tensor:
@@ -170,7 +191,7 @@ def clip_loss(records: Sequence[StepRecord], clip: Mapping[str, torch.Tensor], c
             scale = 0.5 * (xs[layer - 1] + r) if symmetric else None
             if config.reference_floor > 0:
                 scale = torch.maximum(xs[layer - 1] if scale is None else scale,
-                                      box_mean(r, config.reference_floor))
+                                      reference_floor(r, config))
             spatial = spatial + w * relative_l2(xs[layer - 1], r, scale=scale, eps=config.eps) / t_count
             if prev is not None and t >= max(config.temporal_start, 1):
                 motion = layer_motion(clip["motion"][:, t], layer)
