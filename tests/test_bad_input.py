@@ -14,7 +14,7 @@ import torch
 from fovden import kernels
 from fovden.cli import main
 from fovden.errors import FovdenError, SequenceError
-from fovden.infer import FoveatedDenoiser
+from fovden.infer import FoveatedDenoiser, drop_non_finite
 from fovden.model import MultiScaleDenoiser
 from fovden.sequence import (DEPTH_INFINITE, MOTION_LIMIT, open_sequence, read_exr, sanitize_layer, write_exr,
                              write_gaze_csv)
@@ -85,8 +85,8 @@ def _poison(frame, layer, value):
     return f
 
 
-def _run(model, frames, fused, full):
-    den = FoveatedDenoiser(model=model, fused=fused, full=full)
+def _run(model, frames, fused, full, sanitize=True):
+    den = FoveatedDenoiser(model=model, fused=fused, full=full, sanitize=sanitize)
     return [den(f, gaze=(40.0, 20.0)).radiance for f in frames]
 
 
@@ -98,19 +98,51 @@ def kernel_model():
 
 @pytest.mark.parametrize("layer", LAYER_NAMES)
 @pytest.mark.parametrize("value", [NAN, INF], ids=["nan", "inf"])
-def test_a_bad_frame_leaves_every_frame_finite_and_both_paths_equal(kernel_model, layer, value):
+@pytest.mark.parametrize("sanitize", [True, False], ids=["sanitized", "raw"])
+def test_a_bad_frame_leaves_every_frame_finite_and_both_paths_equal(kernel_model, layer, value, sanitize):
     """Frame 1 has a 20x30 block of NaN / Inf in one buffer, frames 2-4 are clean: every output
-    is finite, in full and foveated mode, and the fused and PyTorch paths agree."""
+    is finite, in full and foveated mode, and the fused and PyTorch paths agree. ``raw``: the
+    inputs are not sanitised (``sanitize=False``), so the bad values reach the network, and the
+    finite-history rule (``fovden.infer.drop_non_finite``) alone keeps them out of later frames."""
     frames = _frames()
     frames[1] = _poison(frames[1], layer, value)
     for full in (True, False):
-        ref = _run(kernel_model, frames, fused=False, full=full)
+        ref = _run(kernel_model, frames, fused=False, full=full, sanitize=sanitize)
         assert all(bool(torch.isfinite(o).all()) for o in ref), f"{layer}={value}, full={full}: non-finite output"
         if kernels.load() is None:
             continue
-        fused = _run(kernel_model, frames, fused=True, full=full)
+        fused = _run(kernel_model, frames, fused=True, full=full, sanitize=sanitize)
         for t, (a, b) in enumerate(zip(ref, fused)):
             assert torch.allclose(a, b, rtol=1e-3, atol=1e-4), f"{layer}={value}, full={full}: frame {t} differs"
+
+
+def test_drop_non_finite_selects_whole_pixels_to_zero():
+    """By hand: a pixel with one NaN / Inf among radiance, depth, normal becomes all zeros (its
+    history length too); finite pixels are untouched, however large."""
+    planar = torch.arange(1.0, 1.0 + 8 * 6).reshape(1, 8, 2, 3)
+    planar[0, 1, 0, 0] = NAN          # radiance G
+    planar[0, 3, 1, 2] = INF          # depth
+    planar[0, 6, 0, 1] = -INF         # normal Z
+    planar[0, 0, 1, 0] = 1e30         # finite: kept
+    expected = planar.clone()
+    for y, x in ((0, 0), (1, 2), (0, 1)):
+        expected[0, :, y, x] = 0.0
+    assert torch.equal(drop_non_finite(planar), expected)
+
+
+def test_history_from_a_nan_output_is_rejected_next_frame(kernel_model):
+    """Raw NaN colour in frame 1: the dropped pixels' history is 'no surface', so frame 2 takes
+    no history there (validity 0) and carries no length; elsewhere the history is kept."""
+    frames = _frames()
+    frames[1] = _poison(frames[1], "color", NAN)
+    den = FoveatedDenoiser(model=kernel_model, fused=False, full=True, sanitize=False)
+    den(frames[0])
+    den(frames[1])
+    state = den.history_state()
+    assert bool(torch.isfinite(state).all())
+    dropped = (state[0, 3] == 0) & (state[0, 4:7].abs().sum(0) == 0)
+    assert int(dropped.sum()) > 0 and bool(dropped[10:30, 20:50].all())
+    assert bool((state[0, 3][~dropped] > 0).all())
 
 
 def test_a_bad_frame_does_not_change_later_frames_outside_its_reach(kernel_model):

@@ -200,6 +200,23 @@ class FrameFeatures:
     length: torch.Tensor | None
 
 
+def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
+    """The finite-history rule, in place on the planar (N, 8, H, W) ``[radiance, depth / scale,
+    normal, n]`` of a new history state (both backends; the fused one in ``composite_finish``).
+
+    A pixel with any non-finite value among its first 7 channels (a NaN / Inf that reached the
+    network, e.g. through ``FoveatedDenoiser(sanitize=False)``) is **selected** to all zeros, not
+    multiplied (``0 * NaN`` is NaN): radiance 0 in the output, and in the history an escaped,
+    normal-less pixel of length 0, which the next frame's depth / normal test rejects as a
+    disocclusion. So a bad frame never reaches a later frame through the history, neither as a
+    UNet feature nor in the temporal blend.
+    """
+    bad = ~torch.isfinite(planar[:, 0:7]).all(dim=1, keepdim=True)
+    if bool(bad.any()):
+        planar.masked_fill_(bad, 0.0)
+    return planar
+
+
 class Backend:
     """The per-frame stages of :class:`FoveatedDenoiser`, on one kind of ops.
 
@@ -324,6 +341,7 @@ class TorchBackend(Backend):
             planar[:, 7:8] = 0.0
         else:
             planar[:, 7:8] = feats.length
+        drop_non_finite(planar)
         state = d.new_empty(n, h, w, 8, dtype=state_dtype)
         state.permute(0, 3, 1, 2).copy_(planar.clamp_max(HALF_MAX) if state_dtype == torch.float16 else planar)
         return planar[:, 0:3], state

@@ -32,6 +32,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <type_traits>
 #include <vector>
 
@@ -263,8 +264,8 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
     r.inb[x] = ((std::fabs(gx) <= 1.f) & (std::fabs(gy) <= 1.f)) ? 1.f : 0.f;
     float ix = (gx + 1.f) * half_w - 0.5f;
     float iy = (gy + 1.f) * half_h - 0.5f;
-    ix = vmin(max_x, vmax(ix, 0.f));
-    iy = vmin(max_y, vmax(iy, 0.f));
+    ix = vmin(max_x, vmax(0.f, ix));   // operand order: a NaN coordinate becomes 0, as in grid_sample
+    iy = vmin(max_y, vmax(0.f, iy));
     // floor of ix, iy in [0, 2^22) without float -> int conversion (see expm1_): round to an
     // integer in the low mantissa bits, step back one where that rounded up
     const float rx = ix + 12582912.f, ry = iy + 12582912.f;
@@ -778,6 +779,43 @@ Layer make_layer(const torch::Tensor& t, const std::vector<int64_t>& box, int64_
   return L;
 }
 
+// The finite-history rule (fovden.infer.drop_non_finite): true when one row's radiance planes
+// v (3, W), depth / scale dq (W) and normal planes nr[0..2] are all finite (NaN compares false).
+inline bool row_finite(const float* v, const float* dq, const float* const nr[4], int64_t W) {
+  int bad = 0;
+  constexpr float big = std::numeric_limits<float>::max();
+  #pragma omp simd reduction(+:bad)
+  for (int64_t x = 0; x < W; ++x) {
+    const bool ok = (std::fabs(v[x]) <= big) & (std::fabs(v[W + x]) <= big) & (std::fabs(v[2 * W + x]) <= big)
+                    & (std::fabs(dq[x]) <= big) & (std::fabs(nr[0][x]) <= big) & (std::fabs(nr[1][x]) <= big)
+                    & (std::fabs(nr[2][x]) <= big);
+    bad += ok ? 0 : 1;
+  }
+  return bad == 0;
+}
+
+// ... and where a row is not: every value of a non-finite pixel is selected to 0 (not multiplied:
+// 0 * NaN is NaN), radiance and depth in place, normal and length in copies (the inputs are never
+// written; nr then points into fix). An escaped, normal-less pixel of length 0: the next frame
+// rejects its history. Rare (sanitised inputs never get here), so scalar code.
+inline void drop_non_finite(float* v, float* dq, const float* nr[4], int64_t W, std::vector<float>& fix) {
+  fix.resize(4 * static_cast<size_t>(W));
+  for (int c = 0; c < 4; ++c) {
+    float* f = fix.data() + c * W;
+    if (nr[c]) std::copy(nr[c], nr[c] + W, f);
+    else std::fill(f, f + W, 0.f);
+    nr[c] = f;
+  }
+  for (int64_t x = 0; x < W; ++x) {
+    bool ok = std::isfinite(dq[x]);
+    for (int c = 0; c < 3; ++c) ok = ok && std::isfinite(v[c * W + x]) && std::isfinite(nr[c][x]);
+    if (ok) continue;
+    for (int c = 0; c < 3; ++c) v[c * W + x] = 0.f;
+    dq[x] = 0.f;
+    for (int c = 0; c < 4; ++c) fix[c * W + x] = 0.f;
+  }
+}
+
 }  // namespace
 
 // Composite the layers coarse to fine in log-illumination, invert the compression, re-modulate,
@@ -838,6 +876,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination, then radiance, of one row
     std::vector<float> tmp(3 * static_cast<size_t>(widest) + 8);   // + 8: upsample_cols' block loads
     std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W)), dq(static_cast<size_t>(W));
+    std::vector<float> fix;   // drop_non_finite's normal / length rows, sized on first use
     for (int64_t y = begin; y < end; ++y) {
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
       for (int c = 0; c < 3; ++c) upsample_cols(bcols, tmp.data() + c * B.w, v.data() + c * W);
@@ -871,9 +910,10 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       // the radiance planes and the next frame's history, pixel-interleaved
       #pragma omp simd
       for (int64_t x = 0; x < W; ++x) dq[x] = dr[x] * inv_depth_scale;   // the state keeps depth / scale
+      const float* nr[4] = {nrm + row, nrm + plane + row, nrm + 2 * plane + row, len ? len + row : nullptr};
+      if (!row_finite(v.data(), dq.data(), nr, W)) drop_non_finite(v.data(), dq.data(), nr, W, fix);
       const float* const planes[kState] = {v.data(), v.data() + W, v.data() + 2 * W, dq.data(),
-                                           nrm + row, nrm + plane + row, nrm + 2 * plane + row,
-                                           len ? len + row : nullptr};
+                                           nr[0], nr[1], nr[2], nr[3]};
       float* const outs[3] = {out + row, out + plane + row, out + 2 * plane + row};
       if (half_state) write_outputs(planes, outs, W, static_cast<at::Half*>(st) + row * kState);
       else write_outputs(planes, outs, W, static_cast<float*>(st) + row * kState);
