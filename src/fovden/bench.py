@@ -68,6 +68,12 @@ class BenchConfig:
         halo: context pixels around the finer layers' regions (None: the network's, exact).
         half_history: keep the temporal history in float16 (the denoiser's default).
         display: the display the frames fill the width of; sets the layer radii (the paper's).
+        runtimes: what runs the UNets (:data:`fovden.runtimes.RUNTIMES`); the first is the one
+            the targets are judged on, each further one adds its own full and foveated modes
+            (``full@onnxruntime``, ...), interleaved frame by frame with the first's.
+        moving_gaze: also time a foveated mode whose gaze follows the ``moving`` path of
+            ``fovden eval`` (:func:`fovden.evaluate.moving_gaze_path`, 30 fps), so the crop
+            shapes change every frame (what re-planning costs each runtime).
     """
 
     width: int = 1920
@@ -84,9 +90,17 @@ class BenchConfig:
     halo: int | None = None
     half_history: bool = True
     display: Display = field(default_factory=Display)
+    runtimes: tuple[str, ...] = ("torch",)
+    moving_gaze: bool = False
 
     def __post_init__(self) -> None:
+        from .runtimes import RUNTIMES
+
         self.display = parse_display(self.display)   # a Display or a --display spec string
+        self.runtimes = tuple(self.runtimes) or ("torch",)
+        bad = [r for r in self.runtimes if r not in RUNTIMES]
+        if bad or len(set(self.runtimes)) != len(self.runtimes):
+            raise FovdenError(f"--backend {','.join(self.runtimes)}: each of {', '.join(RUNTIMES)} at most once")
         if self.width < 16 or self.height < 16:
             raise FovdenError(f"bench frame size {self.width}x{self.height} is too small; use at least 16x16")
         if self.frames < 1 or self.warmup < 0:
@@ -245,26 +259,31 @@ def _time_interleaved(steps: dict[str, Callable[[dict[str, torch.Tensor]], Any]]
     return times
 
 
-def _fovden_modes(plan: list[tuple[str, tuple[float, float] | None, bool]], den: FoveatedDenoiser,
+Gaze = "tuple[float, float] | list[tuple[float, float]] | None"
+
+
+def _fovden_modes(plan: list[tuple[str, Gaze, bool, str]], den: FoveatedDenoiser,
                   cfg: BenchConfig, device: torch.device) -> dict[str, ModeResult]:
-    """Time the fovden denoiser in every mode of ``plan`` (name, gaze, full), interleaved.
+    """Time the fovden denoiser in every mode of ``plan`` (name, gaze, full, runtime), interleaved.
 
     Each mode has its own :class:`FoveatedDenoiser` (sharing ``den``'s network) so each keeps
-    its own history; only the stats of each output are kept, not the tensors.
+    its own history; only the stats of each output are kept, not the tensors. A gaze that is a
+    list is per frame (warm-up frames included).
     """
     _reset_peak(device)
     # every layer's whole pixel count, including layers a foveated frame skips entirely
     whole = sum(math.prod(layer_size(cfg.width, cfg.height, i)) for i in range(1, den.model.n_scales + 1))
     stats: dict[str, list[tuple[dict[str, float], int, int, float | None]]] = {}
     steps = {}
-    for name, gaze, full in plan:
+    for name, gaze, full, runtime in plan:
         d = FoveatedDenoiser(model=den.model, display=den.display, device=den.device, full=full,
                              band=den.band, channels_last=den.channels_last, fused=den.fused, halo=den.halo,
-                             half_history=den.half_history, sanitize=den.sanitize)
+                             half_history=den.half_history, sanitize=den.sanitize, runtime=runtime)
         stats[name] = []
 
         def step(frame, d=d, gaze=gaze, rows=stats[name]):
-            res: DenoiseResult = d(frame, gaze=gaze)
+            g = gaze[len(rows)] if isinstance(gaze, list) else gaze
+            res: DenoiseResult = d(frame, gaze=g)
             computed = sum(box_area(lr.computed) for lr in res.layers.values())
             bound = res.layout.speedup_bound() if res.layout is not None else None
             rows.append((dict(res.timings_ms), whole, computed, bound))
@@ -272,7 +291,7 @@ def _fovden_modes(plan: list[tuple[str, tuple[float, float] | None, bool]], den:
         steps[name] = step
     times = _time_interleaved(steps, cfg, device)
     out = {}
-    for name, gaze, _ in plan:
+    for name, gaze, _, _ in plan:
         st = stats[name][cfg.warmup:]
         stages = {}
         for s in STAGES:
@@ -284,7 +303,8 @@ def _fovden_modes(plan: list[tuple[str, tuple[float, float] | None, bool]], den:
         tm = times[name]
         out[name] = ModeResult(name, statistics.median(tm), min(tm), max(tm), len(tm), stages,
                                whole_px=st[-1][1], computed_px=st[-1][2], core_bound=st[-1][3],
-                               peak_mem_mb=_peak_mem_mb(device), gaze=gaze)
+                               peak_mem_mb=_peak_mem_mb(device),
+                               gaze=None if isinstance(gaze, list) else gaze)
     return out
 
 
@@ -405,6 +425,33 @@ def run_bench(cfg: BenchConfig, log: Callable[[str], None] = print) -> BenchResu
         torch.set_num_threads(threads_before)
 
 
+def bench_plan(cfg: BenchConfig) -> list[tuple[str, Gaze, bool, str]]:
+    """The fovden modes to time, ``(name, gaze, full, runtime)``: full, foveated at the centre and
+    the corner (and along the moving path with ``moving_gaze``) for each runtime; the first
+    runtime's modes have the plain names the targets use, later ones ``name@runtime``."""
+    from .evaluate import moving_gaze_path
+
+    w, h = cfg.width, cfg.height
+    base = [("full", None, True), ("foveated-centre", (w / 2.0, h / 2.0), False),
+            ("foveated-corner", (0.0, 0.0), False)]
+    if cfg.moving_gaze:
+        base.append(("foveated-moving", moving_gaze_path(w, h, cfg.warmup + cfg.frames, 30.0), False))
+    return [(name if k == 0 else f"{name}@{rt}", gaze, full, rt)
+            for k, rt in enumerate(cfg.runtimes) for name, gaze, full in base]
+
+
+def _runtime_versions(runtimes: tuple[str, ...]) -> dict[str, str]:
+    """Each runtime's library version (what the timings were measured with)."""
+    out = {}
+    for rt in runtimes:
+        module = {"torch": "torch", "onnxruntime": "onnxruntime"}.get(rt, "openvino")
+        try:
+            out[rt] = __import__(module).__version__.split("-")[0]
+        except ImportError:
+            out[rt] = "not installed"
+    return out
+
+
 def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None]) -> BenchResult:
     machine = machine_info(device)            # load average before the run
     den, weights = make_denoiser(cfg, device, log)
@@ -418,10 +465,9 @@ def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None
         log(f"note: fused kernels {kernels.status()}; timing the PyTorch reference path")
     machine["halo"] = den.halo
     machine["history"] = str(den.history_dtype).removeprefix("torch.")
-    w, h = cfg.width, cfg.height
-    plan = [("full", None, True), ("foveated-centre", (w / 2.0, h / 2.0), False),
-            ("foveated-corner", (0.0, 0.0), False)]
-    log(f"timing {', '.join(p[0] for p in plan)} at {w}x{h}, interleaved frame by frame "
+    machine["runtimes"] = _runtime_versions(cfg.runtimes)
+    plan = bench_plan(cfg)
+    log(f"timing {', '.join(p[0] for p in plan)} at {cfg.width}x{cfg.height}, interleaved frame by frame "
         f"({cfg.warmup} warm-up + {cfg.frames} frames each)")
     modes: dict[str, ModeResult] = _fovden_modes(plan, den, cfg, device)
     for name in modes:
@@ -443,6 +489,28 @@ def _run_modes(cfg: BenchConfig, device: torch.device, log: Callable[[str], None
 
 def _load(avg: list[float] | None) -> str:
     return "n/a" if avg is None else "/".join(f"{v:.2f}" for v in avg)
+
+
+def _runtime_table(res: BenchResult) -> list[str]:
+    """With several ``--backend`` runtimes: each mode's median ms per runtime and its ratio to the first's."""
+    runtimes = res.config.runtimes
+    if len(runtimes) < 2:
+        return []
+    first = runtimes[0]
+    names = [n for n in res.modes if n.startswith(("full", "foveated")) and "@" not in n]
+    versions = res.machine.get("runtimes", {})
+    lines = ["", "UNet runtimes (`--backend`), median ms per frame, and the ratio to "
+             f"{first} (the rest of the frame is the same code for all):", "",
+             "| mode | " + " | ".join(f"{r} {versions.get(r, '')}".strip() for r in runtimes) + " |",
+             "|---|" + "---:|" * len(runtimes)]
+    for n in names:
+        base = res.modes[n].median_ms
+        cells = []
+        for k, r in enumerate(runtimes):
+            m = res.modes.get(n if k == 0 else f"{n}@{r}")
+            cells.append("-" if m is None else f"{m.median_ms:.1f} ({base / m.median_ms:.2f}x)" if k else f"{base:.1f}")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def format_report(res: BenchResult) -> str:
@@ -480,6 +548,7 @@ def format_report(res: BenchResult) -> str:
             cells = [f"{r.stages_ms[c]:.1f} ({100 * r.stages_ms[c] / tot:.0f}%)" if c in r.stages_ms else "-"
                      for c in cols]
             lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {tot:.1f} |")
+    lines += _runtime_table(res)
     if res.targets:
         lines += ["", "| target (issue #6) | measured | goal | result |", "|---|---:|---|---|"]
         for t in res.targets:

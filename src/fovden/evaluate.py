@@ -516,15 +516,16 @@ def _fvvdp(frames: Seq[torch.Tensor], refs: Seq[torch.Tensor], fps: float, gaze:
 
 def make_denoisers(weights: str | Path | None, device: str | torch.device = "cpu",
                    display: Display | None = None, band: float | None = None, halo: int | None = None,
-                   half_history: bool = True):
-    """``(full, foveated)`` :class:`~fovden.infer.FoveatedDenoiser` pair sharing one network."""
+                   half_history: bool = True, runtime: str = "torch"):
+    """``(full, foveated)`` :class:`~fovden.infer.FoveatedDenoiser` pair sharing one network
+    (``runtime``: what runs the UNets, :mod:`fovden.runtimes`)."""
     from .infer import FoveatedDenoiser
 
     # sanitize=False: eval reads its frames with Sequence.read_frame, which sanitises them
     full = FoveatedDenoiser(weights=weights, display=display, device=device, full=True, band=band,
-                            half_history=half_history, sanitize=False)
+                            half_history=half_history, sanitize=False, runtime=runtime)
     fov = FoveatedDenoiser(model=full.model, display=display, device=device, full=False, band=band, halo=halo,
-                           half_history=half_history, sanitize=False)
+                           half_history=half_history, sanitize=False, runtime=runtime)
     return full, fov
 
 
@@ -535,14 +536,16 @@ def make_gaze_denoisers(full, names: Iterable[str], display: Display | None = No
     from .infer import FoveatedDenoiser
 
     return {g: FoveatedDenoiser(model=full.model, display=display, device=full.device, full=False, band=band,
-                                halo=halo, half_history=half_history, sanitize=False) for g in names}
+                                halo=halo, half_history=half_history, sanitize=False, runtime=full.runtime)
+            for g in names}
 
 
 def evaluate(seq_paths: Seq[str | Path], *, weights: str | Path | None = None,
              device: str | torch.device = "cpu", gaze_xy: XY | Callable[[int, int], XY] | None = None,
              gaze_file: str | Path | None = None, display: Display | None = None, band: float | None = None,
              halo: int | None = None, half_history: bool = True, config: EvalConfig = EvalConfig(), denoisers=None,
-             gaze_denoisers: Mapping[str, FrameDenoiser] | None = None, progress: bool = True, log=print) -> dict:
+             gaze_denoisers: Mapping[str, FrameDenoiser] | None = None, progress: bool = True, log=print,
+             runtime: str = "torch") -> dict:
     """Evaluate several sequences and summarise them (see :func:`evaluate_sequence`).
 
     ``denoisers``: a ``(full, foveated)`` pair to use instead of loading ``weights``;
@@ -559,7 +562,8 @@ def evaluate(seq_paths: Seq[str | Path], *, weights: str | Path | None = None,
     from .baselines.svgf import SVGFDenoiser
 
     display = display or Display()
-    full, fov = denoisers if denoisers is not None else make_denoisers(weights, device, display, band, halo, half_history)
+    full, fov = denoisers if denoisers is not None else make_denoisers(weights, device, display, band, halo, half_history,
+                                                                                   runtime)
     if gaze_denoisers is None and config.gazes:
         if denoisers is not None:
             raise ValueError("evaluate: with denoisers and config.gazes, pass gaze_denoisers too")
@@ -579,7 +583,8 @@ def evaluate(seq_paths: Seq[str | Path], *, weights: str | Path | None = None,
                     "ratio_max": RATIO_TARGET, "holds": not misses, "misses": misses}
     return {
         "weights": str(weights) if weights is not None else "shipped (fovden/weights/default.pt)",
-        "device": str(device), "display": asdict(display), "config": asdict(config),
+        "device": str(device), "backend": getattr(full, "runtime", "torch"), "display": asdict(display),
+        "config": asdict(config),
         "halo": getattr(fov, "halo", None), "fused_kernels": getattr(fov, "fused", None),
         "history": str(getattr(fov, "history_dtype", torch.float32)).removeprefix("torch."),
         "sequences": results, "mean": mean, "target": layer_target,

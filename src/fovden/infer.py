@@ -50,6 +50,7 @@ from .model.features import (compress, demodulate, demodulation_factor, unmodula
                              to_radiance)
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
+from .runtimes import make_runtime
 from .sequence import LAYERS, sanitize_layer
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject, reproject_history_length
 
@@ -247,8 +248,11 @@ class Backend:
     #: run_scale's ``fused`` flag: the kernel-prediction combine in the fused kernels
     fused_combine = False
 
-    def __init__(self, model: MultiScaleDenoiser, channels_last: bool, autocast: str | None = None):
+    def __init__(self, model: MultiScaleDenoiser, channels_last: bool, autocast: str | None = None,
+                 unets=None):
         self.model, self.channels_last, self.autocast = model, channels_last, autocast
+        #: what runs the UNets (:mod:`fovden.runtimes`), None: the model's own PyTorch UNets
+        self.unets = unets
 
     def accepts(self, f: dict[str, torch.Tensor]) -> bool:
         """Whether this backend can run the frame ``f`` (:meth:`FoveatedDenoiser._frame_to_device`'s)."""
@@ -278,7 +282,7 @@ class Backend:
             with torch.autocast(self.autocast, dtype=torch.float16):
                 out = self.model.run_scale(scale, x, coarse)
             return out.result.float()
-        return self.model.run_scale(scale, x, coarse, fused=self.fused_combine).result
+        return self.model.run_scale(scale, x, coarse, fused=self.fused_combine, unets=self.unets).result
 
     def finish(self, layers: dict[int, LayerResult], layout: FoveationLayout | None, f: dict[str, torch.Tensor],
                feats: FrameFeatures, state_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
@@ -376,8 +380,8 @@ class FusedBackend(Backend):
 
     fused_combine = True
 
-    def __init__(self, module, model: MultiScaleDenoiser, channels_last: bool):
-        super().__init__(model, channels_last)
+    def __init__(self, module, model: MultiScaleDenoiser, channels_last: bool, unets=None):
+        super().__init__(model, channels_last, unets=unets)
         #: the compiled extension (:func:`fovden.kernels.load`)
         self.kernels = module
 
@@ -461,6 +465,10 @@ class FoveatedDenoiser:
             depth is stored relative to that frame's mean depth (:data:`HALF_MAX`); n is a small
             integer, exact in float16.
             Both paths round the same way. False keeps float32, the training path's precision.
+        runtime: what runs the UNets (:mod:`fovden.runtimes`): ``"torch"`` (default),
+            ``"onnxruntime"``, ``"openvino"`` (float32) or ``"openvino-bf16"``; the rest of the
+            frame stays on the fused kernels / PyTorch ops either way. CPU only for the ONNX
+            runtimes (their graphs are exported once per network and cached).
         sanitize: replace the values of a frame's buffers that cannot be valid (non-finite
             anything, negative radiance / albedo / depth, motion beyond
             :data:`fovden.sequence.MOTION_LIMIT`) as :func:`fovden.sequence.sanitize_layer`
@@ -481,7 +489,7 @@ class FoveatedDenoiser:
                  device: str | torch.device = "cpu", full: bool = False, band: float | None = None,
                  channels_last: bool = True, half: bool = False, model: MultiScaleDenoiser | None = None,
                  fused: bool = True, halo: int | None = None, half_history: bool = True,
-                 sanitize: bool = True):
+                 sanitize: bool = True, runtime: str = "torch"):
         self.device = torch.device(device)
         self.sanitize = bool(sanitize)
         if model is None:
@@ -502,7 +510,12 @@ class FoveatedDenoiser:
         self._state: torch.Tensor | None = None   # the history state (N, H, W, 8), see Backend
         self._state_scale = 1.0                   # the depth scale the state's depth is divided by
         self.half_history = bool(half_history)
-        self._torch = TorchBackend(self.model, channels_last, "cuda" if half else None)
+        if runtime != "torch" and half:
+            raise FovdenError(f"--half runs the PyTorch UNets under autocast; it does not apply to --backend {runtime}")
+        #: the UNet runtime's name (:data:`fovden.runtimes.RUNTIMES`)
+        self.runtime = runtime
+        self._unets = None if runtime == "torch" else make_runtime(runtime, self.model, self.device)
+        self._torch = TorchBackend(self.model, channels_last, "cuda" if half else None, unets=self._unets)
         self._fused_backend: FusedBackend | None = None
         self._fused = kernels.load() if fused and self.device.type == "cpu" else None
         if halo is not None and halo < 0:
@@ -607,7 +620,8 @@ class FoveatedDenoiser:
 
     @_fused.setter
     def _fused(self, module) -> None:
-        self._fused_backend = None if module is None else FusedBackend(module, self.model, self.channels_last)
+        self._fused_backend = None if module is None else FusedBackend(module, self.model, self.channels_last,
+                                                                              unets=self._unets)
 
     # ----------------------------------------------------------------------------- internals
     def _clock(self) -> float:

@@ -23,6 +23,9 @@ def add_arguments(p) -> None:
     p.add_argument("--no-svgf", action="store_true", help="skip the SVGF baseline (Schied et al. 2017)")
     p.add_argument("--no-fused", action="store_true", help="time the PyTorch reference path instead of the "
                    "fused CPU kernels (fovden.kernels) for warp, features, pyramid and compositing")
+    p.add_argument("--moving-gaze", action="store_true", help="also time a foveated mode whose gaze follows "
+                   "fovden eval's moving path, so the crop shapes change every frame")
+    common.add_backend(p, several=True)
     common.add_halo(p)
     common.add_history(p)
     common.add_json(p)
@@ -38,7 +41,8 @@ def run(args) -> int:
                       warmup=args.warmup, weights=args.weights, threads=args.threads, oidn=not args.no_oidn,
                       svgf=not args.no_svgf,
                       fused=not args.no_fused, halo=args.halo,
-                      half_history=not args.fp32_history, display=display)
+                      half_history=not args.fp32_history, display=display,
+                      runtimes=args.backend, moving_gaze=args.moving_gaze)
     quiet = args.json == "-"
     layout = common.log_display(display, args.display, [(cfg.width, cfg.height)], N_LAYERS,
                                 log=(lambda *a: None) if quiet else print)

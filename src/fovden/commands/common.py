@@ -114,6 +114,32 @@ def add_halo(parser: argparse.ArgumentParser) -> None:
                              "measures the difference: relMSE 2e-10 at 1080p)")
 
 
+def add_backend(parser: argparse.ArgumentParser, several: bool = False) -> None:
+    """Add ``--backend``: what runs the UNets (:mod:`fovden.runtimes`); ``several``: a comma list."""
+    from ..runtimes import RUNTIMES
+
+    names = "|".join(RUNTIMES)
+    if several:
+        parser.add_argument("--backend", type=_runtime_list, default=("torch",), metavar="LIST",
+                            help=f"what runs the UNets, a comma list of {names} (default torch); the first "
+                                 "is judged against the targets, each further one is timed beside it "
+                                 "(modes named full@RUNTIME, ...)")
+    else:
+        parser.add_argument("--backend", choices=RUNTIMES, default="torch",
+                            help="what runs the UNets: PyTorch (default), ONNX Runtime, or OpenVINO in float32 / "
+                                 "bfloat16 (CPU; the graphs are exported once per network and cached; docs/onnx.md)")
+
+
+def _runtime_list(text: str) -> tuple[str, ...]:
+    from ..runtimes import RUNTIMES
+
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [n for n in names if n not in RUNTIMES]
+    if not names or bad or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"{text!r}: a comma list of distinct names from {', '.join(RUNTIMES)}")
+    return names
+
+
 def add_history(parser: argparse.ArgumentParser) -> None:
     """Add ``--fp32-history``: keep the temporal history in float32 instead of float16."""
     parser.add_argument("--fp32-history", action="store_true",

@@ -26,6 +26,7 @@ def add_arguments(p) -> None:
     p.add_argument("--no-overlay", action="store_true", help="video without gaze marker / layer outlines")
     p.add_argument("--save-layers", action="store_true", help="write every layer's own output to layer{1..4}/")
     p.add_argument("--half", action="store_true", help="fp16 UNets (CUDA only)")
+    common.add_backend(p)
     common.add_halo(p)
     common.add_history(p)
     common.add_json(p)
@@ -41,7 +42,7 @@ def run(args) -> int:
     info = read_sequence_json(args.seq_dir)
     den = FoveatedDenoiser(weights=args.weights, display=display, device=device, full=args.full, band=args.band,
                            half=args.half,
-                           halo=args.halo, half_history=not args.fp32_history,
+                           halo=args.halo, half_history=not args.fp32_history, runtime=args.backend,
                            sanitize=False)   # denoise_sequence reads frames with read_frame: sanitised
     gaze_xy = args.gaze.resolve(info.width, info.height) if args.gaze is not None else None
     quiet = args.json == "-"

@@ -21,6 +21,7 @@ def add_arguments(p) -> None:
     common.add_display(p)
     p.add_argument("--band", type=float, default=None, help="smoothstep fade width in frame pixels "
                    "(default: a quarter of each layer radius)")
+    common.add_backend(p)
     common.add_halo(p)
     common.add_history(p)
     p.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate the first N frames only")
@@ -59,7 +60,7 @@ def run(args) -> int:
     results = evaluate(args.seq_dirs, weights=args.weights, device=device, gaze_xy=gaze,
                        gaze_file=args.gaze_file, display=display, band=args.band, halo=args.halo,
                        half_history=not args.fp32_history, config=config, progress=not quiet,
-                       log=(lambda *a: None) if quiet else print)
+                       log=(lambda *a: None) if quiet else print, runtime=args.backend)
     if args.report:
         paths = write_report(results, args.report)
     elif args.json and args.json != "-":   # no report folder: the moving gaze's CSV goes beside the JSON

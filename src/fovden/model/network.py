@@ -217,7 +217,7 @@ class MultiScaleDenoiser(nn.Module):
         return int(math.ceil(r / self.alignment) * self.alignment)
 
     def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None,
-                  fused: bool = False) -> ScaleOutput:
+                  fused: bool = False, unets=None) -> ScaleOutput:
         """Denoise one scale on the whole layer or on a crop of it.
 
         Args:
@@ -232,6 +232,8 @@ class MultiScaleDenoiser(nn.Module):
                 float32 tensors of batch 1 that need no gradient, and the kernels available
                 (``FOVDEN_FUSED`` not 0). Only ``result`` is then computed; the other fields
                 of the :class:`ScaleOutput` are None. Training never sets it.
+            unets: inference only: what runs the UNet, ``unets(scale, x) -> raw`` on the padded
+                input (:mod:`fovden.runtimes`, e.g. ONNX Runtime); None: ``self.unets[scale - 1]``.
 
         Returns:
             :class:`ScaleOutput` at (h, w). Sizes that are not multiples of the UNet's
@@ -250,7 +252,8 @@ class MultiScaleDenoiser(nn.Module):
         ph, pw = (-h) % align, (-w) % align
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph), mode="replicate")
-        raw = self.unets[scale - 1](x)[..., :h, :w]               # (N, C_out, h, w)
+        raw = self.unets[scale - 1](x) if unets is None else unets(scale, x)
+        raw = raw[..., :h, :w]                                    # (N, C_out, h, w)
         if self.config.prediction == "kernel":
             module = self._fused_combine(raw, features, coarse_up) if fused else None
             if module is not None:
