@@ -4,7 +4,9 @@ Steps (issue #5): render the textured Cornell box with an orbiting camera at 1 s
 reference (:mod:`fovden.render`), give it a moving gaze path (``gaze.csv``), denoise it
 with the shipped weights in foveated and full mode (:mod:`fovden.denoise`), then write
 
-* ``demo.mp4``: noisy input | foveated output with gaze marker and layer outlines | layer map;
+* ``demo.mp4``: a 2x2 grid, noisy input | foveated output with the gaze marker and its path /
+  full output | layer map, each panel captioned, with a caption bar under it; the sequence is
+  played forward and back (``DemoConfig.video_loops`` times) so it lasts several seconds;
 * ``comparison.png``: one frame, noisy | foveated | full | OIDN high | reference (+ zoom on the gaze);
 * ``report.md``: median timings (foveated vs full) and quality against the reference.
 """
@@ -32,15 +34,17 @@ class DemoConfig:
 
     width: int = 384
     height: int = 216
-    frames: int = 24
+    frames: int = 48
     spp: int = 1
     reference_spp: int = 64
     camera_speed: float = 2.0     # px/frame of the orbiting camera
     still_frame: int | None = None  # frame of comparison.png (default: the last)
+    video_loops: int = 2          # demo.mp4 plays the frames forward and back this many times
 
 
 def gaze_path(frames: int, width: int, height: int) -> dict[int, XY]:
-    """A smooth Lissajous gaze path over the frame: the layers sweep across the image."""
+    """A smooth Lissajous gaze path over the frame (one figure of eight over the sequence,
+    0.3 W by 0.25 H about the centre): the layers sweep across the image."""
     path = {}
     for t in range(frames):
         a = 2 * math.pi * t / max(1, frames)
@@ -106,6 +110,60 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
+#: The caption bar under demo.mp4's grid.
+VIDEO_CAPTION = ("Path-traced at 1 sample per pixel, denoised by fovden around the gaze (red ring, moving "
+                 "along the white dots). Layer 1 (full resolution) is computed only near the gaze, coarser layers further "
+                 "out, as the eye's acuity falls off (Guenther et al. 2012); the full run computes every layer "
+                 "everywhere.")
+
+
+def _gaze_trail(img: np.ndarray, path: list[XY], t: int) -> np.ndarray:
+    """Draw the gaze path as small white dots (every frame's gaze) on an (H, W, 3) uint8 image,
+    and a red ring around the current gaze ``path[t]`` (visible at video size)."""
+    out = img.copy()
+    h, w = out.shape[:2]
+    for x, y in path:
+        xi, yi = int(x), int(y)
+        out[max(0, yi - 1):min(h, yi + 1), max(0, xi - 1):min(w, xi + 1)] = (255, 255, 255)
+    r = max(5, h // 30)
+    ys, xs = np.ogrid[:h, :w]
+    d2 = (xs - path[t][0]) ** 2 + (ys - path[t][1]) ** 2
+    out[(d2 <= (r + 1) ** 2) & (d2 > (r - 2) ** 2)] = (255, 255, 255)
+    out[(d2 <= r ** 2) & (d2 > (r - 1) ** 2)] = (255, 0, 0)
+    out[d2 <= 4] = (255, 0, 0)
+    return out
+
+
+def _video_grid(t: int, frames: int, panels: dict[str, np.ndarray]) -> np.ndarray:
+    """2x2 grid of the four captioned (H, W, 3) uint8 panels and a caption bar below: one video frame."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    tiles = [_label(img, text) for text, img in panels.items()]
+    h, w = tiles[0].shape[:2]
+    grid = np.concatenate([np.concatenate(tiles[0:2], 1), np.concatenate(tiles[2:4], 1)], 0)
+    bar_h = max(40, h // 4)
+    fig = Figure(figsize=(2 * w / 100, bar_h / 100), dpi=100, facecolor="black")
+    canvas = FigureCanvasAgg(fig)
+    fig.text(0.01, 0.5, f"frame {t + 1}/{frames}.  " + VIDEO_CAPTION, color="white", fontsize=max(6, h / 30),
+             va="center", ha="left", wrap=True)
+    canvas.draw()
+    bar = np.asarray(canvas.buffer_rgba())[..., :3]
+    return np.concatenate([grid, bar[:, : grid.shape[1]]], 0)
+
+
+def _write_video(path: Path, frames: list[np.ndarray], fps: float, loops: int) -> Path:
+    """The frames forward then backward (the ends not repeated), ``loops`` times, as an MP4."""
+    from .video import VideoWriter
+
+    order = list(range(len(frames))) + list(range(len(frames) - 2, 0, -1))
+    video = VideoWriter(path, fps=fps)
+    for _ in range(max(1, loops)):
+        for k in order:
+            video.append(frames[k])
+    return video.close()
+
+
 def _zoom(img: np.ndarray, centre: XY) -> np.ndarray:
     """Nearest-neighbour 2x zoom of the half-size window around ``centre`` (same size as ``img``)."""
     h, w = img.shape[:2]
@@ -127,7 +185,7 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
     from .metrics import psnr, relmse
     from .sequence import open_sequence, read_exr
     from .tonemap import to_srgb8, tonemap
-    from .video import VideoWriter, layer_map, overlay
+    from .video import layer_map, overlay
 
     cfg = cfg or DemoConfig()
     out = Path(out_dir)
@@ -152,8 +210,9 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
 
     oidn = OIDNDenoiser(quality="high")
     quality = {"noisy": [], "foveated": [], "full": [], "oidn": []}
-    video = VideoWriter(out / "demo.mp4", fps=seq.info.fps)
     still = cfg.still_frame if cfg.still_frame is not None else len(seq) - 1
+    path = [gaze[t] for t in range(len(seq))]
+    grid_frames = []
     for t in range(len(seq)):
         frame = seq.read_frame(t, layers=("color", "albedo", "normal", "reference"))
         ref = frame.reference
@@ -162,10 +221,11 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
         for k, img in images.items():
             quality[k].append((relmse(img, ref), psnr(tonemap(img), tonemap(ref))))
         layout = make_layout(cfg.width, cfg.height, gaze[t], den_fov.display)
-        panels = [_label(to_srgb8(images["noisy"]), "noisy 1 spp"),
-                  _label(overlay(to_srgb8(images["foveated"]), layout, layers=False), "fovden foveated"),
-                  _label(layer_map(layout), "layer map")]
-        video.append(np.concatenate(panels, axis=1))
+        grid_frames.append(_video_grid(t, len(seq), {
+            f"noisy input, {cfg.spp} spp": to_srgb8(images["noisy"]),
+            "fovden foveated (red ring: gaze)": _gaze_trail(to_srgb8(images["foveated"]), path, t),
+            "fovden full (every layer whole)": to_srgb8(images["full"]),
+            "layer map (1 = full resolution)": _gaze_trail(layer_map(layout), path, t)}))
         if t == still:
             row = [_label(to_srgb8(images["noisy"]), "noisy 1 spp"),
                    _label(overlay(to_srgb8(images["foveated"]), layout, layers=False), "foveated"),
@@ -181,8 +241,8 @@ def run_demo(out_dir: str | Path = "demo_out", *, cfg: DemoConfig | None = None,
             tmp = out / "comparison.tmp.png"
             imageio.imwrite(tmp, comp)
             tmp.replace(out / "comparison.png")
-    video.close()
     oidn.close()
+    _write_video(out / "demo.mp4", grid_frames, seq.info.fps, cfg.video_loops)
 
     summary = {
         "out_dir": str(out), "frames": len(seq), "size": [cfg.width, cfg.height],

@@ -12,7 +12,8 @@ def add_arguments(p) -> None:
     p.add_argument("--weights", metavar="FILE", help="checkpoint (default: the shipped weights)")
     p.add_argument("--width", type=int, default=384)
     p.add_argument("--height", type=int, default=216)
-    p.add_argument("--frames", type=int, default=24)
+    p.add_argument("--frames", type=int, default=48, help="rendered frames (default 48; the video plays them "
+                   "forward and back twice)")
     p.add_argument("--reference-spp", type=int, default=64)
     common.add_device(p)
     common.add_json(p)
