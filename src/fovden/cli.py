@@ -25,6 +25,7 @@ COMMANDS = {
     "info": "info",
     "foveation": "foveation",
     "render": "render",
+    "import": "import_",
     "train": "train",
     "denoise": "denoise",
     "demo": "demo",

@@ -1,4 +1,5 @@
-"""``fovden render``: render sequences (noisy color, G-buffer, motion, reference) with Mitsuba 3."""
+"""``fovden render``: render sequences (noisy color, G-buffer, motion, reference) with Mitsuba 3,
+or a .blend's animation with Blender Cycles (``--blend``, :mod:`fovden.blender.render`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import sys
 
 from .common import add_json, write_json
 
-HELP = "render training/test sequences with Mitsuba 3 (procedural, cornell or a Mitsuba XML scene)"
+HELP = ("render training/test sequences with Mitsuba 3 (procedural, cornell or a Mitsuba XML scene), "
+        "or a .blend's animation with Blender Cycles (--blend)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -18,6 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="built-in scene: a seeded procedural scene or the Cornell box (default: procedural)")
     src.add_argument("--scene-file", metavar="FILE.xml", default=None,
                      help="render this Mitsuba 3 XML scene instead, animating its camera")
+    src.add_argument("--blend", metavar="FILE.blend", default=None,
+                     help="render this .blend's animation with Cycles through Blender's Python (bpy) instead: "
+                          "its own camera and motion, --frames A:B in Blender frame numbers (docs/blender.md)")
     src.add_argument("--seed", type=int, default=0,
                      help="seed of the first sequence: scene layout/motion (procedural) and Monte-Carlo noise")
     src.add_argument("--camera-motion", choices=CAMERA_MOTIONS + ("random",), default=None,
@@ -41,14 +46,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out = p.add_argument_group("output")
     out.add_argument("--out", required=True, metavar="DIR",
                      help="output sequence directory (with --count > 1: parent of seq_XXXX directories)")
-    out.add_argument("--frames", type=int, default=16, help="frames per sequence (default: 16)")
-    out.add_argument("--width", type=int, default=256, help="frame width in pixels (default: 256)")
-    out.add_argument("--height", type=int, default=256, help="frame height in pixels (default: 256)")
+    out.add_argument("--frames", type=_frames_arg, default=None, metavar="N|A:B",
+                     help="frames per sequence (default: 16); --blend: A:B, the inclusive range of Blender "
+                          "frames (default: the scene's frame range)")
+    out.add_argument("--width", type=int, default=None,
+                     help="frame width in pixels (default: 256; --blend: the scene's resolution)")
+    out.add_argument("--height", type=int, default=None,
+                     help="frame height in pixels (default: 256; --blend: the scene's resolution)")
     out.add_argument("--spp", type=int, default=1, help="samples per pixel of the noisy color (default: 1)")
     out.add_argument("--reference-spp", type=int, default=1024,
                      help="samples per pixel of the reference (default: 1024; 0 = none)")
     out.add_argument("--no-reference", action="store_true", help="render no reference layer")
-    out.add_argument("--fps", type=float, default=30.0, help="frame rate recorded in sequence.json (default: 30)")
+    out.add_argument("--fps", type=float, default=None,
+                     help="frame rate recorded in sequence.json (default: 30; --blend: the scene's)")
     out.add_argument("--count", type=int, default=1,
                      help="render K sequences with consecutive seeds into DIR/seq_XXXX (XXXX = seed)")
     out.add_argument("--shard", default=None, metavar="I/N",
@@ -56,7 +66,53 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--variant", default=None,
                      help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb, else scalar_rgb)")
     out.add_argument("--quiet", action="store_true", help="no progress bars")
+    blend = p.add_argument_group("--blend (Cycles)")
+    blend.add_argument("--gbuffer-spp", type=int, default=4,
+                       help="samples of the G-buffer pass, all at the pixel centre (default: 4)")
+    blend.add_argument("--threads", type=int, default=0,
+                       help="Cycles CPU threads (default: 0, Blender's choice)")
+    blend.add_argument("--view-layer", default=None, help="the view layer to render (default: the scene's)")
+    blend.add_argument("--keep-exr", metavar="DIR", default=None,
+                       help="keep Cycles' raw EXRs and camera.json here (input of fovden import cycles)")
     add_json(p)
+
+
+def _frames_arg(text: str):
+    """``N`` (a frame count) -> int; ``A:B`` (Blender frames, inclusive) -> (A, B)."""
+    if ":" in text:
+        try:
+            a, b = (int(v) for v in text.split(":"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected N or A:B, got {text!r}") from None
+        if b < a:
+            raise argparse.ArgumentTypeError(f"{text}: the last frame is before the first")
+        return (a, b)
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N or A:B, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"at least 1 frame, got {n}")
+    return n
+
+
+def _run_blend(args: argparse.Namespace) -> int:
+    from ..blender.render import render_blend
+    from ..errors import RenderError
+
+    if args.scene_file or args.count != 1 or args.shard:
+        raise RenderError("--blend renders one .blend; it does not take --scene-file, --count or --shard")
+    if isinstance(args.frames, int):
+        raise RenderError(f"--blend: --frames takes A:B, Blender's frame numbers (got {args.frames})")
+    result = render_blend(args.blend, args.out, frames=args.frames, width=args.width, height=args.height,
+                          spp=args.spp, reference_spp=0 if args.no_reference else args.reference_spp,
+                          gbuffer_spp=args.gbuffer_spp, seed=args.seed, threads=args.threads, fps=args.fps,
+                          view_layer=args.view_layer, keep_exr=args.keep_exr, quiet=args.quiet)
+    print(f"{args.out}: {result.frames} frames from Blender frames {result.blender_frames[0]}-"
+          f"{result.blender_frames[-1]} (Cycles, {result.spp} spp, reference {result.reference_spp} spp)",
+          file=sys.stderr, flush=True)
+    write_json(args.json, result.to_json())
+    return 0
 
 
 def _spec_factory(args, width: int):
@@ -83,6 +139,15 @@ def _spec_factory(args, width: int):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.blend:
+        return _run_blend(args)
+    from ..errors import RenderError
+    if isinstance(args.frames, tuple):
+        raise RenderError("--frames A:B is for --blend; Mitsuba scenes take a frame count N")
+    args.frames = 16 if args.frames is None else args.frames
+    args.width = 256 if args.width is None else args.width
+    args.height = 256 if args.height is None else args.height
+    args.fps = 30.0 if args.fps is None else args.fps
     from ..render.backend import select_variant
     from ..render.renderer import RenderConfig, parse_shard, render_many
 
