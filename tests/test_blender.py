@@ -1,7 +1,7 @@
 """Blender Cycles in: ``fovden render --blend`` and ``fovden import cycles`` on real Cycles renders.
 
 A tiny scene is built through ``bpy`` in Blender's own interpreter (``$FOVDEN_BLENDER_PYTHON`` or
-``.venv-blender``, see :func:`fovden.blender.render.blender_python`): a textured wall facing the
+``.venv/blender``, see :func:`fovden.blender.render.blender_python`): a textured wall facing the
 camera with sky on both sides, a sphere moving sideways and a cube; the camera trucks and pans
 for two frames, then only pans. 64x36 px, CPU Cycles on one thread, a few samples.
 """
@@ -160,10 +160,12 @@ def test_plane_facing_the_camera(seq):
     n = f.normal[0][:, wall]
     assert n.mean(1).tolist() == pytest.approx([0, 0, 1], abs=2e-3)
     assert float((n - torch.tensor([0.0, 0, 1])[:, None]).abs().max()) < 4e-3
-    # the wall spans x in [-2, 2] at distance 9: its pixels reach the image's corners rows, so the
-    # constant depth includes pixels far off-axis, where the ray distance is > 9.2
-    cols = wall.any(0).nonzero()[:, 0]
-    assert wall[0].any() and wall[-1].any() and int(cols.max() - cols.min()) > 30
+    # the constant depth covers pixels far off-axis, where a ray length (Denoising Depth's kind of
+    # value) would exceed 9.2: the 0.05 tolerance above tells the two apart
+    from fovden.blender.cycles import pixel_rays
+
+    rays = torch.from_numpy(pixel_rays(W, H, seq.info.fov_x_deg)).norm(dim=-1)
+    assert float((WALL_Y - CAM_Y) * rays[wall].max()) > 9.2
     sky = depth == 0
     assert 0.1 < float(sky.float().mean()) < 0.6
     assert float(f.normal[0][:, sky].abs().max()) == 0 and float(f.albedo[0][:, sky].abs().max()) == 0

@@ -37,8 +37,8 @@ def blender_python(check: bool = True) -> str:
     """Path of a Python interpreter that can ``import bpy``.
 
     In order: ``$FOVDEN_BLENDER_PYTHON``; this interpreter if it has ``bpy`` (``pip install
-    'fovden[blender]'`` in an environment that takes it); ``.venv-blender/bin/python`` next to
-    this environment (what ``make test`` creates). Raises :class:`RenderError` with what to do
+    'fovden[blender]'`` in an environment that takes it); ``blender/bin/python`` inside this
+    virtual environment (the second venv ``make test`` creates as ``.venv/blender``). Raises :class:`RenderError` with what to do
     when there is none (or, with ``check``, when the named one cannot import ``bpy``).
     """
     named = os.environ.get(ENV_PYTHON)
@@ -51,11 +51,11 @@ def blender_python(check: bool = True) -> str:
 
     if importlib.util.find_spec("bpy") is not None:
         return sys.executable
-    sibling = Path(sys.prefix).parent / ".venv-blender" / "bin" / "python"
+    sibling = Path(sys.prefix) / "blender" / "bin" / "python"
     if sibling.is_file() and (not check or _imports_bpy(str(sibling))):
         return str(sibling)
     raise RenderError(f"no Python with Blender's bpy module: set ${ENV_PYTHON} to one (Python 3.11 with "
-                      f"'pip install bpy=={BPY_VERSION}', e.g. the .venv-blender that make test creates), "
+                      f"'pip install bpy=={BPY_VERSION}', e.g. the .venv/blender that make test creates), "
                       "or pip install 'fovden[blender]' where numpy < 2 is acceptable")
 
 

@@ -1,6 +1,6 @@
 """Render a .blend's animation with Cycles into raw multilayer EXRs + a camera JSON.
 
-This file runs in **Blender's Python** (the ``bpy`` module, e.g. ``.venv-blender/bin/python``),
+This file runs in **Blender's Python** (the ``bpy`` module, e.g. ``.venv/blender/bin/python``),
 started by :func:`fovden.blender.render.render_blend` as a script, never imported by fovden
 itself: it imports only ``bpy`` and the standard library (no torch, no numpy, no fovden), so it
 works in an interpreter whose numpy is older than fovden's.
