@@ -80,6 +80,9 @@ for f, x, z, yaw in ((1, 0.0, 1.0, 0.0), (2, 0.15, 1.12, -1.0), (3, 0.3, 1.24, -
     cam.location = (x, -6.0, z); cam.rotation_euler = (math.pi / 2, 0, math.radians(yaw))
     cam.keyframe_insert("location", frame=f); cam.keyframe_insert("rotation_euler", frame=f)
 bpy.ops.wm.save_as_mainfile(filepath=out_blend)
+cam.data.type = "ORTHO"
+bpy.ops.wm.save_as_mainfile(filepath=out_blend.replace(".blend", "_ortho.blend"), copy=True)
+cam.data.type = "PERSP"
 
 # What a user might render by mistake, saved as they would (render with write_still):
 im = s.render.image_settings; im.media_type = "MULTI_LAYER_IMAGE"; im.color_depth = "32"
@@ -280,6 +283,13 @@ def test_user_errors_are_one_line(scene, tmp_path, capsys):
     assert rc == 2 and "consecutive" in err and "Step" in err, err
     rc = main(["render", "--blend", str(tmp_path / "missing.blend"), "--out", str(tmp_path / "e")])
     assert rc == 2 and "missing.blend" in capsys.readouterr().err
+    # the worker's own checks come back as one line too
+    rc = main(["render", "--blend", str(scene["root"] / "scene_ortho.blend"), "--frames", "1:1",
+               "--width", "16", "--height", "9", "--threads", "1", "--out", str(tmp_path / "f"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "Lens > Type must be Perspective" in err, err
+    rc = main(["render", "--blend", str(scene["blend"]), "--frames", "3", "--out", str(tmp_path / "g")])
+    assert rc == 2 and "A:B" in capsys.readouterr().err
 
 
 def test_denoise_a_cycles_sequence(scene, tmp_path):

@@ -153,6 +153,19 @@ def read_cycles_exr(path: str | os.PathLike) -> CyclesExr:
     return CyclesExr(path, passes, header, sizes.pop())
 
 
+def exr_frame_number(path: str | os.PathLike) -> int | None:
+    """:meth:`CyclesExr.frame_number` of the EXR at ``path`` from its header alone (no pixels)."""
+    import OpenEXR
+
+    path = Path(path)
+    try:
+        with OpenEXR.File(str(path), header_only=True) as f:
+            header = dict(f.parts[0].header)
+    except Exception as exc:
+        raise CyclesImportError(f"{path}: not a readable OpenEXR file ({exc})") from None
+    return CyclesExr(path, {}, header, (0, 0)).frame_number()
+
+
 def _pick_layer(exr: CyclesExr, view_layer: str | None) -> str:
     layers = exr.view_layers
     if view_layer is not None:
@@ -384,7 +397,9 @@ def import_cycles(exr_dir: str | os.PathLike, out_dir: str | os.PathLike, *,
     def by_frame(directory, role) -> dict[int, Path]:
         table = {}
         for p in list_exrs(directory, role):
-            n = read_cycles_exr(p).frame_number()
+            n = exr_frame_number(p)
+            if n in table:
+                raise CyclesImportError(f"{p}: frame {n} again ({table[n].name} has it too)")
             table[n] = p
         return table
     gb_table = by_frame(gbuffer_dir, "--gbuffer-dir") if gbuffer_dir is not None else None
