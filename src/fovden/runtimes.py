@@ -81,6 +81,9 @@ class OnnxRuntimeUNets:
         opts.intra_op_num_threads = int(threads or torch.get_num_threads())
         opts.inter_op_num_threads = 1
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # no spin-waiting after a run: the next stage of the frame (PyTorch / the fused kernels)
+        # needs the same cores at once (measured: spinning ORT threads slowed the rest of the frame)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.version = ort.__version__
         self.sessions = {scale: ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
                          for scale, path in exported_unets(model).items()}
