@@ -259,7 +259,8 @@ def _time_interleaved(steps: dict[str, Callable[[dict[str, torch.Tensor]], Any]]
     return times
 
 
-Gaze = "tuple[float, float] | list[tuple[float, float]] | None"
+#: A mode's gaze: fixed (x, y), one per frame (warm-up included), or None (full mode).
+Gaze = tuple[float, float] | list[tuple[float, float]] | None
 
 
 def _fovden_modes(plan: list[tuple[str, Gaze, bool, str]], den: FoveatedDenoiser,

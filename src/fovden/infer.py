@@ -213,9 +213,7 @@ def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
     UNet feature nor in the temporal blend.
     """
     bad = ~torch.isfinite(planar[:, 0:7]).all(dim=1, keepdim=True)
-    if bool(bad.any()):
-        planar.masked_fill_(bad, 0.0)
-    return planar
+    return planar.masked_fill_(bad, 0.0)   # unconditional: no host sync on a GPU
 
 
 class Backend:

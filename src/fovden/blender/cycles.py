@@ -428,22 +428,21 @@ def import_cycles(exr_dir: str | os.PathLike, out_dir: str | os.PathLike, *,
                 f"{path}: {w}x{h} pixels but {color_files[0].name} has {width}x{height}; render every frame at "
                 "one Output Properties > Format > Resolution X/Y and %")
         cname, color = color_pass(exr, layer)
-        gexr = exr
-        if gb_table is not None:
-            if number not in gb_table:
-                raise CyclesImportError(f"{gbuffer_dir}: no G-buffer EXR of frame {number} (for {path.name})")
-            gexr = read_cycles_exr(gb_table[number])
-            if gexr.size != (width, height):
-                raise CyclesImportError(f"{gexr.path}: {gexr.size[0]}x{gexr.size[1]} pixels, the colour is {width}x{height}")
+        def companion(table, directory, what):
+            """The other pass file of this frame (G-buffer / reference), its size checked."""
+            if number not in table:
+                raise CyclesImportError(f"{directory}: no {what} EXR of frame {number} (for {path.name})")
+            other = read_cycles_exr(table[number])
+            if other.size != (width, height):
+                raise CyclesImportError(f"{other.path}: {other.size[0]}x{other.size[1]} pixels, "
+                                        f"the colour is {width}x{height}")
+            return other
+        gexr = exr if gb_table is None else companion(gb_table, gbuffer_dir, "G-buffer")
         gb = convert_gbuffer(gexr, _pick_layer(gexr, view_layer or layer))
         layers = {"color": color, "albedo": gb.albedo, "normal": gb.normal, "depth": gb.depth, "motion": gb.motion}
         ref_spp = None
         if ref_table is not None:
-            if number not in ref_table:
-                raise CyclesImportError(f"{reference_dir}: no reference EXR of frame {number} (for {path.name})")
-            rexr = read_cycles_exr(ref_table[number])
-            if rexr.size != (width, height):
-                raise CyclesImportError(f"{rexr.path}: {rexr.size[0]}x{rexr.size[1]} pixels, the colour is {width}x{height}")
+            rexr = companion(ref_table, reference_dir, "reference")
             rlayer = _pick_layer(rexr, view_layer or layer)
             layers["reference"] = color_pass(rexr, rlayer)[1]
             ref_spp = rexr.samples(rlayer)
