@@ -16,7 +16,8 @@ from fovden.errors import FovdenError, SequenceError
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model import channels as ch
 from fovden.train.data import Augmentation, SequenceClips, find_sequences
-from fovden.train.losses import LossConfig, box_mean, leave_one_out_mean, reference_floor, relative_l2, temporal_l2
+from fovden.train.losses import (LossConfig, box_mean, denominator_scale, leave_one_out_mean, reference_floor,
+                                 relative_l2, temporal_l2)
 from fovden.train.synthetic import write_synthetic_sequence
 from fovden.train.trainer import DistContext, TrainConfig, epoch_indices, train, train_step, validation_loss
 from fovden.train.unroll import FrameInputs, denoise_step, unroll
@@ -182,6 +183,26 @@ def test_leave_one_out_floor_is_unbiased_where_the_box_floor_pulls_dark():
     x = torch.arange(16.0).reshape(1, 1, 4, 4)
     by_hand = (box_mean(x, 3) * 9 - x) / 8
     assert torch.allclose(leave_one_out_mean(x, 3), by_hand)
+
+
+def test_reference_only_denominator_weighs_a_speckle_like_a_hole():
+    """With the output in the denominator a bright speckle costs at most 1 a pixel, a hole of the
+    same size up to r^2 / eps; with --loss-floor-only both cost the same, relative to the light
+    around them, and the weight does not depend on the output."""
+    ref = torch.full((1, 3, 16, 16), 1.0)
+    speckle, hole = ref.clone(), ref.clone()
+    speckle[..., 8, 8] = 21.0                    # +20
+    hole[..., 8, 8] = 0.0                        # -1: a far smaller error
+    def loss(x, config):
+        return float(relative_l2(x, ref, scale=denominator_scale(x, ref, config), eps=config.eps))
+    output_denominator = LossConfig(reference_floor=8, floor_exclude_centre=True)
+    floor_only = LossConfig(reference_floor=8, floor_exclude_centre=True, floor_only=True)
+    assert loss(speckle, output_denominator) < 2 * loss(hole, output_denominator)   # 20x the error, ~same cost
+    assert loss(speckle, floor_only) == pytest.approx(400 * loss(hole, floor_only), rel=1e-4)
+    assert torch.equal(denominator_scale(speckle, ref, floor_only), denominator_scale(hole, ref, floor_only))
+    assert denominator_scale(speckle, ref, LossConfig()) is None                    # Eq. 1: sg(x)
+    with pytest.raises(ValueError, match="reference_floor"):
+        LossConfig(floor_only=True)
 
 
 def test_temporal_loss_is_zero_for_motion_consistent_output_and_positive_for_flicker():

@@ -70,6 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss-floor-exclude-centre", action="store_true",
                         help="with --loss-reference-floor: leave the pixel itself out of the box mean, so the "
                              "loss's weight does not depend on its own noisy target (unbiased; docs/method.md)")
+    parser.add_argument("--loss-floor-only", action="store_true",
+                        help="with --loss-reference-floor: the denominator is the reference's K x K mean alone, "
+                             "not max(output, mean), so a bright speckle costs as much as a hole (docs/method.md)")
     parser.add_argument("--freeze-scales", type=int, nargs="+", default=(), metavar="K",
                         help="keep these scales' UNets fixed (1 = finest), e.g. to fine-tune only the coarse layers")
     parser.add_argument("--init", metavar="WEIGHTS", default=None,
@@ -132,6 +135,10 @@ def run(args: argparse.Namespace) -> int:
     from ..train.losses import LossConfig
     from ..train.trainer import TrainConfig, train
 
+    if args.loss_floor_only and args.loss_reference_floor < 1:
+        from ..errors import FovdenError
+        raise FovdenError("--loss-floor-only needs --loss-reference-floor K (K >= 1): the denominator is "
+                          "the reference's K x K mean")
     network = NetworkConfig(**_network_options(args))
     config = TrainConfig(
         data=args.data, out=args.out, val=args.val, steps=args.steps, batch_size=args.batch_size, crop=args.crop,
@@ -144,7 +151,8 @@ def run(args: argparse.Namespace) -> int:
         blank_albedo=args.unmodulated_blank_albedo, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,
-                        floor_exclude_centre=args.loss_floor_exclude_centre),
+                        floor_exclude_centre=args.loss_floor_exclude_centre,
+                        floor_only=args.loss_floor_only),
     )
     result = train(config, resume=args.resume, progress=not args.no_progress)
     if int(os.environ.get("RANK", "0")) == 0:

@@ -43,6 +43,17 @@ this weight is independent of the pixel's own target ``r`` and Eq. 1's minimiser
 ``E[r]`` (the Noise2Noise argument above: the weight may depend on anything but the target's
 noise); the firefly's neighbours still bound its weight.
 
+Reference-only denominator (``floor_only``, issue 12): the brightness in the denominator is the
+floor alone, ``sg(box_k(r))`` (leave-one-out with ``floor_exclude_centre``), not
+``max(sg(x), ...)``. With the output in the denominator an over-estimate costs
+``(x - r)^2 / x^2 <= 1`` however bright ``x`` is, an under-estimate up to ``r^2 / eps``: where a
+network has too little capacity or training to fix every error it leaves the bright ones, which is
+what the kernel networks' full output shows on 1-spp interiors (bright speckles and blotches over
+a smooth base, kernel-real-v4, BENCHMARKS.md "Issue 12"). A weight taken from the reference's
+neighbourhood alone penalises a speckle and a hole of the same size alike, relative to the local
+light level. With the leave-one-out mean it is independent of the pixel's own target, so the
+minimiser is still ``E[r]`` (the Noise2Noise argument above).
+
 The spatial term covers every frame, the first one too (inference starts without history);
 the temporal term starts at frame ``t0 = temporal_start`` (default 2): frame 0 has no history
 and the pair (0, 1) compares against a history-less frame, a transient that every sequence
@@ -84,6 +95,12 @@ class LossConfig:
                                    # the k x k mean of the reference (module docstring, "Fireflies")
     floor_exclude_centre: bool = False  # the floor's box mean leaves the pixel itself out (unbiased;
                                         # module docstring, "Leave-one-out floor")
+    floor_only: bool = False       # the denominator's brightness is the floor alone, not max(sg(x), floor)
+                                   # (module docstring, "Reference-only denominator"); needs reference_floor
+
+    def __post_init__(self):
+        if self.floor_only and self.reference_floor < 1:
+            raise ValueError("LossConfig.floor_only needs reference_floor >= 1 (the box the denominator comes from)")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -142,6 +159,18 @@ def reference_floor(r: torch.Tensor, config: "LossConfig") -> torch.Tensor:
     return leave_one_out_mean(r, k) if config.floor_exclude_centre and k >= 2 else box_mean(r, k)
 
 
+def denominator_scale(x: torch.Tensor, r: torch.Tensor, config: "LossConfig", symmetric: bool = False
+                      ) -> torch.Tensor | None:
+    """The brightness in Eq. 1 - 2's denominator for output ``x`` against target ``r`` (both
+    (N, C, h, w)): None (= ``sg(x)``, Eq. 1), the warm-up's ``(x + r) / 2``, ``max(that, floor)``
+    with ``reference_floor``, or the floor alone with ``floor_only`` (module docstring)."""
+    scale = 0.5 * (x + r) if symmetric else None
+    if config.reference_floor > 0:
+        floor = reference_floor(r, config)
+        scale = floor if config.floor_only else torch.maximum(x if scale is None else scale, floor)
+    return scale
+
+
 def layer_motion(motion: torch.Tensor, layer: int) -> torch.Tensor:
     """Backward motion (N, 2, H, W) in layer-1 pixels -> layer ``layer``'s pixels (2x2 means / 2^(i-1))."""
     return downsample_to_layer(motion, layer) / 2 ** (layer - 1)
@@ -188,10 +217,7 @@ def clip_loss(records: Sequence[StepRecord], clip: Mapping[str, torch.Tensor], c
             w = 1.0 if layer == 1 else config.coarse_weight
             r = downsample_to_layer(clip["reference"][:, t], layer)
             cur.append((xs[layer - 1], r))
-            scale = 0.5 * (xs[layer - 1] + r) if symmetric else None
-            if config.reference_floor > 0:
-                scale = torch.maximum(xs[layer - 1] if scale is None else scale,
-                                      reference_floor(r, config))
+            scale = denominator_scale(xs[layer - 1], r, config, symmetric)
             spatial = spatial + w * relative_l2(xs[layer - 1], r, scale=scale, eps=config.eps) / t_count
             if prev is not None and t >= max(config.temporal_start, 1):
                 motion = layer_motion(clip["motion"][:, t], layer)
