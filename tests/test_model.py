@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -16,6 +17,9 @@ from fovden.model.network import CHECKPOINT_VERSION, default_weights_path
 from fovden.train.losses import LossConfig, clip_loss
 from fovden.synthetic import synthetic_frame
 from fovden.train.unroll import FrameInputs, unroll
+
+#: The shipped weights before issue 12 (v10: direct prediction, no history length), kept loadable.
+DIRECT_V10 = Path(__file__).resolve().parent.parent / "weights-wip" / "direct-v10.pt"
 
 TINY = NetworkConfig(widths=(8, 12), convs_per_level=1)
 
@@ -285,8 +289,10 @@ def test_direct_and_kernel_configs_and_old_checkpoints():
     del data["prediction"], data["kernel_size"], data["history_kernel_size"]
     data["output_channels"] = list(ch.OUTPUT_CHANNELS)
     assert NetworkConfig.from_dict(data).prediction == "direct"     # written before kernel prediction
-    model, _ = load_checkpoint(default_weights_path())               # today's shipped weights still load
+    model, _ = load_checkpoint(default_weights_path())               # the shipped weights load
     assert model.config.prediction in ch.PREDICTIONS
+    old, _ = load_checkpoint(DIRECT_V10)                             # and the direct-prediction v10
+    assert old.config.prediction == "direct"
     with pytest.raises(CheckpointError):
         NetworkConfig(prediction="magic")
     with pytest.raises(CheckpointError):
@@ -327,8 +333,8 @@ def test_history_length_channel_layout_and_old_checkpoints(tmp_path):
     old, _ = load_checkpoint(path)
     assert not old.config.history_length and len(old.config.feature_channels) == 10
     assert [u.enc[0][0].in_channels for u in old.unets] == [13, 13, 13, 10]
-    shipped, _ = load_checkpoint(default_weights_path())              # today's shipped weights
-    assert not shipped.config.history_length and len(shipped.config.feature_channels) == 10
+    v10, _ = load_checkpoint(DIRECT_V10)                              # the shipped weights before issue 12
+    assert not v10.config.history_length and len(v10.config.feature_channels) == 10
     with pytest.raises(CheckpointError, match="channel layout"):     # a layout that does not fit the flag
         MultiScaleDenoiser(NetworkConfig(feature_channels=ch.FEATURE_CHANNELS_NO_LENGTH))
 

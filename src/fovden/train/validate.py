@@ -27,6 +27,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -270,6 +271,23 @@ def _run_start(run_dir) -> float | None:
     return cfg.stat().st_mtime if cfg is not None and cfg.is_file() else None
 
 
+def loss_text(meta: dict[str, Any]) -> str:
+    """The "Loss:" paragraph of the record, from the last run's loss config (``meta``)."""
+    loss = meta.get("train_config", {}).get("loss", {})
+    k = int(loss.get("reference_floor", 0) or 0)
+    box = f"leave-one-out {k}x{k} mean" if loss.get("floor_exclude_centre") else f"{k}x{k} box mean"
+    if k and loss.get("floor_only"):
+        denom = f"`(x - r)^2 / (sg(m)^2 + 0.01)`, m = the reference's {box} (`--loss-floor-only`)"
+    elif k:
+        denom = f"`(x - r)^2 / (max(sg(x), sg(m))^2 + 0.01)`, m = the reference's {box}"
+    else:
+        denom = "`(x - r)^2 / (sg(x)^2 + 0.01)`"
+    return (f"Loss (the last run's): Noise2Noise-style relative L2 on linear radiance, {denom}\n"
+            "(Lehtinen et al. 2018, Sec. 3.4; the floors: docs/method.md) + the same on warped frame-to-frame\n"
+            "differences (temporal), on the final output and, with the run's `coarse_weight` (listed above),\n"
+            "on every coarser layer (`fovden/train/losses.py`).")
+
+
 def training_record(table: ValidationTable, weights: Path, meta: dict[str, Any], run_dir, train_dirs,
                     val_dir, seconds: float, notes: list[str] | None = None) -> str:
     """The Markdown of ``weights/TRAINING.md``.
@@ -281,9 +299,11 @@ def training_record(table: ValidationTable, weights: Path, meta: dict[str, Any],
     if train_dirs is None or isinstance(train_dirs, (str, Path)):
         train_dirs = [train_dirs]
     last = len(train_dirs) - 1   # the run's last start read the last folder; earlier ones, earlier starts
+    # ... and every folder of its own --data (several joined by os.pathsep are read together)
+    together = set(str(meta.get("train_config", {}).get("data") or "").split(os.pathsep))
     data = "\n\n".join(
         f"Training set (`{d}`), from the sequences' `sequence.json`:\n\n"
-        + (data_recipe(d, _run_start(run_dir)) if k == last else
+        + (data_recipe(d, _run_start(run_dir)) if k == last or str(d) in together else
            data_recipe(d) + "\n- (read by an earlier start of the run: how many sequences it used is in the data log "
                             "under Training)")
         for k, d in enumerate(train_dirs))
@@ -304,10 +324,7 @@ Validation set (`{val_dir}`):
 
 {note_lines}{run_summary(run_dir, meta)}
 
-Loss: Noise2Noise-style relative L2 on linear radiance, `(x - r)^2 / (sg(x)^2 + 0.01)`
-(Lehtinen et al. 2018, Sec. 3.4) + the same on warped frame-to-frame differences (temporal),
-on the final output and, with the run's `coarse_weight` (listed above), on every coarser layer
-(`fovden/train/losses.py`).
+{loss_text(meta)}
 
 ## Validation
 
