@@ -473,3 +473,15 @@ def test_validation_clips_may_be_shorter_than_the_training_unroll(tmp_path):
     result = train(_config(tmp_path, steps=1, frames=3, val=str(tmp_path / "sel"), val_frames=2,
                            out=str(tmp_path / "run2")), progress=False)
     assert result.val_loss is not None and math.isfinite(result.val_loss)
+
+
+def test_training_record_names_the_loss_the_run_used():
+    """TRAINING.md's loss paragraph follows the run's loss config (fovden.train.validate)."""
+    from fovden.train.validate import loss_text
+
+    def text(**loss):
+        return loss_text({"train_config": {"loss": loss}})
+    assert "(x - r)^2 / (sg(x)^2 + 0.01)" in text() and "(x - r)^2 / (sg(x)^2 + 0.01)" in loss_text({})
+    assert "max(sg(x), sg(m))" in text(reference_floor=4) and "4x4 box mean" in text(reference_floor=4)
+    only = text(reference_floor=8, floor_exclude_centre=True, floor_only=True)
+    assert "sg(m)^2" in only and "leave-one-out 8x8 mean" in only and "max(" not in only
