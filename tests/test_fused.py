@@ -9,7 +9,8 @@ from fovden import kernels
 from fovden.infer import FoveatedDenoiser, crop
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.channels import HISTORY_LENGTH_MAX
-from fovden.model.features import compress, demodulate, frame_depth_scale, linear_features
+from fovden.model.features import (BLANK_ALBEDO, compress, demodulate, frame_depth_scale, linear_features,
+                                   unmodulated_albedo)
 from fovden.pyramid import build_pyramid, upsample2x
 from fovden.warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject, reproject_history_length
 
@@ -61,6 +62,24 @@ def test_depth_scale_equals_the_reference(fused):
     ref = float(frame_depth_scale(depth))
     assert abs(fused.depth_scale(depth) - ref) <= 1e-6 * ref
     assert fused.depth_scale(torch.zeros(1, 1, 8, 8)) == 1.0   # nothing hit
+
+
+def test_unmodulated_albedo_equals_the_reference(fused):
+    """The blank-albedo rule in one pass: the same pixels set to 1, NaN channels kept, input untouched."""
+    torch.manual_seed(7)
+    albedo = torch.rand(1, 3, 37, 53)
+    albedo[..., :9, :] *= 1e-4                     # blank (every channel below 1e-3) ...
+    albedo[..., 9:12, :20] = 0.0
+    albedo[0, 1, 12:14, :] = 5e-4                  # one channel blank only: kept
+    albedo[0, 2, 0, 0] = float("nan")              # amax(NaN) < 1e-3 is False: kept
+    depth = torch.rand(1, 1, 37, 53) + 0.5
+    depth[..., 2:4, :] = 0.0                       # escaped rays keep their albedo
+    before = albedo.clone()
+    ref = unmodulated_albedo(albedo, depth)
+    out = fused.unmodulated_albedo(albedo, depth, BLANK_ALBEDO)
+    assert torch.equal(out.isnan(), ref.isnan()) and torch.equal(out.nan_to_num(-1), ref.nan_to_num(-1))
+    assert int((ref == 1.0).all(dim=1).sum()) > 100              # the test exercises the rule
+    assert torch.equal(albedo.isnan(), before.isnan()) and torch.equal(albedo.nan_to_num(-1), before.nan_to_num(-1))
 
 
 @pytest.mark.parametrize("size", [(64, 96), (77, 101)])        # even, and odd (replicated edges)

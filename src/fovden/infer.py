@@ -46,7 +46,7 @@ from .boxes import Box, box_area, expand_box  # noqa: F401 (box_area re-exported
 from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout, parse_display
 from . import kernels
 from .model.channels import HISTORY_LENGTH_MAX
-from .model.features import (compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
+from .model.features import (BLANK_ALBEDO, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
                              to_radiance)
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
@@ -650,7 +650,11 @@ class FoveatedDenoiser:
             if t.shape[-2:] != shape:
                 raise FovdenError(f"frame buffer '{name}' is {tuple(t.shape[-2:])}, color is {tuple(shape)}")
         if self.model.config.unmodulated_blank_albedo:   # both paths read this albedo (features, d)
-            out["albedo"] = unmodulated_albedo(out["albedo"], out["depth"])
+            fused = self._fused_backend
+            if fused is not None and fused.accepts(out):  # the same rule in one pass (kernels v30)
+                out["albedo"] = fused.kernels.unmodulated_albedo(out["albedo"], out["depth"], BLANK_ALBEDO)
+            else:
+                out["albedo"] = unmodulated_albedo(out["albedo"], out["depth"])
         return out
 
     def _whole_regions(self, w: int, h: int) -> dict[int, tuple[Box, Box]]:

@@ -1435,6 +1435,37 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
   return out;
 }
 
+// features.unmodulated_albedo in one pass (issue 12's blank-albedo rule): a new (1, 3, H, W) albedo
+// with 1 in every channel where the surface was hit (depth > 0) and its albedo is below `thresh` in
+// every channel, the input elsewhere. The same decision as the reference's
+// amax(albedo) < thresh & depth > 0: a NaN channel fails its comparison there and here, so such a
+// pixel keeps its values. The PyTorch version is three full-resolution ops (about 10 ms at 1080p on
+// 2 cores); this loop vectorises. albedo, depth: contiguous float32 (1, 3, H, W), (1, 1, H, W).
+torch::Tensor unmodulated_albedo(torch::Tensor albedo, torch::Tensor depth, double thresh) {
+  TORCH_CHECK(albedo.dtype() == torch::kFloat32 && albedo.dim() == 4 && albedo.size(0) == 1 && albedo.size(1) == 3
+              && albedo.is_contiguous(), "albedo must be a contiguous float32 (1, 3, H, W) tensor, got ", albedo.sizes());
+  TORCH_CHECK(depth.dtype() == torch::kFloat32 && depth.dim() == 4 && depth.size(0) == 1 && depth.size(1) == 1
+              && depth.size(2) == albedo.size(2) && depth.size(3) == albedo.size(3) && depth.is_contiguous(),
+              "depth must be a contiguous float32 (1, 1, H, W) tensor of the albedo's size, got ", depth.sizes());
+  torch::Tensor out = torch::empty_like(albedo);
+  const int64_t n = depth.numel();
+  const float t = static_cast<float>(thresh);
+  const float* a = albedo.data_ptr<float>();
+  const float* d = depth.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  at::parallel_for(0, n, 16384, [&](int64_t begin, int64_t end) {
+    const float* a0 = a; const float* a1 = a + n; const float* a2 = a + 2 * n;
+    float* o0 = o; float* o1 = o + n; float* o2 = o + 2 * n;
+    for (int64_t i = begin; i < end; ++i) {
+      const bool blank = (a0[i] < t) & (a1[i] < t) & (a2[i] < t) & (d[i] > 0.f);
+      o0[i] = blank ? 1.f : a0[i];
+      o1[i] = blank ? 1.f : a1[i];
+      o2[i] = blank ? 1.f : a2[i];
+    }
+  });
+  return out;
+}
+
 // features.frame_depth_scale in one pass: the mean view depth of the pixels that hit (depth > 0),
 // 1 where none did. Float sums over blocks of 1024 pixels (8-wide AVX2 lanes, as torch's own
 // float reduction), added up in double; agrees with the reference to float rounding.
@@ -1508,6 +1539,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
+  m.def("unmodulated_albedo", &unmodulated_albedo, "features.unmodulated_albedo (the blank-albedo rule), one pass");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");
   m.def("expm1", &expm1_tensor, "expm1(x) as the kernels compute it");
