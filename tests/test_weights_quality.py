@@ -16,9 +16,8 @@ import pytest
 import torch
 
 from fovden.infer import FoveatedDenoiser
-from fovden.model.network import MultiScaleDenoiser, load_checkpoint, save_checkpoint
 from fovden.metrics import relmse
-from fovden.model.network import default_weights_path
+from fovden.model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint, save_checkpoint
 from fovden.sequence import open_sequence
 from fovden.synthetic import write_synthetic_sequence
 
@@ -30,20 +29,13 @@ LAYERS = ("color", "albedo", "normal", "depth", "motion")
 @pytest.mark.parametrize("full", [True, False], ids=["full", "foveated"])
 def test_shipped_weights_remove_most_of_the_noise(tmp_path, full):
     seq = open_sequence(write_synthetic_sequence(tmp_path / "s", 96, 64, 8, seed=0, scene="square"))
-    den = FoveatedDenoiser(full=full)
-    out_err, noisy_err = [], []
-    for frame in seq:
-        out = den({k: frame.layers[k] for k in LAYERS}).radiance
-        assert torch.isfinite(out).all()
-        if frame.index >= 2:          # after the history has started to accumulate
-            out_err.append(relmse(out, frame.reference))
-            noisy_err.append(relmse(frame.color, frame.reference))
-    ratio = sum(out_err) / sum(noisy_err)
+    ratio = _relmse_ratio(FoveatedDenoiser(full=full), [seq])
     assert ratio <= FLOOR, f"shipped weights leave {ratio:.2f} of the noisy input's relMSE (floor {FLOOR:.2f})"
 
 
 def _relmse_ratio(den: FoveatedDenoiser, sequences) -> float:
-    """sum over frames >= 2 of the output's relMSE / the same of the noisy input (full output)."""
+    """sum over frames >= 2 (after the history has started to accumulate) of the output's relMSE /
+    the same of the noisy input; every output frame must be finite."""
     out_err, noisy_err = [], []
     for seq in sequences:
         den.reset()

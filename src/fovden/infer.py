@@ -256,6 +256,11 @@ class Backend:
         """Whether this backend can run the frame ``f`` (:meth:`FoveatedDenoiser._frame_to_device`'s)."""
         return True
 
+    def unmodulated_albedo(self, albedo: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """Before stage 1, with ``NetworkConfig.unmodulated_blank_albedo``: the frame's albedo with
+        the blank-albedo rule applied (:func:`fovden.model.features.unmodulated_albedo`; a new tensor)."""
+        return unmodulated_albedo(albedo, depth)
+
     def features(self, f: dict[str, torch.Tensor], prev: torch.Tensor | None, prev_scale: float,
                  regions: dict[int, tuple[Box | None, Box | None]]) -> FrameFeatures:
         """Stage 1. ``prev``: the history state (N, H, W, 8) as stored, or None (first frame, cut);
@@ -386,6 +391,9 @@ class FusedBackend(Backend):
     def accepts(self, f) -> bool:
         c = f["color"]
         return c.shape[0] == 1 and c.device.type == "cpu" and c.dtype == torch.float32
+
+    def unmodulated_albedo(self, albedo, depth) -> torch.Tensor:
+        return self.kernels.unmodulated_albedo(albedo, depth, BLANK_ALBEDO)   # one pass (kernels v30)
 
     def features(self, f, prev, prev_scale, regions) -> FrameFeatures:
         cfg = self.model.config
@@ -650,11 +658,7 @@ class FoveatedDenoiser:
             if t.shape[-2:] != shape:
                 raise FovdenError(f"frame buffer '{name}' is {tuple(t.shape[-2:])}, color is {tuple(shape)}")
         if self.model.config.unmodulated_blank_albedo:   # both paths read this albedo (features, d)
-            fused = self._fused_backend
-            if fused is not None and fused.accepts(out):  # the same rule in one pass (kernels v30)
-                out["albedo"] = fused.kernels.unmodulated_albedo(out["albedo"], out["depth"], BLANK_ALBEDO)
-            else:
-                out["albedo"] = unmodulated_albedo(out["albedo"], out["depth"])
+            out["albedo"] = self._backend(out).unmodulated_albedo(out["albedo"], out["depth"])
         return out
 
     def _whole_regions(self, w: int, h: int) -> dict[int, tuple[Box, Box]]:
