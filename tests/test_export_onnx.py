@@ -51,7 +51,7 @@ class Export:
 def exports(tmp_path_factory):
     root = tmp_path_factory.mktemp("onnx")
     torch.manual_seed(0)
-    config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)))
+    config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True)
     small = root / "small.pt"
     save_checkpoint(small, MultiScaleDenoiser(config), meta={"note": "random init for tests"})
     assert main(["export", "onnx", "--weights", str(small), "--out", str(root / "small")]) == 0
@@ -267,6 +267,11 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
                                            k["history_length_max"]), 1.0)
         assert (n == v["length"]).all()
         parts.append(1.0 / n)
+        if cfg.get("accumulate_input"):                            # SVGF's accumulation of the input
+            prev_acc = warp(v["prev_acc"], motion)
+            acc = prev_acc + np.maximum(cfg["accumulate_alpha_min"], 1.0 / n) * (color - prev_acc)
+            _close(acc, v["acc"], rel=1e-5)
+            parts[0] = acc
     # feature pyramid: average the linear values, demodulate per scale, log1p
     lin, dd = np.concatenate(parts, axis=1), d                   # the manifest's feature order
     feats = [f["name"] for f in m["feature_channels"]]

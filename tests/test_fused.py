@@ -359,3 +359,72 @@ def test_blank_albedo_pixels_agree_on_both_paths(blank):
         f["color"][..., 20:30, 40:60] = 50.0
         ra, rb = a(f), b(f)
         assert torch.allclose(ra.radiance, rb.radiance, rtol=1e-4, atol=1e-4), float((ra.radiance - rb.radiance).abs().max())
+
+
+# ------------------------------------------------------------------ accumulated input (SVGF-style)
+
+def _accumulating_model():
+    torch.manual_seed(0)
+    return MultiScaleDenoiser(NetworkConfig(accumulate_input=True)).eval()
+
+
+@pytest.mark.parametrize("half_history", [False, True])
+@pytest.mark.parametrize("full", [False, True], ids=["foveated", "full"])
+def test_accumulated_input_is_the_same_on_both_paths_and_accumulates(fused, half_history, full):
+    """NetworkConfig.accumulate_input: the fused prepare accumulates the noisy input as the
+    reference does (features.accumulate_input), keeps it the same way, and filters it."""
+    model = _accumulating_model()
+    a = FoveatedDenoiser(model=model, full=full, half_history=half_history)
+    b = FoveatedDenoiser(model=model, full=full, fused=False, half_history=half_history)
+    assert a.fused and not b.fused
+    tol = dict(rtol=2e-3, atol=1e-4) if half_history else dict(rtol=1e-4, atol=1e-5)
+    colors = []
+    for t in range(4):
+        f = _frame(108, 192, seed=t, shift=(1.3, 0.4) if t else (0.0, 0.0))
+        colors.append(f["color"])
+        ra, rb = a(f, gaze=(60.3, 40.7)), b(f, gaze=(60.3, 40.7))
+        assert torch.allclose(ra.radiance, rb.radiance, **tol), f"frame {t}"
+        acc_a, acc_b = a.accumulated_input, b.accumulated_input
+        assert acc_a.shape == f["color"].shape and a._acc.dtype == b._acc.dtype == a.history_dtype
+        assert torch.allclose(acc_a, acc_b, **tol), f"frame {t}: accumulated input"
+        n = a.history_state()[:, 7:8]
+        restart = (n == 1).expand_as(f["color"])             # disoccluded / first frame: this frame's input
+        want = f["color"].half().float() if half_history else f["color"]
+        assert torch.equal(acc_a[restart], want[restart]) and torch.equal(acc_b[restart], want[restart])
+        if t == 0:
+            assert bool(restart.all())
+        else:                                               # elsewhere a blend of several frames
+            assert float(n.max()) == t + 1 and not torch.allclose(acc_a[~restart], want[~restart], atol=1e-3)
+    # a static pixel accumulates as a running mean over its first 5 frames: with zero motion the
+    # accumulated value of a pixel valid in every frame is the mean of its inputs
+    still = FoveatedDenoiser(model=model, full=True, half_history=False)
+    base = _frame(40, 64, seed=7)
+    base["motion"] = torch.zeros_like(base["motion"])
+    inputs = []
+    for t in range(4):
+        f = dict(base, color=torch.rand(1, 3, 40, 64, generator=torch.Generator().manual_seed(t)) * 2)
+        inputs.append(f["color"])
+        still(f)
+    assert torch.allclose(still.accumulated_input, torch.stack(inputs).mean(0), rtol=1e-5, atol=1e-6)
+
+
+def test_accumulated_input_survives_a_switch_of_paths_and_drops_non_finite_values(fused):
+    model = _accumulating_model()
+    frames = [_frame(72, 128, seed=t, shift=(1.0, 0.5) if t else (0.0, 0.0)) for t in range(3)]
+    ref = FoveatedDenoiser(model=model, fused=False, half_history=False)
+    expected = [ref(f, gaze=(40.0, 30.0)).radiance for f in frames]
+    den = FoveatedDenoiser(model=model, half_history=False)
+    out = [den(frames[0], gaze=(40.0, 30.0)).radiance]
+    den._fused = None                                        # fused -> reference mid-sequence
+    out.append(den(frames[1], gaze=(40.0, 30.0)).radiance)
+    den._fused = fused                                       # and back
+    out.append(den(frames[2], gaze=(40.0, 30.0)).radiance)
+    for t, (x, y) in enumerate(zip(out, expected)):
+        assert torch.allclose(x, y, rtol=1e-4, atol=1e-5), f"frame {t}"
+    for use_fused in (True, False):                          # a NaN input never reaches a later frame
+        d = FoveatedDenoiser(model=model, fused=use_fused, sanitize=False, full=True)
+        bad = dict(frames[0], color=frames[0]["color"].clone())
+        bad["color"][..., 10:20, 10:20] = float("nan")
+        d(bad)
+        assert torch.isfinite(d.accumulated_input).all()
+        assert torch.isfinite(d(frames[1]).radiance).all()

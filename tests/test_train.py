@@ -485,3 +485,45 @@ def test_training_record_names_the_loss_the_run_used():
     assert "max(sg(x), sg(m))" in text(reference_floor=4) and "4x4 box mean" in text(reference_floor=4)
     only = text(reference_floor=8, floor_exclude_centre=True, floor_only=True)
     assert "sg(m)^2" in only and "leave-one-out 8x8 mean" in only and "max(" not in only
+
+
+def test_accumulate_input_over_init_weights_trains_and_infers_like_the_unroll(tmp_path):
+    """--init W --accumulate-input: W's weights unchanged (the same shapes), the network now filters
+    the accumulated input; training's unroll and full inference agree on it; resuming with the
+    other setting and a network without the history length are errors."""
+    from fovden.infer import FoveatedDenoiser
+    from fovden.model import load_checkpoint
+    from fovden.model.features import accumulate_input
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    first = train(_config(tmp_path, steps=1), progress=False)
+    assert not first.model.config.accumulate_input
+    ckpt = str(tmp_path / "run" / "checkpoint.pt")
+    rc = cli_main(["train", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "b"), "--steps", "1",
+                   "--batch-size", "1", "--crop", "32", "--frames", "3", "--lr", "1e-9", "--warmup", "1",
+                   "--threads", "1", "--val-every", "0", "--init", ckpt, "--accumulate-input", "--no-progress"])
+    assert rc == 0
+    acc_net, _ = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert acc_net.config.accumulate_input and acc_net.config.accumulate_alpha_min == 0.2
+    frames = _frames(tmp_path, n=4)
+    with torch.no_grad():
+        plain, acc = unroll(first.model.eval(), frames), unroll(acc_net.eval(), frames)
+    assert plain[-1].state.acc is None
+    # the state carries the accumulated input: frame 0 is its own input, later frames a blend
+    assert torch.equal(acc[0].state.acc, frames[0].color)
+    want = accumulate_input(frames[1].color, None, acc[1].state.length, 0.2)
+    assert torch.equal(want, frames[1].color)                    # no previous: the input itself
+    assert float(acc[-1].state.length.max()) == 4
+    assert not torch.allclose(acc[-1].state.acc, frames[-1].color)
+    assert not torch.allclose(acc[-1].radiance, plain[-1].radiance)   # the network sees another input
+    den = FoveatedDenoiser(model=acc_net, full=True, channels_last=False, half_history=False, fused=False)
+    keys = ("color", "albedo", "normal", "depth", "motion")
+    for t, f in enumerate(frames):
+        out = den({k: getattr(f, k) for k in keys}).radiance
+        assert torch.allclose(out, acc[t].radiance, rtol=1e-4, atol=1e-5), f"frame {t}"
+        assert torch.allclose(den.accumulated_input, acc[t].state.acc, rtol=1e-5, atol=1e-6), f"frame {t}"
+    with pytest.raises(FovdenError, match="cannot resume"):
+        train(_config(tmp_path, out=str(tmp_path / "b"), steps=2, accumulate_input=False, network=NetworkConfig()),
+              resume=True, progress=False)
+    with pytest.raises(FovdenError, match="needs history_length"):
+        NetworkConfig(accumulate_input=True, history_length=False)

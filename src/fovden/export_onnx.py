@@ -60,7 +60,9 @@ INPUT_NAME, OUTPUT_NAME = "input", "output"
 #: What the frame-level test vectors hold, in the order written (see :func:`vectors`).
 FRAME_VECTORS = ("color", "albedo", "normal", "depth", "motion",
                  "prev_radiance", "prev_depth", "prev_normal", "prev_length",
-                 "history", "valid", "length", "d", "depth_scale", "radiance")
+                 "history", "valid", "length", "d", "depth_scale", "radiance", "prev_acc", "acc")
+#: Vectors only a network with ``accumulate_input`` has: the previous and this frame's accumulated input.
+ACC_VECTORS = ("prev_acc", "acc")
 
 
 @dataclass
@@ -209,14 +211,15 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
         ``coarse`` (1, 3, ceil(h/2), ceil(w/2)) the coarser scale's result (not at the
         coarsest scale) and ``result`` (1, 3, h, w), the scale's log-illumination result.
         ``frame`` holds :data:`FRAME_VECTORS` (``prev_length`` and ``length``, the history
-        length n, only for a network with ``history_length``): frame 1's buffers (``color`` ..
+        length n, only for a network with ``history_length``; ``prev_acc`` and ``acc``, the
+        accumulated input, only with ``accumulate_input``): frame 1's buffers (``color`` ..
         ``motion``), frame 0's output and G-buffer (``prev_*``), and what the step computed from
         them (the warped ``history``, ``valid``, ``length``, ``d``, ``depth_scale`` (1, 1, 1, 1)
         and the final ``radiance``).
     """
     from .synthetic import synthetic_frame
     from .train.unroll import FrameInputs, history_length, scale_features, warped_history
-    from .model.features import to_radiance
+    from .model.features import accumulate_input, to_radiance
 
     keys = ("color", "albedo", "normal", "depth", "motion")
     frames = [FrameInputs.from_full_frame(*(f[k] for k in keys))
@@ -231,9 +234,12 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
     state = None
     with torch.no_grad():
         for frame in frames:
-            history, valid = warped_history(frame, state)
+            history, valid, warped_acc = warped_history(frame, state)
             length = history_length(frame, state, valid)
-            pyramid, d = scale_features(model, frame, history, valid, length)
+            acc = None
+            if model.config.accumulate_input:
+                acc = accumulate_input(frame.color, warped_acc, length, model.config.accumulate_alpha_min)
+            pyramid, d = scale_features(model, frame, history, valid, length, color=acc)
             handles = [u.register_forward_hook(hook(i)) for i, u in enumerate(model.unets, start=1)]
             try:
                 outs = model(pyramid)
@@ -241,7 +247,7 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
                 for handle in handles:
                     handle.remove()
             radiance = to_radiance(outs[0].result, d)
-            prev, state_next = state, (radiance, frame.depth, frame.normal, length)
+            prev, state_next = state, (radiance, frame.depth, frame.normal, length, acc)
             state = _State(*state_next)
     scales = {}
     for i in range(1, model.n_scales + 1):
@@ -255,8 +261,10 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
     values = {"color": frame.color, "albedo": frame.albedo, "normal": frame.normal, "depth": frame.depth,
               "motion": frame.motion, "prev_radiance": prev.radiance, "prev_depth": prev.depth,
               "prev_normal": prev.normal, "prev_length": prev.length, "history": history, "valid": valid,
-              "length": length, "d": d, "depth_scale": frame.depth_scale, "radiance": radiance}
-    names = [k for k in FRAME_VECTORS if model.config.history_length or k not in ("prev_length", "length")]
+              "length": length, "d": d, "depth_scale": frame.depth_scale, "radiance": radiance,
+              "prev_acc": prev.acc, "acc": acc}
+    names = [k for k in FRAME_VECTORS if (model.config.history_length or k not in ("prev_length", "length"))
+             and (model.config.accumulate_input or k not in ACC_VECTORS)]
     return scales, {k: _f32(values[k]) for k in names}
 
 
@@ -268,6 +276,7 @@ class _State:
     depth: torch.Tensor
     normal: torch.Tensor
     length: torch.Tensor
+    acc: torch.Tensor | None = None
 
 
 def _f32(x: torch.Tensor) -> np.ndarray:
@@ -406,6 +415,8 @@ def _constants(c) -> dict[str, Any]:
         out["blank_albedo"] = BLANK_ALBEDO
     if c.history_length:
         out["history_length_max"] = ch.HISTORY_LENGTH_MAX
+        if c.accumulate_input:   # acc = lerp(warp(prev_acc), color, max(alpha_min, 1 / n)), docs/onnx.md step 2
+            out["accumulate_alpha_min"] = c.accumulate_alpha_min
     if c.prediction == "kernel":
         out.update(kernel_size=c.kernel_size, history_kernel_size=c.history_kernel_size, masked_kernel_eps=1e-6)
     return out
@@ -472,7 +483,7 @@ def _feature_transform(name: str, c) -> str:
     """The formula of feature channel ``name`` at scale i for config ``c``."""
     comp = name.split(".")[-1]
     if name.startswith(("illum.", "history.")) and comp in "RGB":
-        src = "color" if name.startswith("illum.") else "history"
+        src = ("acc" if c.accumulate_input else "color") if name.startswith("illum.") else "history"
         if c.demodulate_per_scale:
             return f"log1p(max(down_i({src}.{comp}) / down_i(d.{comp}), 0))"
         return f"log1p(max(down_i({src}.{comp} / d.{comp}), 0))"

@@ -46,7 +46,7 @@ from .boxes import Box, box_area, expand_box  # noqa: F401 (box_area re-exported
 from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout, parse_display
 from . import kernels
 from .model.channels import HISTORY_LENGTH_MAX
-from .model.features import (BLANK_ALBEDO, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
+from .model.features import (BLANK_ALBEDO, accumulate_input, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
                              to_radiance)
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
@@ -193,12 +193,18 @@ class FrameFeatures:
             batch, its first frame's); the new history state keeps depth divided by it.
         length: (N, 1, H, W) float32 this frame's history length n, for the new state; None
             for a network without ``history_length`` (the state then keeps 0).
+        acc: this frame's accumulated noisy input (:func:`fovden.model.features.accumulate_input`)
+            of a network with ``accumulate_input``, for the next frame
+            (:attr:`FoveatedDenoiser.accumulated_input`): (N, 3, H, W) float32, or with
+            ``acc_kept`` already as kept, (N, H, W, 4) (:meth:`FoveatedDenoiser._keep_acc`); else None.
     """
 
     per_scale: dict[int, torch.Tensor | None]
     demod: Demodulation
     depth_scale: float
     length: torch.Tensor | None
+    acc: torch.Tensor | None = None
+    acc_kept: bool = False
 
 
 def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
@@ -262,11 +268,15 @@ class Backend:
         return unmodulated_albedo(albedo, depth)
 
     def features(self, f: dict[str, torch.Tensor], prev: torch.Tensor | None, prev_scale: float,
-                 regions: dict[int, tuple[Box | None, Box | None]]) -> FrameFeatures:
+                 regions: dict[int, tuple[Box | None, Box | None]], prev_acc: torch.Tensor | None = None,
+                 state_dtype: torch.dtype = torch.float16) -> FrameFeatures:
         """Stage 1. ``prev``: the history state (N, H, W, 8) as stored, or None (first frame, cut);
         ``prev_scale``: the depth scale its depth is divided by; ``regions``: scale ->
-        ``(exact, computed)`` boxes (:meth:`FoveatedDenoiser.regions`). Features are of the whole
-        frame, so a crop reads the full-resolution history and history length like the full run."""
+        ``(exact, computed)`` boxes (:meth:`FoveatedDenoiser.regions`); ``prev_acc``: the previous
+        accumulated input as kept (N, H, W, 4) (:meth:`FoveatedDenoiser._keep_acc`) of a network
+        with ``accumulate_input``, or None; ``state_dtype``: the dtype history is kept in. Features are
+        of the whole frame, so a crop reads the full-resolution history and history length like
+        the full run."""
         raise NotImplementedError
 
     def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None) -> torch.Tensor:
@@ -308,12 +318,18 @@ class TorchBackend(Backend):
     :mod:`fovden.pyramid`): any device, any batch. Reads the interleaved history state through
     a permuted (N, 8, H, W) view (no copy)."""
 
-    def features(self, f, prev, prev_scale, regions) -> FrameFeatures:
+    def features(self, f, prev, prev_scale, regions, prev_acc=None, state_dtype=torch.float16) -> FrameFeatures:
         cfg = self.model.config
         state = None if prev is None else prev.permute(0, 3, 1, 2)   # (N, 8, H, W) view of (N, H, W, 8)
+        warped_acc = None
         if state is None:
             history = torch.zeros_like(f["color"])
             valid = torch.zeros_like(f["depth"])
+        elif cfg.accumulate_input and prev_acc is not None:   # one pass: [radiance, acc, depth, normal]
+            acc_prev = prev_acc.permute(0, 3, 1, 2)[:, 0:3]     # (N, 3, H, W) view of (N, H, W, 4)
+            packed = torch.cat((state[:, 0:3], acc_prev, state[:, 3:7]), dim=1).float()
+            warped, valid = reproject(packed, f["motion"], f["depth"], f["normal"], prev_depth_scale=prev_scale)
+            history, warped_acc = warped[:, 0:3], warped[:, 3:6]
         else:
             history, valid = reproject(state[:, :7].float(), f["motion"], f["depth"], f["normal"],
                                        prev_depth_scale=prev_scale)
@@ -321,9 +337,12 @@ class TorchBackend(Backend):
         if cfg.history_length:
             length = reproject_history_length(None if state is None else state[:, 7:8], f["motion"], valid,
                                               HISTORY_LENGTH_MAX)
+        acc = None
+        if cfg.accumulate_input:
+            acc = accumulate_input(f["color"], warped_acc, length, cfg.accumulate_alpha_min)
         scale = frame_depth_scale(f["depth"])
         per_scale = cfg.demodulate_per_scale
-        lin, d = linear_features(f["color"], f["albedo"], f["normal"], f["depth"], history, valid,
+        lin, d = linear_features(f["color"] if acc is None else acc, f["albedo"], f["normal"], f["depth"], history, valid,
                                  scale, eps=cfg.demod_eps, demodulate=not per_scale, length=length)
         lin_pyr = build_pyramid(lin, self.model.n_scales)
         d_pyr = build_pyramid(d, self.model.n_scales) if per_scale else None
@@ -333,7 +352,7 @@ class TorchBackend(Backend):
             return compress(demodulate(x, crop(d_pyr[i - 1], box)) if per_scale else x)
         pyr = {i: None if computed is None else level(i, computed) for i, (_, computed) in regions.items()}
         # a batch stores every depth / the first frame's scale
-        return FrameFeatures(pyr, Demodulation.of(d), float(scale.flatten()[0]), length)
+        return FrameFeatures(pyr, Demodulation.of(d), float(scale.flatten()[0]), length, acc)
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
@@ -395,20 +414,25 @@ class FusedBackend(Backend):
     def unmodulated_albedo(self, albedo, depth) -> torch.Tensor:
         return self.kernels.unmodulated_albedo(albedo, depth, BLANK_ALBEDO)   # one pass (kernels v30)
 
-    def features(self, f, prev, prev_scale, regions) -> FrameFeatures:
+    def features(self, f, prev, prev_scale, regions, prev_acc=None, state_dtype=torch.float16) -> FrameFeatures:
         cfg = self.model.config
         n = self.model.n_scales
         boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
         scale = self.kernels.depth_scale(f["depth"])
+        acc = None
+        if cfg.accumulate_input:   # written by prepare as kept (FoveatedDenoiser._keep_acc)
+            _, _, h, w = f["color"].shape
+            acc = f["color"].new_empty(1, h, w, 4, dtype=state_dtype)
         outs = self.kernels.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
                                     prev, prev_scale, scale, cfg.demod_eps,
                                     DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True,
                                     HISTORY_LENGTH_MAX if cfg.history_length else 0,
-                                    cfg.demodulate_per_scale)
+                                    cfg.demodulate_per_scale, prev_acc, acc,
+                                    cfg.accumulate_alpha_min if cfg.accumulate_input else 0.0)
         # level i: (1, h, w, C) -> a channels-last (1, C, h, w) view; outs[n]: this frame's n (1, 1, H, W)
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
         return FrameFeatures(pyr, Demodulation(f["albedo"], f["depth"], cfg.demod_eps), scale,
-                             outs[n] if cfg.history_length else None)
+                             outs[n] if cfg.history_length else None, acc, acc_kept=True)
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         n = self.model.n_scales
@@ -515,6 +539,7 @@ class FoveatedDenoiser:
         self.band = band
         self._state: torch.Tensor | None = None   # the history state (N, H, W, 8), see Backend
         self._state_scale = 1.0                   # the depth scale the state's depth is divided by
+        self._acc: torch.Tensor | None = None     # accumulated input (N, H, W, 4), accumulate_input only
         self.half_history = bool(half_history)
         if runtime != "torch" and half:
             raise FovdenError(f"--half runs the PyTorch UNets under autocast; it does not apply to --backend {runtime}")
@@ -533,7 +558,7 @@ class FoveatedDenoiser:
     def reset(self) -> None:
         """Forget the temporal history (call on a camera cut or a new sequence); the history
         length starts again at 1."""
-        self._state, self._state_scale = None, 1.0
+        self._state, self._state_scale, self._acc = None, 1.0, None
 
     def layout(self, width: int, height: int, gaze: tuple[float, float]) -> FoveationLayout:
         """The foveation layout this denoiser uses for a frame size and gaze."""
@@ -597,12 +622,15 @@ class FoveatedDenoiser:
             layout = self.layout(w, h, (float(gx), float(gy)))
         regions = self._whole_regions(w, h) if full else self.regions(layout)
         backend = self._backend(f)
-        feats = backend.features(f, self._history(f), self._state_scale, regions)
+        prev = self._history(f)
+        feats = backend.features(f, prev, self._state_scale, regions, None if prev is None else self._acc,
+                                 self.history_dtype)
         timings = {"prepare": self._clock() - t0}
         layers = self._run_layers(backend, feats, regions, (w, h), timings)
         t = self._clock()
         radiance, self._state = backend.finish(layers, layout, f, feats, self.history_dtype)
         self._state_scale = feats.depth_scale
+        self._acc = feats.acc if feats.acc is None or feats.acc_kept else self._keep_acc(feats.acc)
         timings["composite"] = self._clock() - t
         timings["total"] = self._clock() - t0
         return DenoiseResult(radiance, layers, layout, timings)
@@ -678,6 +706,29 @@ class FoveatedDenoiser:
         state = self._state.permute(0, 3, 1, 2).to(torch.float32, memory_format=torch.contiguous_format, copy=True)
         state[:, 3:4] *= self._state_scale
         return state
+
+    @property
+    def accumulated_input(self) -> torch.Tensor | None:
+        """The accumulated noisy input kept for the next frame, (1, 3, H, W) float32 radiance
+        (``NetworkConfig.accumulate_input``; values as stored, e.g. float16-rounded), or None."""
+        if self._acc is None:
+            return None
+        return self._acc.permute(0, 3, 1, 2)[:, 0:3].to(torch.float32, memory_format=torch.contiguous_format,
+                                                         copy=True)
+
+    def _keep_acc(self, acc: torch.Tensor) -> torch.Tensor:
+        """The accumulated input as kept between frames: (N, H, W, 4) pixel-interleaved ``[RGB, 0]``
+        (as the history state, one load a tap), :attr:`history_dtype` (float16 saturating at
+        :data:`HALF_MAX`), non-finite values 0 (the finite-history rule of :func:`drop_non_finite`:
+        the next frame's history is rejected there, and the accumulation restarts from that frame's
+        input exactly). The fused ``prepare`` writes the same."""
+        n, _, h, w = acc.shape
+        kept = acc.new_zeros(n, h, w, 4, dtype=self.history_dtype)
+        acc = acc.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
+        if self.history_dtype == torch.float16:
+            acc = acc.clamp_max(HALF_MAX)
+        kept.permute(0, 3, 1, 2)[:, 0:3].copy_(acc)
+        return kept
 
     def _history(self, f: dict[str, torch.Tensor]) -> torch.Tensor | None:
         """The history state as stored (N, H, W, 8) (:class:`Backend`; its dtype, depth /

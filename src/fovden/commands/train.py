@@ -98,6 +98,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="do not demodulate surfaces whose albedo is blank (emitters, windows with a black "
                              "BSDF; features.unmodulated_albedo): the default of new networks; with --init it "
                              "overrides the weights' setting (shapes are the same)")
+    parser.add_argument("--accumulate-input", action=argparse.BooleanOptionalAction, default=None,
+                        help="filter the noisy input accumulated over time, as SVGF does (blend weight "
+                             "max(0.2, 1 / n), n the frames since disocclusion; needs the history length; "
+                             "docs/method.md); with --init it overrides the weights' setting (shapes are the same)")
     parser.add_argument("--stop-patience", type=int, default=d.stop_patience, metavar="K",
                         help="stop when K validations in a row brought no gain (needs --val, the selection "
                              "set, and --val-every); the best weights are kept as RUN/best.pt (default 0: "
@@ -148,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         log_every=args.log_every, amp=args.amp, compile=args.compile, seed=args.seed, network=network,
         freeze_scales=tuple(args.freeze_scales), detach_coarse=args.detach_coarse,
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,
-        blank_albedo=args.unmodulated_blank_albedo, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
+        blank_albedo=args.unmodulated_blank_albedo, accumulate_input=args.accumulate_input, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,
                         floor_exclude_centre=args.loss_floor_exclude_centre,

@@ -69,6 +69,12 @@ struct FrameInputs {
   int nrow = kRow;               // planar rows per level: kRow, or kRow + 1 with the history length
   int nfeat = kFeat;             // features written per pixel: kFeat, or kFeat + 1
   float* length_out = nullptr;   // (H, W) this frame's n, with the history length
+  // NetworkConfig.accumulate_input (features.accumulate_input; needs the history length):
+  float alpha_min = 0.f;         // > 0: accumulate, blend weight max(alpha_min, 1 / n)
+  const void* prev_acc = nullptr;  // (H, W, 4) the previous accumulated input [RGB, 0], the state's
+                                   // dtype; null: none (the accumulation starts from this frame)
+  void* acc_out = nullptr;       // (H, W, 4) this frame's, as kept (finite, float16 saturating)
+  bool acc_half = false;         // acc_out (and prev_acc) float16
   std::vector<float> base_x, base_y;   // grid_sample coordinates of pixel centres (warp._base_grid)
   float step_x = 0.f, step_y = 0.f;    // 2 / W, 2 / H
 };
@@ -340,6 +346,57 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
 // feature 1 / n, and n itself goes to in.length_out (a second, small loop).
 inline const float* hs7(const RowWork& r, int W) { return r.h.data() + static_cast<int64_t>(7) * W; }
 
+// features.accumulate_input on row y, after the history length loop: acc = lerp(warp(acc_prev),
+// color, max(alpha_min, 1 / n)), the previous accumulated input read at the history's bilinear taps
+// (history_taps' o00 / dx / dy / wx / wy, the same blend), torch.lerp's two forms; n = 1 where the
+// history was rejected, so acc = color exactly there (weight 1). The illumination features f[0..2]
+// become acc (divided by d here without per-scale demodulation), and acc_out keeps acc with the
+// finite-history rule (non-finite -> 0; float16 saturating at 65504, as FoveatedDenoiser._keep_acc).
+inline __m128 load4(const float* p) { return _mm_loadu_ps(p); }
+inline __m128 load4(const at::Half* p) { return _mm_cvtph_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(p))); }
+inline void store4(float* p, __m128 v) { _mm_storeu_ps(p, v); }
+inline void store4(at::Half* p, __m128 v) {
+  _mm_storel_epi64(reinterpret_cast<__m128i*>(p), _mm_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT));
+}
+
+template <typename T>
+void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const f[]) {
+  const int W = in.W;
+  const int64_t row = static_cast<int64_t>(y) * W;
+  const T* prev = in.prev != nullptr ? static_cast<const T*>(in.prev_acc) : nullptr;
+  T* out = static_cast<T*>(in.acc_out) + row * 4;
+  const float* nl = in.length_out + row;
+  const float* col[3] = {in.color[0] + row, in.color[1] + row, in.color[2] + row};
+  const float* alb[3] = {in.albedo[0] + row, in.albedo[1] + row, in.albedo[2] + row};
+  const float* dep = in.depth + row;
+  constexpr bool half = std::is_same<T, at::Half>::value;
+  const int64_t down = static_cast<int64_t>(W) * 4;
+  for (int x = 0; x < W; ++x) {
+    alignas(16) float h[4] = {0.f, 0.f, 0.f, 0.f};
+    if (prev != nullptr) {
+      const T* p00 = prev + static_cast<int64_t>(r.o00[x] / kState) * 4;   // o00 = (y0 W + x0) kState
+      const int64_t dx = r.dx[x] != 0 ? 4 : 0, dy = r.dy[x] != 0 ? down : 0;
+      const __m128 a = load4(p00), b = load4(p00 + dx), c = load4(p00 + dy), d = load4(p00 + dy + dx);
+      const __m128 w = _mm_set1_ps(r.wx[x]);
+      const __m128 top = _mm_fmadd_ps(w, _mm_sub_ps(b, a), a);
+      const __m128 bottom = _mm_fmadd_ps(w, _mm_sub_ps(d, c), c);
+      _mm_store_ps(h, _mm_fmadd_ps(_mm_set1_ps(r.wy[x]), _mm_sub_ps(bottom, top), top));
+    }
+    const float alpha = prev != nullptr ? vmax(1.f / nl[x], in.alpha_min) : 1.f;
+    const bool escaped = dep[x] <= 0.f;
+    alignas(16) float kept[4] = {0.f, 0.f, 0.f, 0.f};
+    for (int c = 0; c < 3; ++c) {
+      const float s0 = h[c], e = col[c][x];
+      const float v = alpha < 0.5f ? s0 + alpha * (e - s0) : e - (e - s0) * (1.f - alpha);   // torch.lerp
+      const float dc = escaped ? in.escaped_factor : alb[c][x] + in.eps;
+      f[c][x] = in.per_scale ? v : v / dc;
+      const float k = std::isfinite(v) ? v : 0.f;
+      kept[c] = half ? vmin(k, 65504.f) : k;
+    }
+    store4(out + static_cast<int64_t>(x) * 4, _mm_load_ps(kept));
+  }
+}
+
 template <bool PerScale>
 void feature_row_impl(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const int W = in.W;
@@ -407,6 +464,10 @@ void feature_row_impl(const FrameInputs& in, int y, RowWork& r, float* dst) {
       nl[x] = n;
       fl[x] = 1.f / n;
     }
+  }
+  if (in.alpha_min > 0.f) {
+    if (in.acc_half) accumulate_row<at::Half>(in, y, r, f);
+    else accumulate_row<float>(in, y, r, f);
   }
 }
 
@@ -526,6 +587,16 @@ bool check_state(const torch::Tensor& t, const char* name, int64_t h, int64_t w)
   return t.dtype() == torch::kFloat16;
 }
 
+// The accumulated input kept between frames: contiguous float32 or float16 (1, H, W, 4), [RGB, 0].
+// Returns whether it is float16.
+bool check_acc(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
+  TORCH_CHECK((t.dtype() == torch::kFloat32 || t.dtype() == torch::kFloat16) && t.dim() == 4 && t.size(0) == 1
+              && t.size(1) == h && t.size(2) == w && t.size(3) == 4 && t.is_contiguous(),
+              name, " must be a contiguous float32 or float16 (1, ", h, ", ", w, ", 4) tensor, got ",
+              t.dtype(), " ", t.sizes());
+  return t.dtype() == torch::kFloat16;
+}
+
 }  // namespace
 
 // Warp the history, test validity, build the linear features and their pyramid, log-compress,
@@ -543,12 +614,19 @@ bool check_state(const torch::Tensor& t, const char* name, int64_t h, int64_t w)
 // (the result is then a (1, 0, 0, C) tensor). Returns one (1, h, w, C) tensor per level, C = 10
 // or 11, then this frame's n as a (1, 1, H, W) float32 plane for composite_finish's state (with
 // n_max = 0 an empty (1, 1, 0, 0) tensor).
+//
+// alpha_min > 0: the accumulated input (NetworkConfig.accumulate_input, features.accumulate_input;
+// needs n_max > 0): the illumination features are made of acc = lerp(warp(prev_acc), color,
+// max(alpha_min, 1 / n)) instead of color, prev_acc (1, H, W, 4) read at the history's taps (None,
+// or no prev: acc = color), and acc is written to acc_out (1, H, W, 4), float32 or float16, kept as
+// FoveatedDenoiser._keep_acc keeps it.
 std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, torch::Tensor normal,
                                    torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
                                    double prev_depth_scale,
                                    double depth_scale, double eps, double depth_tol, double normal_cos,
                                    std::vector<std::vector<int64_t>> boxes, bool compress, int64_t n_max,
-                                   bool per_scale) {
+                                   bool per_scale, c10::optional<torch::Tensor> prev_acc,
+                                   c10::optional<torch::Tensor> acc_out, double alpha_min) {
   const int64_t H = color.size(2), W = color.size(3);
   check_plane(color, "color", 3, H, W);
   check_plane(albedo, "albedo", 3, H, W);
@@ -587,6 +665,19 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   torch::Tensor length_plane = n_max > 0 ? torch::empty({1, 1, H, W}, color.options())
                                          : torch::empty({1, 1, 0, 0}, color.options());
   if (n_max > 0) in.length_out = length_plane.data_ptr<float>();
+  if (alpha_min > 0.0) {   // NetworkConfig.accumulate_input
+    TORCH_CHECK(n_max > 0, "the accumulated input (alpha_min > 0) needs the history length (n_max > 0)");
+    TORCH_CHECK(alpha_min <= 1.0, "alpha_min must be in (0, 1], got ", alpha_min);
+    TORCH_CHECK(acc_out.has_value() && acc_out->defined(), "alpha_min > 0 needs acc_out");
+    const bool out_half = check_acc(*acc_out, "acc_out", H, W);
+    in.acc_half = out_half;
+    in.acc_out = acc_out->data_ptr();
+    in.alpha_min = static_cast<float>(alpha_min);
+    if (prev_acc.has_value() && prev_acc->defined() && in.prev != nullptr) {
+      TORCH_CHECK(check_acc(*prev_acc, "prev_acc", H, W) == out_half, "prev_acc and acc_out must have one dtype");
+      in.prev_acc = prev_acc->data_ptr();
+    }
+  }
   // warp._base_grid: (arange + 0.5) * (2 / size) - 1, in float32
   in.step_x = static_cast<float>(2.0 / W);
   in.step_y = static_cast<float>(2.0 / H);
@@ -1535,7 +1626,11 @@ torch::Tensor expm1_tensor(torch::Tensor x) {
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "fovden fused CPU kernels (see fused.cpp)";
-  m.def("prepare", &prepare, "warp + validity + features + pyramid + log compression, one pass");
+  m.def("prepare", &prepare, py::arg("color"), py::arg("albedo"), py::arg("normal"), py::arg("depth"),
+        py::arg("motion"), py::arg("prev"), py::arg("prev_depth_scale"), py::arg("depth_scale"), py::arg("eps"),
+        py::arg("depth_tol"), py::arg("normal_cos"), py::arg("boxes"), py::arg("compress"), py::arg("n_max"),
+        py::arg("per_scale"), py::arg("prev_acc") = py::none(), py::arg("acc_out") = py::none(),
+        py::arg("alpha_min") = 0.0, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");

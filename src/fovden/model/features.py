@@ -78,6 +78,36 @@ def encode_history_length(n: torch.Tensor) -> torch.Tensor:
     return torch.reciprocal(n)
 
 
+def accumulate_input(color: torch.Tensor, warped: torch.Tensor | None, length: torch.Tensor,
+                     alpha_min: float) -> torch.Tensor:
+    """SVGF's temporal accumulation of the noisy input (Schied et al. 2017, Sec. 4.1).
+
+    ``acc_t = warped + max(alpha_min, 1 / n) * (color - warped)``, ``n`` the history length
+    (:func:`fovden.warp.reproject_history_length`: 1 where the history was rejected, so
+    ``acc_t = color`` exactly there; ``torch.lerp`` with weight 1 returns its end). A running
+    mean over the first ``1 / alpha_min`` frames since disocclusion, then an exponential moving
+    average: an unbiased estimate of the pixel's radiance on a static surface with about
+    ``(2 - alpha_min) / alpha_min`` (9 at 0.2) times the samples of one frame, which is what
+    the network's kernels then filter (``NetworkConfig.accumulate_input``; Isik et al. 2021 feed
+    their network the same kind of accumulated input). Radiance, not demodulated: the history
+    (``history.R/G/B``) is kept the same way, and both are demodulated by the current albedo.
+
+    Args:
+        color: (N, 3, H, W) this frame's noisy radiance.
+        warped: (N, 3, H, W) the previous frame's accumulated input warped to this frame
+            (:func:`fovden.warp.reproject`), or None on a first frame.
+        length: (N, 1, H, W) this frame's history length ``n >= 1``.
+        alpha_min: the smallest blend weight (SVGF: 0.2).
+
+    Returns:
+        (N, 3, H, W) the accumulated input (a new tensor).
+    """
+    if warped is None:
+        return color.clone()
+    alpha = torch.reciprocal(length).clamp_min_(alpha_min)
+    return torch.lerp(warped, color, alpha)
+
+
 def linear_features(
     color: torch.Tensor,
     albedo: torch.Tensor,

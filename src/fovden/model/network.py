@@ -91,6 +91,11 @@ class NetworkConfig:
     history_length: bool = True            # the history.length feature (1 / frames since disocclusion,
                                            # fovden.model.channels); False: the 10 features before it
                                            # (checkpoints without the field)
+    accumulate_input: bool = False         # the illumination every scale filters is the noisy input
+                                           # accumulated over time (SVGF's temporal accumulation,
+                                           # features.accumulate_input; needs history_length);
+                                           # False: this frame's noisy input alone (the weights before it)
+    accumulate_alpha_min: float = 0.2      # its blend weight max(alpha_min, 1 / n) (Schied et al. 2017: 0.2)
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -102,6 +107,10 @@ class NetworkConfig:
             k = getattr(self, name)
             if k < 1 or k % 2 == 0:
                 raise CheckpointError(f"{name} must be odd and >= 1, got {k}")
+        if self.accumulate_input and not self.history_length:
+            raise CheckpointError("accumulate_input needs history_length (its blend weight is max(alpha_min, 1 / n))")
+        if not 0.0 < self.accumulate_alpha_min <= 1.0:
+            raise CheckpointError(f"accumulate_alpha_min must be in (0, 1], got {self.accumulate_alpha_min}")
         if self.feature_channels is None:
             self.feature_channels = ch.feature_channels(self.history_length)
         if self.output_channels is None:

@@ -95,6 +95,8 @@ class TrainConfig:
                                        # adds the channel with zero weights (network.with_history_length:
                                        # the same outputs to start from); None = the network's own
     blank_albedo: bool | None = None   # NetworkConfig.unmodulated_blank_albedo, also over --init's weights
+    accumulate_input: bool | None = None   # NetworkConfig.accumulate_input, also over --init's weights
+                                       # (the same shapes: the UNets then filter the accumulated input)
     stop_patience: int = 0             # stop after this many validations without a gain (0: run to --steps)
     stop_min_delta: float = 0.005      # a "gain" lowers the best validation loss by this fraction
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -537,6 +539,13 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
             raise CheckpointError(f"{ckpt}: was trained {'without' if config.blank_albedo else 'with'} "
                                   "--unmodulated-blank-albedo; it cannot resume with the other setting")
         config.network = dataclasses.replace(config.network, unmodulated_blank_albedo=config.blank_albedo)
+    if config.accumulate_input is not None and config.accumulate_input != config.network.accumulate_input:
+        if resuming:
+            raise CheckpointError(f"{ckpt}: was trained {'without' if config.accumulate_input else 'with'} "
+                                  "--accumulate-input; it cannot resume with the other setting")
+        if config.accumulate_input and not config.network.history_length:
+            raise CheckpointError("--accumulate-input needs the history length channel (--history-length)")
+        config.network = dataclasses.replace(config.network, accumulate_input=config.accumulate_input)
     model = MultiScaleDenoiser(config.network).to(ctx.device)
     if init_weights is not None:
         model.load_state_dict(init_weights)

@@ -7,7 +7,9 @@ For frame t (Milef & Kalantari 2021, Sec. 2; channel layout in :mod:`fovden.mode
                               depth_{t-1}, normal_{t-1})            # zeros on the first frame
     n_t       = valid_t ? min(nearest_warp(n_{t-1}) + 1, 32) : 1    # history length, 1 on the first
                                                                     # frame (reproject_history_length)
-    feats, d  = linear_features(color_t, albedo_t, normal_t, depth_t,
+    acc_t     = lerp(backward_warp(acc_{t-1}), color_t, max(0.2, 1 / n_t))   # with accumulate_input
+                                                                    # (features.accumulate_input), else color_t
+    feats, d  = linear_features(acc_t, albedo_t, normal_t, depth_t,
                                 history_t, valid_t, depth_scale_t,
                                 n_t if the network has history_length)  # scale of the WHOLE frame
     outs      = model(feature_pyramid(feats, N, d))                 # outs[0] = layer 1 (finest);
@@ -29,7 +31,7 @@ from typing import Mapping, Sequence
 import torch
 
 from ..model.channels import HISTORY_LENGTH_MAX
-from ..model.features import feature_pyramid, frame_depth_scale, linear_features, to_radiance, unmodulated_albedo
+from ..model.features import accumulate_input, feature_pyramid, frame_depth_scale, linear_features, to_radiance, unmodulated_albedo
 from ..model.network import ScaleOutput
 from ..pyramid import downsample_to_layer
 from ..warp import reproject, reproject_history_length
@@ -100,6 +102,8 @@ class RecurrentState:
         length: (N, 1, H, W) this frame's history length ``n`` (frames since disocclusion, 1 where
             the history was rejected; :func:`fovden.warp.reproject_history_length`), carried to
             the next frame whether or not the network reads it; None counts as 1 everywhere.
+        acc: (N, 3, H, W) this frame's accumulated noisy input (:func:`fovden.model.features.accumulate_input`)
+            of a network with ``accumulate_input``, else None.
     """
 
     radiance: torch.Tensor
@@ -109,24 +113,29 @@ class RecurrentState:
     valid: torch.Tensor
     d: torch.Tensor
     length: torch.Tensor | None = None
+    acc: torch.Tensor | None = None
 
     def detached(self) -> "RecurrentState":
         """The same state cut from the autograd graph (truncated back-propagation / inference)."""
         return RecurrentState(*(None if getattr(self, f) is None else getattr(self, f).detach() for f in
-                                ("radiance", "depth", "normal", "history", "valid", "d", "length")))
+                                ("radiance", "depth", "normal", "history", "valid", "d", "length", "acc")))
 
 
-def warped_history(frame: FrameInputs, prev: RecurrentState | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(history, valid)`` for ``frame``: the previous output warped by this frame's motion.
+def warped_history(frame: FrameInputs, prev: RecurrentState | None
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """``(history, valid, acc)`` for ``frame``: the previous output (and accumulated input, where the
+    state has one) warped by this frame's motion.
 
-    Returns (N, 3, H, W) linear radiance and an (N, 1, H, W) {0, 1} mask; zeros when ``prev``
-    is None (the first frame of a sequence).
+    Returns (N, 3, H, W) linear radiance, an (N, 1, H, W) {0, 1} mask and the (N, 3, H, W) warped
+    accumulated input or None; zeros and None when ``prev`` is None (the first frame of a sequence).
     """
     if prev is None:
-        return torch.zeros_like(frame.color), torch.zeros_like(frame.depth)
-    # the same one-pass reprojection as inference (fovden.infer): [radiance, depth, normal] packed
-    packed = torch.cat((prev.radiance, prev.depth, prev.normal), dim=1)
-    return reproject(packed, frame.motion, frame.depth, frame.normal)
+        return torch.zeros_like(frame.color), torch.zeros_like(frame.depth), None
+    # the same one-pass reprojection as inference (fovden.infer): [radiance, (acc,) depth, normal] packed
+    quantity = (prev.radiance,) if prev.acc is None else (prev.radiance, prev.acc)
+    packed = torch.cat(quantity + (prev.depth, prev.normal), dim=1)
+    warped, valid = reproject(packed, frame.motion, frame.depth, frame.normal)
+    return warped[:, 0:3], valid, (None if prev.acc is None else warped[:, 3:6])
 
 
 def history_length(frame: FrameInputs, prev: RecurrentState | None, valid: torch.Tensor) -> torch.Tensor:
@@ -140,12 +149,14 @@ def history_length(frame: FrameInputs, prev: RecurrentState | None, valid: torch
 
 
 def scale_features(model, frame: FrameInputs, history: torch.Tensor, valid: torch.Tensor,
-                   length: torch.Tensor | None = None) -> tuple[list[torch.Tensor], torch.Tensor]:
+                   length: torch.Tensor | None = None, color: torch.Tensor | None = None
+                   ) -> tuple[list[torch.Tensor], torch.Tensor]:
     """Every scale's compressed features for ``frame``, demodulated as ``model``'s config says.
 
     ``length``: the (N, 1, H, W) history length (:func:`history_length`, e.g. a
     :class:`RecurrentState`'s ``length``); required when the network has ``history_length``,
-    ignored otherwise.
+    ignored otherwise. ``color``: the (N, 3, H, W) radiance the illumination features are made
+    of, the accumulated input of a network with ``accumulate_input``; None: ``frame.color``.
 
     Returns ``(pyramid, d)``: ``[scale1, ..., scaleN]`` (N, C, h_i, w_i) and the (N, 3, H, W)
     demodulation factor.
@@ -155,7 +166,7 @@ def scale_features(model, frame: FrameInputs, history: torch.Tensor, valid: torc
     if config.history_length and length is None:
         raise ValueError("this network reads the history length: pass scale_features(..., length=state.length)")
     albedo = unmodulated_albedo(frame.albedo, frame.depth) if config.unmodulated_blank_albedo else frame.albedo
-    feats, d = linear_features(frame.color, albedo, frame.normal, frame.depth, history, valid,
+    feats, d = linear_features(frame.color if color is None else color, albedo, frame.normal, frame.depth, history, valid,
                                frame.depth_scale, eps=config.demod_eps, demodulate=not per_scale,
                                length=length if config.history_length else None)
     return feature_pyramid(feats, config.n_scales, d if per_scale else None), d
@@ -175,12 +186,15 @@ def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None, d
         ``(radiance, outs, new_state)``: (N, 3, H, W) float32 linear HDR output, the
         per-scale :class:`ScaleOutput` list (index 0 = layer 1), and the state for frame t+1.
     """
-    history, valid = warped_history(frame, prev_state)
+    history, valid, warped_acc = warped_history(frame, prev_state)
     length = history_length(frame, prev_state, valid)
-    pyramid, d = scale_features(model, frame, history, valid, length)
+    acc = None
+    if model.config.accumulate_input:                             # SVGF's accumulation of the input
+        acc = accumulate_input(frame.color, warped_acc, length, model.config.accumulate_alpha_min)
+    pyramid, d = scale_features(model, frame, history, valid, length, color=acc)
     outs = model(pyramid, detach_coarse=detach_coarse)           # coarse-to-fine, [layer1..layerN]
     radiance = to_radiance(outs[0].result.float(), d)               # re-modulate by the albedo
-    return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d, length)
+    return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d, length, acc)
 
 
 def layer_radiances(outs: Sequence[ScaleOutput], d: torch.Tensor) -> list[torch.Tensor]:
