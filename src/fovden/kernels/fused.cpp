@@ -359,6 +359,18 @@ inline void store4(at::Half* p, __m128 v) {
   _mm_storel_epi64(reinterpret_cast<__m128i*>(p), _mm_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT));
 }
 
+// Bilinear blend of a pixel's 4-value accumulated input at its history taps (history_taps' blend).
+template <typename T>
+inline __m128 acc_taps(const T* prev, const RowWork& r, int x, int64_t down) {
+  const T* p00 = prev + static_cast<int64_t>(r.o00[x] / kState) * 4;   // o00 = (y0 W + x0) kState
+  const int64_t dx = r.dx[x] != 0 ? 4 : 0, dy = r.dy[x] != 0 ? down : 0;
+  const __m128 a = load4(p00), b = load4(p00 + dx), c = load4(p00 + dy), d = load4(p00 + dy + dx);
+  const __m128 w = _mm_set1_ps(r.wx[x]);
+  const __m128 top = _mm_fmadd_ps(w, _mm_sub_ps(b, a), a);
+  const __m128 bottom = _mm_fmadd_ps(w, _mm_sub_ps(d, c), c);
+  return _mm_fmadd_ps(_mm_set1_ps(r.wy[x]), _mm_sub_ps(bottom, top), top);
+}
+
 template <typename T>
 void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const f[]) {
   const int W = in.W;
@@ -371,23 +383,44 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
   const float* dep = in.depth + row;
   constexpr bool half = std::is_same<T, at::Half>::value;
   const int64_t down = static_cast<int64_t>(W) * 4;
-  for (int x = 0; x < W; ++x) {
-    alignas(16) float h[4] = {0.f, 0.f, 0.f, 0.f};
-    if (prev != nullptr) {
-      const T* p00 = prev + static_cast<int64_t>(r.o00[x] / kState) * 4;   // o00 = (y0 W + x0) kState
-      const int64_t dx = r.dx[x] != 0 ? 4 : 0, dy = r.dy[x] != 0 ? down : 0;
-      const __m128 a = load4(p00), b = load4(p00 + dx), c = load4(p00 + dy), d = load4(p00 + dy + dx);
-      const __m128 w = _mm_set1_ps(r.wx[x]);
-      const __m128 top = _mm_fmadd_ps(w, _mm_sub_ps(b, a), a);
-      const __m128 bottom = _mm_fmadd_ps(w, _mm_sub_ps(d, c), c);
-      _mm_store_ps(h, _mm_fmadd_ps(_mm_set1_ps(r.wy[x]), _mm_sub_ps(bottom, top), top));
+  const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f), halfv = _mm_set1_ps(0.5f);
+  const __m128 amin = _mm_set1_ps(in.alpha_min), eps = _mm_set1_ps(in.eps), esc = _mm_set1_ps(in.escaped_factor);
+  const __m128 sat = _mm_set1_ps(65504.f);
+  int x = 0;
+  // 4 pixels at a time: their taps, a 4x4 transpose to R, G, B planes, the blend as ATen's
+  // vectorised lerp (base + coeff (end - start), coeff = w or w - 1), the kept values transposed back
+  for (; x + 4 <= W; x += 4) {
+    __m128 h[4];
+    for (int k = 0; k < 4; ++k) h[k] = prev != nullptr ? acc_taps(prev, r, x + k, down) : zero;
+    _MM_TRANSPOSE4_PS(h[0], h[1], h[2], h[3]);
+    const __m128 alpha = prev != nullptr ? _mm_max_ps(_mm_div_ps(one, _mm_loadu_ps(nl + x)), amin) : one;
+    const __m128 low = _mm_cmplt_ps(alpha, halfv);
+    const __m128 coeff = _mm_blendv_ps(_mm_sub_ps(alpha, one), alpha, low);
+    const __m128 escaped = _mm_cmple_ps(_mm_loadu_ps(dep + x), zero);
+    __m128 kept[4];
+    for (int c = 0; c < 3; ++c) {
+      const __m128 e = _mm_loadu_ps(col[c] + x);
+      const __m128 v = _mm_fmadd_ps(coeff, _mm_sub_ps(e, h[c]), _mm_blendv_ps(e, h[c], low));
+      const __m128 d = _mm_blendv_ps(_mm_add_ps(_mm_loadu_ps(alb[c] + x), eps), esc, escaped);
+      _mm_storeu_ps(f[c] + x, in.per_scale ? v : _mm_div_ps(v, d));
+      const __m128 finite = _mm_cmpeq_ps(_mm_sub_ps(v, v), zero);   // false for inf and NaN
+      const __m128 k = _mm_and_ps(finite, v);
+      kept[c] = half ? _mm_min_ps(k, sat) : k;
     }
+    kept[3] = zero;
+    _MM_TRANSPOSE4_PS(kept[0], kept[1], kept[2], kept[3]);
+    for (int k = 0; k < 4; ++k) store4(out + static_cast<int64_t>(x + k) * 4, kept[k]);
+  }
+  for (; x < W; ++x) {   // the same operations, one pixel at a time
+    alignas(16) float h[4] = {0.f, 0.f, 0.f, 0.f};
+    if (prev != nullptr) _mm_store_ps(h, acc_taps(prev, r, x, down));
     const float alpha = prev != nullptr ? vmax(1.f / nl[x], in.alpha_min) : 1.f;
+    const bool low = alpha < 0.5f;
     const bool escaped = dep[x] <= 0.f;
     alignas(16) float kept[4] = {0.f, 0.f, 0.f, 0.f};
     for (int c = 0; c < 3; ++c) {
       const float s0 = h[c], e = col[c][x];
-      const float v = alpha < 0.5f ? s0 + alpha * (e - s0) : e - (e - s0) * (1.f - alpha);   // torch.lerp
+      const float v = std::fma(low ? alpha : alpha - 1.f, e - s0, low ? s0 : e);
       const float dc = escaped ? in.escaped_factor : alb[c][x] + in.eps;
       f[c][x] = in.per_scale ? v : v / dc;
       const float k = std::isfinite(v) ? v : 0.f;

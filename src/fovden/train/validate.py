@@ -227,9 +227,11 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
                      f"grad clip {cfg.get('grad_clip')}")
         demod = "per-scale" if net.get("demodulate_per_scale") else "legacy (before per-scale)"
         length = "with" if net.get("history_length") else "without"
+        acc = (f", filtering the accumulated input (blend max({net.get('accumulate_alpha_min')}, 1/n))"
+               if net.get("accumulate_input") else "")
         lines.append(f"- network: widths {net.get('widths')}, {net.get('convs_per_level')} convs/level, "
                      f"{net.get('n_scales')} scales, {demod} demodulation, {length} the history length "
-                     f"feature; loss {cfg.get('loss')}")
+                     f"feature{acc}; loss {cfg.get('loss')}")
         if cfg.get("freeze_scales") or cfg.get("detach_coarse"):
             lines.append(f"- scales kept fixed: {list(cfg.get('freeze_scales') or []) or 'none'}; each scale "
                          f"trained on its own loss only (--detach-coarse): {'yes' if cfg.get('detach_coarse') else 'no'}")
