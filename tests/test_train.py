@@ -432,6 +432,14 @@ def test_stop_rule_stops_without_gain_and_keeps_the_best(tmp_path):
         _config(tmp_path, val=None, stop_patience=2).check()
 
 
+def _warm_start_one_step(tmp_path, ckpt, *flags):
+    """``fovden train --init ckpt FLAGS`` for one step at lr 1e-9 into tmp_path / "b" (still the start)."""
+    rc = cli_main(["train", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "b"), "--steps", "1",
+                   "--batch-size", "1", "--crop", "32", "--frames", "3", "--lr", "1e-9", "--warmup", "1",
+                   "--threads", "1", "--val-every", "0", "--init", ckpt, *flags, "--no-progress"])
+    assert rc == 0
+
+
 def test_history_length_warm_start_from_weights_without_it(tmp_path):
     """--init W --history-length: W's weights, the new channel's zero, the same outputs at the start."""
     from fovden.model import load_checkpoint
@@ -442,10 +450,7 @@ def test_history_length_warm_start_from_weights_without_it(tmp_path):
     first = train(_config(tmp_path, steps=1, network=old_net), progress=False)
     assert not first.model.config.history_length
     ckpt = str(tmp_path / "run" / "checkpoint.pt")
-    rc = cli_main(["train", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "b"), "--steps", "1",
-                   "--batch-size", "1", "--crop", "32", "--frames", "3", "--lr", "1e-9", "--warmup", "1",
-                   "--threads", "1", "--val-every", "0", "--init", ckpt, "--history-length", "--no-progress"])
-    assert rc == 0
+    _warm_start_one_step(tmp_path, ckpt, "--history-length")
     warm, _ = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
     assert warm.config.history_length and warm.config.widths == (8, 12)
     want = with_history_length(load_checkpoint(ckpt)[0]).state_dict()
@@ -499,10 +504,7 @@ def test_accumulate_input_over_init_weights_trains_and_infers_like_the_unroll(tm
     first = train(_config(tmp_path, steps=1), progress=False)
     assert not first.model.config.accumulate_input
     ckpt = str(tmp_path / "run" / "checkpoint.pt")
-    rc = cli_main(["train", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "b"), "--steps", "1",
-                   "--batch-size", "1", "--crop", "32", "--frames", "3", "--lr", "1e-9", "--warmup", "1",
-                   "--threads", "1", "--val-every", "0", "--init", ckpt, "--accumulate-input", "--no-progress"])
-    assert rc == 0
+    _warm_start_one_step(tmp_path, ckpt, "--accumulate-input")
     acc_net, _ = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
     assert acc_net.config.accumulate_input and acc_net.config.accumulate_alpha_min == 0.2
     frames = _frames(tmp_path, n=4)
