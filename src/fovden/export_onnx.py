@@ -218,8 +218,7 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
         and the final ``radiance``).
     """
     from .synthetic import synthetic_frame
-    from .train.unroll import FrameInputs, history_length, scale_features, warped_history
-    from .model.features import accumulate_input, to_radiance
+    from .train.unroll import FrameInputs, denoise_step
 
     keys = ("color", "albedo", "normal", "depth", "motion")
     frames = [FrameInputs.from_full_frame(*(f[k] for k in keys))
@@ -231,28 +230,23 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
             captured[scale] = (args[0].detach().clone(), output.detach().clone())
         return store
 
-    state = None
+    prev = state = None
     with torch.no_grad():
         for frame in frames:
-            history, valid, warped_acc = warped_history(frame, state)
-            length = history_length(frame, state, valid)
-            acc = None
-            if model.config.accumulate_input:
-                acc = accumulate_input(frame.color, warped_acc, length, model.config.accumulate_alpha_min)
-            pyramid, d = scale_features(model, frame, history, valid, length, color=acc)
             handles = [u.register_forward_hook(hook(i)) for i, u in enumerate(model.unets, start=1)]
             try:
-                outs = model(pyramid)
+                radiance, outs, new_state = denoise_step(model, frame, state)
             finally:
                 for handle in handles:
                     handle.remove()
-            radiance = to_radiance(outs[0].result, d)
-            prev, state_next = state, (radiance, frame.depth, frame.normal, length, acc)
-            state = _State(*state_next)
+            prev, state = state, new_state
+    n_feat = len(model.config.feature_channels)
     scales = {}
     for i in range(1, model.n_scales + 1):
         unet_in, unet_out = captured[i]
-        entry = {"unet_input": unet_in, "unet_output": unet_out, "features": pyramid[i - 1],
+        h, w = outs[i - 1].result.shape[-2:]
+        entry = {"unet_input": unet_in, "unet_output": unet_out,
+                 "features": unet_in[:, :n_feat, :h, :w],   # the UNet input before coarse channels and padding
                  "result": outs[i - 1].result}
         if i < model.n_scales:
             entry["coarse"] = outs[i].result
@@ -260,23 +254,12 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
     frame = frames[1]
     values = {"color": frame.color, "albedo": frame.albedo, "normal": frame.normal, "depth": frame.depth,
               "motion": frame.motion, "prev_radiance": prev.radiance, "prev_depth": prev.depth,
-              "prev_normal": prev.normal, "prev_length": prev.length, "history": history, "valid": valid,
-              "length": length, "d": d, "depth_scale": frame.depth_scale, "radiance": radiance,
-              "prev_acc": prev.acc, "acc": acc}
+              "prev_normal": prev.normal, "prev_length": prev.length, "history": state.history,
+              "valid": state.valid, "length": state.length, "d": state.d, "depth_scale": frame.depth_scale,
+              "radiance": radiance, "prev_acc": prev.acc, "acc": state.acc}
     names = [k for k in FRAME_VECTORS if (model.config.history_length or k not in ("prev_length", "length"))
              and (model.config.accumulate_input or k not in ACC_VECTORS)]
     return scales, {k: _f32(values[k]) for k in names}
-
-
-@dataclass
-class _State:
-    """The previous frame as :func:`fovden.train.unroll.warped_history` and ``history_length`` read it."""
-
-    radiance: torch.Tensor
-    depth: torch.Tensor
-    normal: torch.Tensor
-    length: torch.Tensor
-    acc: torch.Tensor | None = None
 
 
 def _f32(x: torch.Tensor) -> np.ndarray:

@@ -194,9 +194,8 @@ class FrameFeatures:
         length: (N, 1, H, W) float32 this frame's history length n, for the new state; None
             for a network without ``history_length`` (the state then keeps 0).
         acc: this frame's accumulated noisy input (:func:`fovden.model.features.accumulate_input`)
-            of a network with ``accumulate_input``, for the next frame
-            (:attr:`FoveatedDenoiser.accumulated_input`): (N, 3, H, W) float32, or with
-            ``acc_kept`` already as kept, (N, H, W, 4) (:meth:`FoveatedDenoiser._keep_acc`); else None.
+            of a network with ``accumulate_input``, as kept for the next frame (:func:`keep_acc`,
+            (N, H, W, 4); :attr:`FoveatedDenoiser.accumulated_input`); else None.
     """
 
     per_scale: dict[int, torch.Tensor | None]
@@ -204,7 +203,6 @@ class FrameFeatures:
     depth_scale: float
     length: torch.Tensor | None
     acc: torch.Tensor | None = None
-    acc_kept: bool = False
 
 
 def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
@@ -220,6 +218,21 @@ def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
     """
     bad = ~torch.isfinite(planar[:, 0:7]).all(dim=1, keepdim=True)
     return planar.masked_fill_(bad, 0.0)   # unconditional: no host sync on a GPU
+
+
+def keep_acc(acc: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """The accumulated input (N, 3, H, W) as kept between frames: (N, H, W, 4) pixel-interleaved
+    ``[RGB, 0]`` (as the history state, one load a tap) in the history's ``dtype`` (float16
+    saturating at :data:`HALF_MAX`), non-finite values 0 (the finite-history rule of
+    :func:`drop_non_finite`: the next frame's history is rejected there, and the accumulation
+    restarts from that frame's input exactly). The fused ``prepare`` writes the same."""
+    n, _, h, w = acc.shape
+    kept = acc.new_zeros(n, h, w, 4, dtype=dtype)
+    acc = acc.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
+    if dtype == torch.float16:
+        acc = acc.clamp_max(HALF_MAX)
+    kept.permute(0, 3, 1, 2)[:, 0:3].copy_(acc)
+    return kept
 
 
 class Backend:
@@ -273,7 +286,7 @@ class Backend:
         """Stage 1. ``prev``: the history state (N, H, W, 8) as stored, or None (first frame, cut);
         ``prev_scale``: the depth scale its depth is divided by; ``regions``: scale ->
         ``(exact, computed)`` boxes (:meth:`FoveatedDenoiser.regions`); ``prev_acc``: the previous
-        accumulated input as kept (N, H, W, 4) (:meth:`FoveatedDenoiser._keep_acc`) of a network
+        accumulated input as kept (N, H, W, 4) (:func:`keep_acc`) of a network
         with ``accumulate_input``, or None; ``state_dtype``: the dtype history is kept in. Features are
         of the whole frame, so a crop reads the full-resolution history and history length like
         the full run."""
@@ -352,7 +365,8 @@ class TorchBackend(Backend):
             return compress(demodulate(x, crop(d_pyr[i - 1], box)) if per_scale else x)
         pyr = {i: None if computed is None else level(i, computed) for i, (_, computed) in regions.items()}
         # a batch stores every depth / the first frame's scale
-        return FrameFeatures(pyr, Demodulation.of(d), float(scale.flatten()[0]), length, acc)
+        return FrameFeatures(pyr, Demodulation.of(d), float(scale.flatten()[0]), length,
+                             None if acc is None else keep_acc(acc, state_dtype))
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
@@ -420,7 +434,7 @@ class FusedBackend(Backend):
         boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
         scale = self.kernels.depth_scale(f["depth"])
         acc = None
-        if cfg.accumulate_input:   # written by prepare as kept (FoveatedDenoiser._keep_acc)
+        if cfg.accumulate_input:   # written by prepare as kept (keep_acc)
             _, _, h, w = f["color"].shape
             acc = f["color"].new_empty(1, h, w, 4, dtype=state_dtype)
         outs = self.kernels.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
@@ -432,7 +446,7 @@ class FusedBackend(Backend):
         # level i: (1, h, w, C) -> a channels-last (1, C, h, w) view; outs[n]: this frame's n (1, 1, H, W)
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
         return FrameFeatures(pyr, Demodulation(f["albedo"], f["depth"], cfg.demod_eps), scale,
-                             outs[n] if cfg.history_length else None, acc, acc_kept=True)
+                             outs[n] if cfg.history_length else None, acc)
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         n = self.model.n_scales
@@ -630,7 +644,7 @@ class FoveatedDenoiser:
         t = self._clock()
         radiance, self._state = backend.finish(layers, layout, f, feats, self.history_dtype)
         self._state_scale = feats.depth_scale
-        self._acc = feats.acc if feats.acc is None or feats.acc_kept else self._keep_acc(feats.acc)
+        self._acc = feats.acc
         timings["composite"] = self._clock() - t
         timings["total"] = self._clock() - t0
         return DenoiseResult(radiance, layers, layout, timings)
@@ -715,20 +729,6 @@ class FoveatedDenoiser:
             return None
         return self._acc.permute(0, 3, 1, 2)[:, 0:3].to(torch.float32, memory_format=torch.contiguous_format,
                                                          copy=True)
-
-    def _keep_acc(self, acc: torch.Tensor) -> torch.Tensor:
-        """The accumulated input as kept between frames: (N, H, W, 4) pixel-interleaved ``[RGB, 0]``
-        (as the history state, one load a tap), :attr:`history_dtype` (float16 saturating at
-        :data:`HALF_MAX`), non-finite values 0 (the finite-history rule of :func:`drop_non_finite`:
-        the next frame's history is rejected there, and the accumulation restarts from that frame's
-        input exactly). The fused ``prepare`` writes the same."""
-        n, _, h, w = acc.shape
-        kept = acc.new_zeros(n, h, w, 4, dtype=self.history_dtype)
-        acc = acc.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
-        if self.history_dtype == torch.float16:
-            acc = acc.clamp_max(HALF_MAX)
-        kept.permute(0, 3, 1, 2)[:, 0:3].copy_(acc)
-        return kept
 
     def _history(self, f: dict[str, torch.Tensor]) -> torch.Tensor | None:
         """The history state as stored (N, H, W, 8) (:class:`Backend`; its dtype, depth /

@@ -351,7 +351,7 @@ inline const float* hs7(const RowWork& r, int W) { return r.h.data() + static_ca
 // (history_taps' o00 / dx / dy / wx / wy, the same blend), torch.lerp's two forms; n = 1 where the
 // history was rejected, so acc = color exactly there (weight 1). The illumination features f[0..2]
 // become acc (divided by d here without per-scale demodulation), and acc_out keeps acc with the
-// finite-history rule (non-finite -> 0; float16 saturating at 65504, as FoveatedDenoiser._keep_acc).
+// finite-history rule (non-finite -> 0; float16 saturating at 65504, as fovden.infer.keep_acc).
 inline __m128 load4(const float* p) { return _mm_loadu_ps(p); }
 inline __m128 load4(const at::Half* p) { return _mm_cvtph_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(p))); }
 inline void store4(float* p, __m128 v) { _mm_storeu_ps(p, v); }
@@ -652,7 +652,7 @@ bool check_acc(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
 // needs n_max > 0): the illumination features are made of acc = lerp(warp(prev_acc), color,
 // max(alpha_min, 1 / n)) instead of color, prev_acc (1, H, W, 4) read at the history's taps (None,
 // or no prev: acc = color), and acc is written to acc_out (1, H, W, 4), float32 or float16, kept as
-// FoveatedDenoiser._keep_acc keeps it.
+// fovden.infer.keep_acc keeps it.
 std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, torch::Tensor normal,
                                    torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
                                    double prev_depth_scale,
