@@ -16,8 +16,8 @@ from fovden.errors import FovdenError, SequenceError
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model import channels as ch
 from fovden.train.data import Augmentation, SequenceClips, find_sequences
-from fovden.train.losses import (LossConfig, box_mean, denominator_scale, leave_one_out_mean, reference_floor,
-                                 relative_l2, temporal_l2)
+from fovden.train.losses import (LossConfig, box_mean, denominator_scale, leave_one_out_mean, lowpass_l2,
+                                 reference_floor, relative_l2, temporal_l2)
 from fovden.train.synthetic import write_synthetic_sequence
 from fovden.train.trainer import DistContext, TrainConfig, epoch_indices, train, train_step, validation_loss
 from fovden.train.unroll import FrameInputs, denoise_step, unroll
@@ -203,6 +203,50 @@ def test_reference_only_denominator_weighs_a_speckle_like_a_hole():
     assert denominator_scale(speckle, ref, LossConfig()) is None                    # Eq. 1: sg(x)
     with pytest.raises(ValueError, match="reference_floor"):
         LossConfig(floor_only=True)
+
+
+def test_lowpass_term_sees_a_blotch_and_lost_energy_but_not_pixel_grain():
+    """Eq. 3: output grain that averages out in 4 x 4 boxes costs nothing there, while a smooth
+    blotch of 1/40 the per-pixel error and a frame 5 % too dark cost clearly more than 0."""
+    g = torch.Generator().manual_seed(0)
+    ref = 0.5 + 0.1 * torch.rand(1, 3, 64, 64, generator=g)
+    sign = (torch.arange(64)[:, None] + torch.arange(64)[None, :]) % 2 * 2 - 1       # checkerboard
+    grain = ref + 0.25 * sign.float()                                                 # zero mean in 2 x 2
+    y, x = torch.meshgrid(torch.arange(64.0), torch.arange(64.0), indexing="ij")
+    blotch = ref * (1 + 0.08 * torch.exp(-((x - 32) ** 2 + (y - 32) ** 2) / 200.0))
+    dark = 0.95 * ref
+    on = LossConfig(lowpass_weight=1.0, lowpass_levels=(2, 3))
+    assert relative_l2(grain, ref).item() > 40 * relative_l2(blotch, ref).item()     # per pixel: grain dominates
+    assert lowpass_l2(grain, ref, on).item() < 1e-10
+    assert lowpass_l2(blotch, ref, on).item() > 1e-4
+    assert lowpass_l2(dark, ref, on).item() == pytest.approx(2 * 0.05**2 * 0.5**2 / (0.5**2 * 0.95**2 + 0.01), rel=0.1)
+    assert lowpass_l2(blotch, ref, LossConfig()).item() == 0.0                          # off by default
+    # a level that would leave less than 2 x 2 pixels is skipped; bad values are refused
+    assert lowpass_l2(dark[..., :8, :8], ref[..., :8, :8], LossConfig(lowpass_weight=1.0, lowpass_levels=(3,))).item() == 0.0
+    with pytest.raises(ValueError, match="lowpass"):
+        LossConfig(lowpass_weight=-1.0)
+    with pytest.raises(ValueError, match="lowpass"):
+        LossConfig(lowpass_weight=1.0, lowpass_levels=(0,))
+
+
+def test_lowpass_term_joins_the_training_loss(tmp_path, capsys):
+    """--loss-lowpass-weight reaches the run's loss config and raises the loss; bad values get one line."""
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=4, seed=0)
+    base = ["train", "--data", str(tmp_path / "data"), "--steps", "1", "--batch-size", "1", "--crop", "32",
+            "--frames", "3", "--lr", "1e-9", "--warmup", "1", "--threads", "1", "--val-every", "0", "--seed", "3",
+            "--no-progress"]
+    assert cli_main(base + ["--out", str(tmp_path / "off")]) == 0
+    assert cli_main(base + ["--out", str(tmp_path / "on"), "--loss-lowpass-weight", "2",
+                            "--loss-lowpass-levels", "1", "2"]) == 0
+    rows = [list(csv.DictReader(open(tmp_path / run / "log.csv"))) for run in ("off", "on")]
+    assert float(rows[1][0]["spatial"]) > float(rows[0][0]["spatial"])
+    assert float(rows[1][0]["temporal"]) == pytest.approx(float(rows[0][0]["temporal"]), rel=1e-5)
+    saved = torch.load(tmp_path / "on" / "checkpoint.pt", weights_only=False)
+    assert saved["meta"]["train_config"]["loss"]["lowpass_weight"] == 2.0
+    capsys.readouterr()
+    assert cli_main(base + ["--out", str(tmp_path / "bad"), "--loss-lowpass-levels", "0"]) != 0
+    err = capsys.readouterr().err
+    assert "--loss-lowpass-levels" in err and "Traceback" not in err
 
 
 def test_temporal_loss_is_zero_for_motion_consistent_output_and_positive_for_flicker():

@@ -73,6 +73,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss-floor-only", action="store_true",
                         help="with --loss-reference-floor: the denominator is the reference's K x K mean alone, "
                              "not max(output, mean), so a bright speckle costs as much as a hole (docs/method.md)")
+    parser.add_argument("--loss-lowpass-weight", type=float, default=d.loss.lowpass_weight, metavar="W",
+                        help="weight of the low-pass loss term: the relative L2 of output and reference both "
+                             "reduced by 2x2 means to 1/4, 1/8, 1/16 (--loss-lowpass-levels); it penalises blotches "
+                             f"and a lost local mean (energy) more than per-pixel noise (default {d.loss.lowpass_weight}: off)")
+    parser.add_argument("--loss-lowpass-levels", type=int, nargs="+", default=list(d.loss.lowpass_levels), metavar="K",
+                        help="reduction factors 2^K of the low-pass term (default: "
+                             f"{' '.join(map(str, d.loss.lowpass_levels))})")
     parser.add_argument("--freeze-scales", type=int, nargs="+", default=(), metavar="K",
                         help="keep these scales' UNets fixed (1 = finest), e.g. to fine-tune only the coarse layers")
     parser.add_argument("--init", metavar="WEIGHTS", default=None,
@@ -143,6 +150,10 @@ def run(args: argparse.Namespace) -> int:
         from ..errors import FovdenError
         raise FovdenError("--loss-floor-only needs --loss-reference-floor K (K >= 1): the denominator is "
                           "the reference's K x K mean")
+    if args.loss_lowpass_weight < 0 or any(k < 1 for k in args.loss_lowpass_levels):
+        from ..errors import FovdenError
+        raise FovdenError(f"--loss-lowpass-weight must be >= 0 (got {args.loss_lowpass_weight}) and every "
+                          f"--loss-lowpass-levels K >= 1 (got {args.loss_lowpass_levels}): K = 3 compares 8 x 8 means")
     network = NetworkConfig(**_network_options(args))
     config = TrainConfig(
         data=args.data, out=args.out, val=args.val, steps=args.steps, batch_size=args.batch_size, crop=args.crop,
@@ -156,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,
                         floor_exclude_centre=args.loss_floor_exclude_centre,
-                        floor_only=args.loss_floor_only),
+                        floor_only=args.loss_floor_only, lowpass_weight=args.loss_lowpass_weight,
+                        lowpass_levels=tuple(args.loss_lowpass_levels)),
     )
     result = train(config, resume=args.resume, progress=not args.no_progress)
     if int(os.environ.get("RANK", "0")) == 0:

@@ -24,7 +24,7 @@ output (layer 1) and, with weight ``coarse_weight``, to every coarser layer's re
 radiance against the 2x2-averaged reference (motion averaged and divided by 2^(i-1), validity
 averaged to a fraction used as the weight)::
 
-    L = sum_t [ w_s L_rel(x_t, r_t) ] / T + sum_{t >= t0} [ w_t L_temp(t) ] / (T - t0)   (layer 1)
+    L = sum_t [ w_s (L_rel(x_t, r_t) + L_low(x_t, r_t)) ] / T + sum_{t >= t0} [ w_t L_temp(t) ] / (T - t0)   (layer 1)
         + coarse_weight * (the same for every layer i = 2..N)
 
 Fireflies (``reference_floor = k > 0``, issue 12): with references of few samples (16 spp for
@@ -53,6 +53,21 @@ a smooth base, kernel-real-v4, BENCHMARKS.md "Issue 12"). A weight taken from th
 neighbourhood alone penalises a speckle and a hole of the same size alike, relative to the local
 light level. With the leave-one-out mean it is independent of the pixel's own target, so the
 minimiser is still ``E[r]`` (the Noise2Noise argument above).
+
+Low-pass term (``lowpass_weight > 0``, issue 12): Eq. 1 on each layer's output and target
+both reduced by ``lowpass_levels`` more 2x2-mean steps, factors ``f = 2^k``::
+
+    L_low = sum_k lowpass_weight * L_rel(down_f(x), down_f(r))                          (3)
+
+with the denominator of Eq. 1 (or its floor) taken from the reduced images. A per-pixel L2 spends
+little on an error that is small at each pixel but shared by many, a blotch, or a whole region a
+few percent too dark, yet those are what a viewer and FovVideoVDP see first and the per-pixel
+noise is not (Mantiuk et al. 2021: contrast sensitivity peaks at low spatial frequencies, far
+below the 1-spp grain's). At ``f = 8`` the box holds 64 pixels, so the reference's noise is
+averaged down and the term measures the local mean the output keeps, which is its energy. The
+weight depends on the output (or the reduced reference's leave-one-out neighbourhood), not on the
+reduced target itself, so the Noise2Noise argument above still holds. It is added to the spatial
+part of the logged loss.
 
 The spatial term covers every frame, the first one too (inference starts without history);
 the temporal term starts at frame ``t0 = temporal_start`` (default 2): frame 0 has no history
@@ -97,10 +112,16 @@ class LossConfig:
                                         # module docstring, "Leave-one-out floor")
     floor_only: bool = False       # the denominator's brightness is the floor alone, not max(sg(x), floor)
                                    # (module docstring, "Reference-only denominator"); needs reference_floor
+    lowpass_weight: float = 0.0    # Eq. 3 weight of each low-pass level (module docstring, "Low-pass term")
+    lowpass_levels: tuple[int, ...] = (2, 3, 4)  # k of the reduction factors 2^k of Eq. 3
 
     def __post_init__(self):
         if self.floor_only and self.reference_floor < 1:
             raise ValueError("LossConfig.floor_only needs reference_floor >= 1 (the box the denominator comes from)")
+        self.lowpass_levels = tuple(int(k) for k in self.lowpass_levels)
+        if self.lowpass_weight < 0 or any(k < 1 for k in self.lowpass_levels):
+            raise ValueError("LossConfig: lowpass_weight must be >= 0 and every lowpass level >= 1 "
+                             f"(got {self.lowpass_weight}, {self.lowpass_levels})")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -171,6 +192,23 @@ def denominator_scale(x: torch.Tensor, r: torch.Tensor, config: "LossConfig", sy
     return scale
 
 
+def lowpass_l2(x: torch.Tensor, r: torch.Tensor, config: "LossConfig", symmetric: bool = False
+               ) -> torch.Tensor:
+    """Eq. 3: Eq. 1 on ``x`` and ``r`` (N, C, h, w) reduced by 2^k for each k of
+    ``config.lowpass_levels``, each weighted by ``config.lowpass_weight``; levels that would leave
+    less than 2 x 2 pixels are skipped. Scalar float32 tensor (0 when the weight is 0)."""
+    total = x.new_zeros((), dtype=torch.float32)
+    if config.lowpass_weight <= 0:
+        return total
+    for k in config.lowpass_levels:
+        if min(x.shape[-2:]) < 2 ** (k + 1):
+            continue
+        xd, rd = downsample_to_layer(x, k + 1), downsample_to_layer(r, k + 1)
+        scale = denominator_scale(xd, rd, config, symmetric)
+        total = total + config.lowpass_weight * relative_l2(xd, rd, scale=scale, eps=config.eps)
+    return total
+
+
 def layer_motion(motion: torch.Tensor, layer: int) -> torch.Tensor:
     """Backward motion (N, 2, H, W) in layer-1 pixels -> layer ``layer``'s pixels (2x2 means / 2^(i-1))."""
     return downsample_to_layer(motion, layer) / 2 ** (layer - 1)
@@ -219,6 +257,7 @@ def clip_loss(records: Sequence[StepRecord], clip: Mapping[str, torch.Tensor], c
             cur.append((xs[layer - 1], r))
             scale = denominator_scale(xs[layer - 1], r, config, symmetric)
             spatial = spatial + w * relative_l2(xs[layer - 1], r, scale=scale, eps=config.eps) / t_count
+            spatial = spatial + w * lowpass_l2(xs[layer - 1], r, config, symmetric) / t_count
             if prev is not None and t >= max(config.temporal_start, 1):
                 motion = layer_motion(clip["motion"][:, t], layer)
                 valid = downsample_to_layer(rec.state.valid, layer)
