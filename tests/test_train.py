@@ -534,6 +534,9 @@ def test_training_record_names_the_loss_the_run_used():
     assert "max(sg(x), sg(m))" in text(reference_floor=4) and "4x4 box mean" in text(reference_floor=4)
     only = text(reference_floor=8, floor_exclude_centre=True, floor_only=True)
     assert "sg(m)^2" in only and "leave-one-out 8x8 mean" in only and "max(" not in only
+    assert "low-pass" not in only
+    low = text(lowpass_weight=3.0, lowpass_levels=[2, 3, 4, 5])
+    assert "3 x the same relative L2" in low and "1/4, 1/8, 1/16, 1/32" in low
 
 
 def test_accumulate_input_over_init_weights_trains_and_infers_like_the_unroll(tmp_path):

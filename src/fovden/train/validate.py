@@ -284,8 +284,14 @@ def loss_text(meta: dict[str, Any]) -> str:
         denom = f"`(x - r)^2 / (max(sg(x), sg(m))^2 + 0.01)`, m = the reference's {box}"
     else:
         denom = "`(x - r)^2 / (sg(x)^2 + 0.01)`"
+    weight, levels = float(loss.get("lowpass_weight", 0.0) or 0.0), tuple(loss.get("lowpass_levels", ()))
+    lowpass = ""
+    if weight > 0:
+        factors = ", ".join(f"1/{2 ** int(k)}" for k in levels)
+        lowpass = (f" + {weight:g} x the same relative L2 on output and reference both reduced by 2x2 means to\n"
+                   f"{factors} (low-pass term, `--loss-lowpass-weight`; docs/method.md)")
     return (f"Loss (the last run's): Noise2Noise-style relative L2 on linear radiance, {denom}\n"
-            "(Lehtinen et al. 2018, Sec. 3.4; the floors: docs/method.md) + the same on warped frame-to-frame\n"
+            f"(Lehtinen et al. 2018, Sec. 3.4; the floors: docs/method.md){lowpass} + the same on warped frame-to-frame\n"
             "differences (temporal), on the final output and, with the run's `coarse_weight` (listed above),\n"
             "on every coarser layer (`fovden/train/losses.py`).")
 
