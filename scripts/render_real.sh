@@ -19,6 +19,10 @@
 #               12 frames, 384x216, 512 spp reference
 #   val-real-1080  classroom living-room-2 at 1920x1080, 4 frames, 128 spp reference (seed 300,
 #               so the same camera path as val-real)
+#   selection-1080 dining-room staircase2 at 1920x1080, 4 frames, 128 spp reference (seed 200, the
+#               selection set's camera path): the display size, where the layout is the acuity
+#               model's; kernel-real-v7 gained on the 384x216 selection set and lost at 1080p, so
+#               later choices should see both (not in the default SETS: about 40 min a scene here)
 # Every sequence's camera starts at the scene's own camera and moves by a motion drawn from its
 # seed (--camera-motion random: pan / orbit / dolly / truck, 0.5-8 px a frame, checked never to
 # pass through geometry; docs/rendering.md), with at most 8 bounces (--max-depth 8; the converted
@@ -66,7 +70,8 @@ for set in $SETS; do
         selection)     render_set selection "$SELECTION_SCENES" 200 1 12 384 216 256 ;;
         val-real)      render_set val-real "$VAL_SCENES" 300 1 12 384 216 512 ;;
         val-real-1080) render_set val-real-1080 "$VAL1080_SCENES" 300 1 4 1920 1080 128 ;;
-        *) echo "render_real.sh: unknown set '$set' (selection, train-real, train-proc, val-real, val-real-1080)" >&2; exit 2 ;;
+        selection-1080) render_set selection-1080 "$SELECTION_SCENES" 200 1 4 1920 1080 128 ;;
+        *) echo "render_real.sh: unknown set '$set' (selection, selection-1080, train-real, train-proc, val-real, val-real-1080)" >&2; exit 2 ;;
     esac
 done
 echo "[$(date -Is)] done: $SETS in $DATA"
