@@ -200,10 +200,12 @@ def lowpass_l2(x: torch.Tensor, r: torch.Tensor, config: "LossConfig", symmetric
     total = x.new_zeros((), dtype=torch.float32)
     if config.lowpass_weight <= 0:
         return total
-    for k in config.lowpass_levels:
+    xd, rd, done = x, r, 0
+    for k in sorted(config.lowpass_levels):
         if min(x.shape[-2:]) < 2 ** (k + 1):
             continue
-        xd, rd = downsample_to_layer(x, k + 1), downsample_to_layer(r, k + 1)
+        xd, rd = downsample_to_layer(xd, k - done + 1), downsample_to_layer(rd, k - done + 1)   # one 2x2 pass a level
+        done = k
         scale = denominator_scale(xd, rd, config, symmetric)
         total = total + config.lowpass_weight * relative_l2(xd, rd, scale=scale, eps=config.eps)
     return total
