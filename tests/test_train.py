@@ -15,7 +15,7 @@ from fovden.cli import main as cli_main
 from fovden.errors import FovdenError, SequenceError
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model import channels as ch
-from fovden.train.data import Augmentation, SequenceClips, find_sequences
+from fovden.train.data import Augmentation, SequenceClips, find_sequences, thin_samples
 from fovden.train.losses import (LossConfig, box_mean, denominator_scale, leave_one_out_mean, lowpass_l2,
                                  reference_floor, relative_l2, temporal_l2)
 from fovden.train.synthetic import write_synthetic_sequence
@@ -79,6 +79,61 @@ def test_depth_scale_comes_from_the_whole_frame(tmp_path):
     assert torch.allclose(ds[0]["depth_scale"], full[0]["depth_scale"])
     centre_only = ds[0]["depth"][0][ds[0]["depth"][0] > 0].mean()       # the crop sees the near square
     assert not torch.isclose(ds[0]["depth_scale"][0].flatten()[0], centre_only)
+
+
+def test_thinned_samples_are_unbiased_sparse_and_shared_by_the_channels():
+    """Russian roulette: E[color * B / p] = color, a fraction 1 - p of the pixels lose their sample
+    (all three channels together), the rest are 1/p times brighter; p = 1 is the identity."""
+    g = torch.Generator().manual_seed(0)
+    color = torch.rand(4, 3, 64, 64, generator=g) * 2 + 0.1
+    thinned = thin_samples(color, 0.25, generator=g)
+    zero = thinned == 0
+    assert torch.equal(zero[:, 0], zero[:, 1]) and torch.equal(zero[:, 0], zero[:, 2])
+    assert zero[:, 0].float().mean().item() == pytest.approx(0.75, abs=0.01)
+    assert torch.allclose(thinned[~zero], (color * 4)[~zero])
+    draws = torch.stack([thin_samples(color[:1], 0.5, generator=g) for _ in range(400)])
+    rel = (draws.mean(0) - color[:1]) / color[:1]          # 400 draws at p = 0.5: std 5 % per pixel
+    assert rel.abs().max().item() < 0.3 and rel.abs().mean().item() < 0.05
+    assert draws.mean().item() == pytest.approx(color[:1].mean().item(), rel=0.01)
+    assert thin_samples(color, 1.0) is color
+    with pytest.raises(ValueError, match="keep probability"):
+        thin_samples(color, 0.0)
+
+
+def test_dataset_thins_only_training_clips_and_only_the_colour(tmp_path):
+    write_synthetic_sequence(tmp_path / "s", 32, 32, frames=4, seed=2)
+    plain = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=False)
+    kept = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=False, thin=(1.0, 0.3))
+    assert torch.equal(plain[0]["color"], kept[0]["color"])                 # validation: never thinned
+    thin = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=True, thin=(1.0, 0.3))
+    torch.manual_seed(1)
+    clip = thin[0]
+    zeros = (clip["color"] == 0).all(dim=1).float().mean().item()
+    assert 0.05 < zeros < 0.75                                            # keep p in [0.3, 1)
+    assert (clip["reference"] > 0).all() and (clip["albedo"] > 0).any()
+    off = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=True, thin=(0.0, 0.3))
+    torch.manual_seed(1)
+    assert (off[0]["color"] == 0).all(dim=1).float().mean().item() < 0.01
+    with pytest.raises(ValueError, match="thin"):
+        SequenceClips([tmp_path / "s"], frames=3, crop=0, thin=(0.5, 0.0))
+
+
+def test_thin_input_flag_reaches_the_run_and_its_record(tmp_path, capsys):
+    from fovden.train.validate import thin_text
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=4, seed=0)
+    base = ["train", "--data", str(tmp_path / "data"), "--steps", "1", "--batch-size", "1", "--crop", "32",
+            "--frames", "3", "--lr", "1e-9", "--warmup", "1", "--threads", "1", "--val-every", "0",
+            "--no-progress"]
+    assert cli_main(base + ["--out", str(tmp_path / "on"), "--thin-input", "0.5", "--thin-keep-min", "0.4"]) == 0
+    cfg = torch.load(tmp_path / "on" / "checkpoint.pt", weights_only=False)["meta"]["train_config"]
+    assert cfg["thin_input"] == 0.5 and cfg["thin_keep_min"] == 0.4
+    assert "0.5 of the clips' colour thinned" in thin_text(cfg) and "U(0.4, 1)" in thin_text(cfg)
+    assert thin_text({}) == "" and thin_text({"thin_input": 0.0}) == ""
+    capsys.readouterr()
+    assert cli_main(base + ["--out", str(tmp_path / "bad"), "--thin-keep-min", "0"]) != 0
+    err = capsys.readouterr().err
+    assert "--thin-keep-min" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 # ----------------------------------------------------------------------------- data errors

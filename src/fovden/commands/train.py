@@ -109,6 +109,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="filter the noisy input accumulated over time, as SVGF does (blend weight "
                              "max(0.2, 1 / n), n the frames since disocclusion; needs the history length; "
                              "docs/method.md); with --init it overrides the weights' setting (shapes are the same)")
+    parser.add_argument("--thin-input", type=float, default=d.thin_input, metavar="Q",
+                        help="sample thinning: with probability Q a training clip's 1-spp colour is thinned "
+                             "(Russian roulette, color * Bernoulli(p) / p, unbiased: p ~ U(--thin-keep-min, 1)), "
+                             "teaching the sparse samples of dimly lit scenes (default 0: off)")
+    parser.add_argument("--thin-keep-min", type=float, default=d.thin_keep_min, metavar="P",
+                        help=f"smallest keep probability of a thinned clip (default {d.thin_keep_min})")
     parser.add_argument("--stop-patience", type=int, default=d.stop_patience, metavar="K",
                         help="stop when K validations in a row brought no gain (needs --val, the selection "
                              "set, and --val-every); the best weights are kept as RUN/best.pt (default 0: "
@@ -163,7 +169,8 @@ def run(args: argparse.Namespace) -> int:
         log_every=args.log_every, amp=args.amp, compile=args.compile, seed=args.seed, network=network,
         freeze_scales=tuple(args.freeze_scales), detach_coarse=args.detach_coarse,
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,
-        blank_albedo=args.unmodulated_blank_albedo, accumulate_input=args.accumulate_input, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
+        blank_albedo=args.unmodulated_blank_albedo, accumulate_input=args.accumulate_input,
+        thin_input=args.thin_input, thin_keep_min=args.thin_keep_min, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,
                         floor_exclude_centre=args.loss_floor_exclude_centre,

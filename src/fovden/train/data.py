@@ -12,6 +12,15 @@ counter-clockwise quarter turns as displayed), the same for every frame and buff
 Vector buffers are transformed with the image: motion is an image-space vector (y down);
 the normal's (X, Y) is a camera-space vector with +Y **up**, i.e. the image vector
 (X, -Y), transformed and converted back. Z, depth and the depth scale are unchanged.
+
+Sample thinning (``SequenceClips(thin=(q, p_min))``, ``fovden train --thin-input``): with
+probability ``q`` a training clip's noisy colour is thinned as in Russian roulette,
+``color * B / p`` with ``B ~ Bernoulli(p)`` drawn per pixel and frame (the same for the three
+channels) and ``p ~ U(p_min, 1)`` drawn per clip. ``E[color * B / p] = color``, so the input stays
+unbiased and the Noise2Noise argument (Lehtinen et al. 2018) holds; the clip then looks like a
+render at ``p`` samples per pixel of which most pixels received none and a few received a sample
+``1/p`` times brighter, which is what 1 spp looks like in scenes lit by small or distant
+emitters (docs/method.md, "Sample thinning"). The reference and the G-buffer are not touched.
 """
 
 from __future__ import annotations
@@ -170,6 +179,26 @@ class _FrameCache:
         return item
 
 
+def thin_samples(color: torch.Tensor, keep: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Russian-roulette thinning of per-pixel samples: ``color * B / keep``, ``B ~ Bernoulli(keep)``.
+
+    Args:
+        color: (T, C, H, W) or (C, H, W) linear radiance; one draw per pixel (and frame),
+            shared by the C channels.
+        keep: the probability that a pixel keeps its sample, in (0, 1]; 1 returns ``color``.
+
+    Returns:
+        A new tensor of ``color``'s shape whose expectation is ``color``.
+    """
+    if not 0.0 < keep <= 1.0:
+        raise ValueError(f"keep probability must be in (0, 1], got {keep}")
+    if keep == 1.0:
+        return color
+    shape = color.shape[:-3] + (1,) + color.shape[-2:]
+    mask = torch.rand(shape, generator=generator, dtype=color.dtype) < keep
+    return color * mask.to(color.dtype) / keep
+
+
 class SequenceClips(torch.utils.data.Dataset):
     """Clips of ``frames`` consecutive frames, one per (sequence, start frame).
 
@@ -182,12 +211,19 @@ class SequenceClips(torch.utils.data.Dataset):
             frame 0, so the validation loss is comparable across evaluations).
         max_clips: keep at most this many clips (evenly spread; validation), None = all.
         cache_frames: decoded frames kept in memory per process (0 = none).
+        thin: ``(q, p_min)``: with probability ``q`` a clip's colour is thinned by
+            :func:`thin_samples` with a keep probability drawn from U(p_min, 1) (training only;
+            ``random=False`` never thins). None or q = 0: off.
     """
 
     def __init__(self, paths: Iterable[str | os.PathLike], frames: int, crop: int, random: bool = True,
-                 max_clips: int | None = None, cache_frames: int = 0):
+                 max_clips: int | None = None, cache_frames: int = 0,
+                 thin: tuple[float, float] | None = None):
         if frames < 1:
             raise ValueError(f"clip length must be >= 1, got {frames}")
+        if thin is not None and not (0.0 <= thin[0] <= 1.0 and 0.0 < thin[1] <= 1.0):
+            raise ValueError(f"thin = (probability in [0, 1], smallest keep probability in (0, 1]), got {thin}")
+        self.thin = thin if thin is not None and thin[0] > 0 else None
         self.sequences = open_training_sequences(list(paths), frames, crop)
         self.frames, self.crop, self.random = frames, crop, random
         step = 1 if random else frames
@@ -224,4 +260,7 @@ class SequenceClips(torch.utils.data.Dataset):
         clip["depth_scale"] = torch.stack([f["depth_scale"] for f in frames])   # (T, 1, 1, 1)
         if self.random:
             clip = {k: v.contiguous() for k, v in Augmentation.random().clip(clip).items()}
+            if self.thin is not None and float(torch.rand(())) < self.thin[0]:
+                keep = self.thin[1] + (1.0 - self.thin[1]) * float(torch.rand(()))
+                clip["color"] = thin_samples(clip["color"], keep)
         return clip

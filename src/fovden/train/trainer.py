@@ -97,6 +97,8 @@ class TrainConfig:
     blank_albedo: bool | None = None   # NetworkConfig.unmodulated_blank_albedo, also over --init's weights
     accumulate_input: bool | None = None   # NetworkConfig.accumulate_input, also over --init's weights
                                        # (the same shapes: the UNets then filter the accumulated input)
+    thin_input: float = 0.0            # probability that a training clip's colour is thinned (data.thin_samples)
+    thin_keep_min: float = 0.25        # the thinned clip's keep probability ~ U(thin_keep_min, 1)
     stop_patience: int = 0             # stop after this many validations without a gain (0: run to --steps)
     stop_min_delta: float = 0.005      # a "gain" lowers the best validation loss by this fraction
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -139,6 +141,10 @@ class TrainConfig:
             raise FovdenError("--stop-patience must be >= 0 and --stop-min-delta in [0, 1)")
         if self.stop_patience and not (self.val and self.val_every > 0):
             raise FovdenError("--stop-patience needs --val (the selection set) and --val-every > 0")
+        if not 0.0 <= self.thin_input <= 1.0 or not 0.0 < self.thin_keep_min <= 1.0:
+            raise FovdenError(f"--thin-input takes a probability in [0, 1] (got {self.thin_input}) and "
+                              f"--thin-keep-min one in (0, 1] (got {self.thin_keep_min}): e.g. "
+                              "--thin-input 0.5 --thin-keep-min 0.25")
         if self.amp not in AMP_MODES:
             raise FovdenError(f"--amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
 
@@ -613,7 +619,8 @@ def _train(config: TrainConfig, ctx: DistContext, resume: bool, progress: bool) 
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed * 7919 + ctx.rank)
     train_set = SequenceClips(find_sequences(config.data), config.frames, config.crop, random=True,
-                              cache_frames=config.cache_frames)
+                              cache_frames=config.cache_frames,
+                              thin=(config.thin_input, config.thin_keep_min))
     run = _build_run(config, ctx, resume)
     if run.step > 0:
         saved_meta = read_checkpoint(run.out / CHECKPOINT_NAME).get("meta", {})

@@ -222,7 +222,7 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
         net = cfg.get("network", {})
         crop = "whole frames" if cfg.get("crop") == 0 else f"crop {cfg.get('crop')} px"
         lines.append(f"- clips: batch {cfg.get('batch_size')} x T={cfg.get('frames')} frames, "
-                     f"{crop}, random flips/rotations; Adam lr {cfg.get('lr')} with "
+                     f"{crop}, random flips/rotations{thin_text(cfg)}; Adam lr {cfg.get('lr')} with "
                      f"{cfg.get('warmup_steps')} warm-up steps + cosine to {cfg.get('min_lr_ratio')}x; "
                      f"grad clip {cfg.get('grad_clip')}")
         demod = "per-scale" if net.get("demodulate_per_scale") else "legacy (before per-scale)"
@@ -271,6 +271,15 @@ def _run_start(run_dir) -> float | None:
     """When the run (last) started: the time of ``RUN/config.json``, written at every start."""
     cfg = Path(run_dir) / "config.json" if run_dir else None
     return cfg.stat().st_mtime if cfg is not None and cfg.is_file() else None
+
+
+def thin_text(cfg: dict[str, Any]) -> str:
+    """The clips line's note on sample thinning (``--thin-input``), empty when it was off."""
+    q = float(cfg.get("thin_input", 0.0) or 0.0)
+    if q <= 0:
+        return ""
+    return (f", {q:g} of the clips' colour thinned (Russian roulette, keep probability "
+            f"U({cfg.get('thin_keep_min')}, 1), `--thin-input`)")
 
 
 def loss_text(meta: dict[str, Any]) -> str:
