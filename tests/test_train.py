@@ -422,6 +422,24 @@ def test_checkpoint_resume_and_run_folder(tmp_path):
     assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 3
 
 
+def test_keep_every_saves_loadable_step_snapshots(tmp_path):
+    """--keep-every 2: steps 2 and 4 kept as RUN/step2.pt, step4.pt (weights of that step), step 3 not."""
+    from fovden.model import load_checkpoint
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    result = train(_config(tmp_path, steps=4, keep_every=2), progress=False)
+    run = tmp_path / "run"
+    assert sorted(p.name for p in run.glob("step*.pt")) == ["step2.pt", "step4.pt"]
+    model, payload = load_checkpoint(run / "step4.pt")
+    assert payload["meta"]["step"] == 4 and "optimizer" not in payload
+    final = result.model.state_dict()
+    assert all(torch.equal(v, final[k]) for k, v in model.state_dict().items())
+    early, _ = load_checkpoint(run / "step2.pt")
+    assert any(not torch.equal(v, final[k]) for k, v in early.state_dict().items())
+    with pytest.raises(FovdenError, match="--keep-every"):
+        _config(tmp_path, keep_every=-1).check()
+
+
 class _NaNLoss(torch.nn.Module):
     def __init__(self):
         super().__init__()

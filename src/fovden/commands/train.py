@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="validation clip length (default: --frames), e.g. for selection sequences "
                              "shorter than the training unroll")
     parser.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help=f"checkpoint every K steps (default {d.ckpt_every})")
+    parser.add_argument("--keep-every", type=int, default=d.keep_every, metavar="K",
+                        help="also keep the weights of steps K, 2K, .. as RUN/stepN.pt, to choose one on the "
+                             "selection set afterwards (default 0: none)")
     parser.add_argument("--log-every", type=int, default=d.log_every, help=f"CSV row every N steps (default {d.log_every})")
     parser.add_argument("--config-widths", type=int, nargs="+", default=None, metavar="C",
                         help="UNet channels per level, finest first (default: NetworkConfig's)")
@@ -165,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         data=args.data, out=args.out, val=args.val, steps=args.steps, batch_size=args.batch_size, crop=args.crop,
         frames=args.frames, lr=args.lr, warmup_steps=args.warmup, device=args.device, workers=args.workers,
         threads=args.threads, val_every=args.val_every, val_clips=args.val_clips, val_crop=args.val_crop,
-        val_frames=args.val_frames, ckpt_every=args.ckpt_every,
+        val_frames=args.val_frames, ckpt_every=args.ckpt_every, keep_every=args.keep_every,
         log_every=args.log_every, amp=args.amp, compile=args.compile, seed=args.seed, network=network,
         freeze_scales=tuple(args.freeze_scales), detach_coarse=args.detach_coarse,
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,

@@ -75,6 +75,7 @@ class TrainConfig:
     workers: int = 0                   # DataLoader worker processes (0: the frame cache persists across epochs)
     val_every: int = 250               # validation every M steps (0 = only at the end)
     ckpt_every: int = 100              # checkpoint every K steps (and at the end)
+    keep_every: int = 0                # also keep step K, 2K, ..'s weights as RUN/stepN.pt (0: none)
     log_every: int = 10                # CSV row every this many steps
     val_clips: int = 8                 # validation clips (centre crops, non-overlapping)
     val_crop: int = 128                # validation crop, px (0 = whole frames)
@@ -124,6 +125,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "frames", "log_every", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise FovdenError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.keep_every < 0:
+            raise FovdenError(f"--keep-every must be >= 0 (0 = keep no step snapshots), got {self.keep_every}")
         if self.frames < 2:
             raise FovdenError("--frames must be >= 2 for the recurrent unroll (issue #4 trains with >= 6)")
         if self.crop < 0 or self.val_crop < 0:
@@ -463,6 +466,19 @@ class _Run:
                                      self.scaler, self.step, self.wall_s, self.config, self.data_log,
                                      self.stop_state)
 
+    def _weights_meta(self, **extra) -> dict:
+        return {"step": self.step, "wall_s": self.wall_s, "train_config": self.config.to_dict(),
+                "data_log": self.data_log, **extra}
+
+    def keep(self) -> Path | None:
+        """Save this step's weights as ``RUN/stepN.pt`` (weights + config + meta, loadable by
+        ``--weights`` and ``--init``), so a checkpoint can be chosen on the selection set later."""
+        if not self.ctx.is_main:
+            return None
+        path = self.out / f"step{self.step}.pt"
+        save_checkpoint(path, self.model, meta=self._weights_meta())
+        return path
+
     def track_best(self, value: float | None) -> None:
         """Update the stop rule with a validation loss; a new best is saved as ``RUN/best.pt``."""
         if value is None or not self.ctx.is_main:
@@ -470,9 +486,7 @@ class _Run:
         best = self.stop_state.get("best_val")
         if best is None or value < best * (1.0 - self.config.stop_min_delta):
             self.stop_state.update(best_val=float(value), best_step=self.step, since_best=0)
-            save_checkpoint(self.out / BEST_NAME, self.model,
-                            meta={"step": self.step, "wall_s": self.wall_s, "val_loss": float(value),
-                                  "train_config": self.config.to_dict(), "data_log": self.data_log})
+            save_checkpoint(self.out / BEST_NAME, self.model, meta=self._weights_meta(val_loss=float(value)))
         else:
             self.stop_state["since_best"] = int(self.stop_state.get("since_best", 0)) + 1
 
@@ -660,6 +674,8 @@ def _train(config: TrainConfig, ctx: DistContext, resume: bool, progress: bool) 
             stop = do_val and run.should_stop()
             if run.step % config.ckpt_every == 0 or stop:
                 run.checkpoint()
+            if config.keep_every and run.step % config.keep_every == 0:
+                run.keep()
             if stop:
                 run.stop_state["stopped_at"] = run.step
                 break
