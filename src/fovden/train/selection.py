@@ -26,13 +26,12 @@ from pathlib import Path
 from typing import Iterable
 
 from ..errors import FovdenError
+from ..metrics import ENERGY_RATIO_RANGE
 
 #: mean JOD differences below this are a tie (the tables print two decimals)
 JOD_TIE = 0.005
 #: a worst peak ratio this many times the other candidates' worst is flagged
 PEAK_MARGIN = 2.0
-#: the energy bound of issue 12, section 3 (``fovden.metrics``)
-ENERGY_RANGE = (0.97, 1.03)
 
 
 @dataclass
@@ -138,11 +137,11 @@ def rank(candidates: list[Candidate]) -> list[Candidate]:
             worst_other = max(o.worst_peak for o in others)
             if c.worst_peak > PEAK_MARGIN * worst_other:
                 c.flags.append(f"peak {c.worst_peak:.2f} > {PEAK_MARGIN:g}x the others' worst ({worst_other:.2f})")
-            lo, hi = ENERGY_RANGE
-            for key, s in c.sequences.items():
-                inside = [lo <= o.sequences[key].energy <= hi for o in others]
+            lo, hi = ENERGY_RATIO_RANGE
+            for seq, s in c.sequences.items():
+                inside = [lo <= o.sequences[seq].energy <= hi for o in others]
                 if not lo <= s.energy <= hi and any(inside):
-                    c.flags.append(f"energy {s.energy:.3f} outside {lo}-{hi} in {key}, where another candidate is inside")
+                    c.flags.append(f"energy {s.energy:.3f} outside {lo}-{hi} in {seq}, where another candidate is inside")
     return ordered
 
 
