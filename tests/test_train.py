@@ -649,3 +649,29 @@ def test_accumulate_input_over_init_weights_trains_and_infers_like_the_unroll(tm
               resume=True, progress=False)
     with pytest.raises(FovdenError, match="needs history_length"):
         NetworkConfig(accumulate_input=True, history_length=False)
+
+
+def test_energy_window_over_init_weights_keeps_them_and_guards_resume(tmp_path):
+    """--init W --energy-window K: W's weights unchanged (no new weights), the option on, in the
+    run's record; resuming with another window is an error."""
+    from fovden.model import load_checkpoint
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    first = train(_config(tmp_path, steps=1), progress=False)
+    assert first.model.config.energy_window == 0
+    ckpt = str(tmp_path / "run" / "checkpoint.pt")
+    _warm_start_one_step(tmp_path, ckpt, "--energy-window", "5")
+    warm, payload = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert warm.config.energy_window == 5
+    start = load_checkpoint(ckpt)[0].state_dict()
+    for k, v in warm.state_dict().items():                       # one step at lr 1e-9: still the start
+        assert torch.allclose(v, start[k], atol=1e-6), k
+    frames = _frames(tmp_path, n=3)
+    with torch.no_grad():
+        a, b = unroll(first.model.eval(), frames), unroll(warm.eval(), frames)
+    assert not torch.allclose(a[-1].radiance, b[-1].radiance)   # the option changes the output
+    with pytest.raises(FovdenError, match="cannot resume"):
+        train(_config(tmp_path, out=str(tmp_path / "b"), steps=2, energy_window=0, network=NetworkConfig()),
+              resume=True, progress=False)
+    with pytest.raises(FovdenError, match="energy_window must be"):
+        train(_config(tmp_path, out=str(tmp_path / "c"), steps=1, init=ckpt, energy_window=4), progress=False)

@@ -77,3 +77,44 @@ def apply_masked_kernel(x: torch.Tensor, logits: torch.Tensor, mask: torch.Tenso
         num.addcmul_(wj, tap[:, :c])
         den.addcmul_(wj, tap[:, c:])
     return num / den.clamp_min(eps), den
+
+
+def box_blur(x: torch.Tensor, k: int) -> torch.Tensor:
+    """k x k box mean, separable, replicate-padded: (N, C, h, w) -> (N, C, h, w).
+
+    Translation-invariant (no stride), so on a crop whose border is more than ``k // 2`` pixels
+    from what is kept it gives the crop of the whole-frame result.
+    """
+    r = k // 2
+    if r == 0:
+        return x
+    xp = F.pad(x, (r, r, r, r), mode="replicate")
+    return F.avg_pool2d(F.avg_pool2d(xp, (k, 1), stride=1), (1, k), stride=1)
+
+
+def renormalise_energy(x: torch.Tensor, target: torch.Tensor, k: int, ratio_max: float,
+                       eps: float = 1e-6) -> torch.Tensor:
+    """Scale ``x`` so that its local k x k mean matches ``target``'s: ``x * B(t) / B(x)``.
+
+    ``B`` is the k x k box mean; the ratio is per channel and clamped to ``[1 / ratio_max,
+    ratio_max]``. A multiplicative correction keeps zeros zero (no light leaks into black pixels
+    beside lit ones) and leaves ``x`` unchanged where it already has the target's local mean;
+    ``x`` decides where the light goes within the window, ``target`` how much there is.
+
+    Two alternatives were measured on kernel-real-v6 without retraining and not kept (1080p
+    dining room of the selection set): adding the deficit evenly, ``x + B(t) - B(x)``, leaked
+    light into black pixels beside the window (600 pixels a frame over the peak bound); spreading
+    it in proportion to the 3 x 3 mean of ``x`` made the worst firefly brighter still.
+
+    Args:
+        x: (N, C, h, w) the scale's filtered result (linear, non-negative).
+        target: (N, C, h, w) linear, non-negative values whose local mean is kept (the coarser
+            scale's result, or at the coarsest scale its unbiased noisy input).
+        k: odd window size (pixels at this scale).
+        ratio_max: bound of the correction (>= 1).
+
+    Returns:
+        (N, C, h, w) corrected ``x``, non-negative.
+    """
+    ratio = (box_blur(target, k) + eps) / (box_blur(x, k) + eps)
+    return x * ratio.clamp(1.0 / ratio_max, ratio_max)

@@ -49,7 +49,7 @@ from .. import kernels
 from ..errors import CheckpointError
 from ..pyramid import low_pass, upsample2x
 from . import channels as ch
-from .filtering import apply_kernel, apply_masked_kernel
+from .filtering import apply_kernel, apply_masked_kernel, renormalise_energy
 from .unet import UNet
 
 #: Format of checkpoint files; bump when the layout of the network changes incompatibly.
@@ -96,6 +96,10 @@ class NetworkConfig:
                                            # features.accumulate_input; needs history_length);
                                            # False: this frame's noisy input alone (the weights before it)
     accumulate_alpha_min: float = 0.2      # its blend weight max(alpha_min, 1 / n) (Schied et al. 2017: 0.2)
+    energy_window: int = 0                 # > 0 (odd): every scale's result gets the energy_window^2
+                                           # local mean of the coarser result (the coarsest: of its noisy
+                                           # input), filtering.renormalise_energy; 0: off (the weights before it)
+    energy_ratio_max: float = 2.0          # bound of that correction, [1 / max, max] at each scale
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -111,6 +115,10 @@ class NetworkConfig:
             raise CheckpointError("accumulate_input needs history_length (its blend weight is max(alpha_min, 1 / n))")
         if not 0.0 < self.accumulate_alpha_min <= 1.0:
             raise CheckpointError(f"accumulate_alpha_min must be in (0, 1], got {self.accumulate_alpha_min}")
+        if self.energy_window and (self.energy_window < 3 or self.energy_window % 2 == 0):
+            raise CheckpointError(f"energy_window must be 0 (off) or odd and >= 3, got {self.energy_window}")
+        if self.energy_ratio_max < 1.0:
+            raise CheckpointError(f"energy_ratio_max must be >= 1, got {self.energy_ratio_max}")
         if self.feature_channels is None:
             self.feature_channels = ch.feature_channels(self.history_length)
         if self.output_channels is None:
@@ -219,10 +227,11 @@ class MultiScaleDenoiser(nn.Module):
         """Context pixels, at a scale's own resolution, needed around a crop for exact results.
 
         The largest UNet receptive radius over the scales, plus the predicted kernels' radius,
-        2 for the compositor's ``up(down(f))`` and 1 for the bilinear upsampling of the coarse
-        result, rounded up to :attr:`alignment`.
+        2 for the compositor's ``up(down(f))``, 1 for the bilinear upsampling of the coarse
+        result and the energy window's radius, rounded up to :attr:`alignment`.
         """
-        r = max(u.receptive_radius for u in self.unets) + self.kernel_radius + 3
+        energy = self.config.energy_window // 2                   # its k x k means
+        r = max(u.receptive_radius for u in self.unets) + self.kernel_radius + energy + 3
         return int(math.ceil(r / self.alignment) * self.alignment)
 
     def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None,
@@ -268,9 +277,39 @@ class MultiScaleDenoiser(nn.Module):
             if module is not None:
                 c = self.config
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size)
-                return ScaleOutput(result, None, None, None, None)
-            return self._combine_kernel(raw, features, coarse_up)
-        return self._combine_direct(raw, features, coarse_up)
+                out = ScaleOutput(result, None, None, None, None)
+            else:
+                out = self._combine_kernel(raw, features, coarse_up)
+        else:
+            out = self._combine_direct(raw, features, coarse_up)
+        return self._renormalise(out, features, coarse, (h, w))
+
+    def _renormalise(self, out: ScaleOutput, features: torch.Tensor, coarse: torch.Tensor | None,
+                     size: tuple[int, int]) -> ScaleOutput:
+        """Energy renormalisation (``config.energy_window``): the result's local mean, in the linear
+        domain, is set to the coarser result's, at the coarsest scale to the scale's noisy (with
+        ``accumulate_input``: accumulated) input's, which is unbiased.
+
+        Why: a convex kernel that weighs a bright 1-spp sample less than its neighbours (rejects
+        it as an outlier) loses its energy, and each finer scale of the kernel networks lost more
+        (kernel-real-v6 on val-real's classroom: the layers' frame means were 0.90 / 0.86 / 0.74 /
+        0.70 of the reference's, scales 4..1). At the coarsest scale a 2^(N-1) x 2^(N-1) average
+        of samples has already spread them, and the window's mean holds enough samples for a
+        low-noise estimate; at finer scales both images are denoised, so their ratio is smooth.
+        The coarser result is upsampled in the linear domain: bilinear weights on logarithms
+        (the compositor's ``up(result_{i+1})``) give a value below the linear one wherever the
+        coarse result varies (Jensen's inequality), a loss of 2-3 % a scale on the classroom.
+        """
+        k = self.config.energy_window
+        if not k:
+            return out
+        if coarse is not None:
+            t = upsample2x(torch.expm1(coarse).clamp_min(0.0), size=size)
+        else:
+            t = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)
+        x = torch.expm1(out.result).clamp_min(0.0)
+        result = torch.log1p(renormalise_energy(x, t, k, self.config.energy_ratio_max))
+        return ScaleOutput(result, out.intermediate, out.composited, out.a, out.alpha)
 
     @staticmethod
     def _fused_combine(*tensors: torch.Tensor | None):
