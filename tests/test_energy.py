@@ -166,3 +166,25 @@ def test_checkpoints_keep_the_setting_and_older_ones_load_without_it(tmp_path):
     for bad in (dict(energy_window=4), dict(energy_window=-1), dict(energy_window=1), dict(energy_ratio_max=0.5)):
         with pytest.raises(CheckpointError, match="energy"):
             NetworkConfig(**bad)
+
+
+def test_layer_energy_script_prints_every_layer_and_says_what_is_wrong(tmp_path):
+    """scripts/layer_energy.py: frame means of noisy input and each layer against the reference."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from fovden.synthetic import write_synthetic_sequence
+
+    root = Path(__file__).resolve().parents[1]
+    write_synthetic_sequence(tmp_path / "seq", 64, 48, frames=2, seed=0)
+    save_checkpoint(tmp_path / "w.pt", _model(window=5))
+    script = [sys.executable, str(root / "scripts" / "layer_energy.py"), "--weights", str(tmp_path / "w.pt")]
+    run = subprocess.run(script + [str(tmp_path / "seq")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    head, frames = run.stdout.strip().splitlines()
+    ratios = [float(v) for v in head.split("layers 1..4:")[1].split(" / ")]
+    assert len(ratios) == 4 and all(0.0 < r < 10.0 for r in ratios)
+    assert len(frames.split(":")[1].split()) == 2
+    bad = subprocess.run(script + [str(tmp_path / "nothing")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "nothing" in bad.stderr and "Traceback" not in bad.stderr
