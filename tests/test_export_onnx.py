@@ -51,7 +51,7 @@ class Export:
 def exports(tmp_path_factory):
     root = tmp_path_factory.mktemp("onnx")
     torch.manual_seed(0)
-    config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True)
+    config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5)
     small = root / "small.pt"
     save_checkpoint(small, MultiScaleDenoiser(config), meta={"note": "random init for tests"})
     assert main(["export", "onnx", "--weights", str(small), "--out", str(root / "small")]) == 0
@@ -194,7 +194,7 @@ def scale_step(export, scale, features, coarse):
         if m["network_config"]["residual_input"]:
             f = f + illum
         c = f if coarse_up is None else f - a * low_pass(f) + a * coarse_up
-        return c + alpha * (hist - c)
+        return renormalised(m, c + alpha * (hist - c), illum, coarse, (h, w))
     k, kh = m["constants"]["kernel_size"], m["constants"]["history_kernel_size"]
     kern = softmax(raw[:, [i for i, n in enumerate(outs) if n.startswith("kernel.")]])
     hkern = softmax(raw[:, [i for i, n in enumerate(outs) if n.startswith("hkernel.")]])
@@ -205,7 +205,28 @@ def scale_step(export, scale, features, coarse):
     num = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(l_hist * v, kh)))
     den = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(v, kh)))
     H = num / np.maximum(den, m["constants"]["masked_kernel_eps"])
-    return np.log1p(C + alpha * (H - C))
+    return renormalised(m, np.log1p(C + alpha * (H - C)), illum, coarse, (h, w))
+
+
+def box(x, k):
+    """k x k box mean, replicate borders (manifest operators.box<k>)."""
+    return sum(taps(x, k)) / (k * k)
+
+
+def renormalised(m, result, illum, coarse, size):
+    """The manifest's energy renormalisation step (network_config.energy_window > 0)."""
+    cfg = m["network_config"]
+    k = cfg.get("energy_window", 0)
+    if not k:
+        return result
+    assert any("energy renormalisation" in step for step in m["combine"]["steps"])
+    x = np.maximum(np.expm1(result), 0.0)
+    if coarse is None:                                   # the coarsest scale: its own input
+        t = np.maximum(np.expm1(illum), 0.0)
+    else:                                                # the coarser result, upsampled linearly
+        t = up(np.maximum(np.expm1(coarse.astype(np.float64)), 0.0), size)
+    r = cfg["energy_ratio_max"]
+    return np.log1p(x * np.clip((box(t, k) + 1e-6) / (box(x, k) + 1e-6), 1.0 / r, r))
 
 
 def test_one_scale_step_from_the_manifest_matches_run_scale(export):

@@ -434,6 +434,8 @@ def _operators() -> dict[str, str]:
         "warp_nearest": "as warp but the nearest pixel: index round-half-to-even of the clamped position "
                         "(grid_sample mode='nearest')",
         "in_bounds": "1 where 0 <= x + 0.5 + motion.X <= W and 0 <= y + 0.5 + motion.Y <= H, else 0",
+        "box<k>": "k x k box mean at each pixel, stride 1, coordinates clamped to the scale (replicate "
+                  "borders), per channel",
         "sigmoid": "1 / (1 + exp(-x))",
         "softmax": "over the channels of one kernel at each pixel: exp(l_j - max_k l_k) / sum_m exp(l_m - max_k l_k)",
     }
@@ -522,6 +524,21 @@ def _scale_entry(model: MultiScaleDenoiser, scale: int, file: str) -> dict[str, 
 
 def _combine(c) -> dict[str, Any]:
     """The per-scale combine step: from the raw UNet output to the scale's result."""
+    out = _combine_steps(c)
+    if c.energy_window:
+        k, r = c.energy_window, c.energy_ratio_max
+        out["steps"] += [
+            "energy renormalisation (docs/method.md), on the result_i above:",
+            "x = max(expm1(result_i), 0)",
+            "t = up(max(expm1(result_(i+1)), 0))                 (scales 1..N-1: the coarser result "
+            "upsampled in the LINEAR domain)",
+            "t = max(expm1(features[illum.RGB]), 0)              (coarsest scale N: its own input)",
+            f"result_i = log1p(x * clamp((box{k}(t) + 1e-6) / (box{k}(x) + 1e-6), {1 / r:g}, {r:g}))   (per channel)",
+        ]
+    return out
+
+
+def _combine_steps(c) -> dict[str, Any]:
     if c.prediction == "direct":
         f = "raw[out.RGB] + features[illum.RGB]" if c.residual_input else "raw[out.RGB]"
         return {
