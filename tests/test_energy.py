@@ -163,7 +163,8 @@ def test_checkpoints_keep_the_setting_and_older_ones_load_without_it(tmp_path):
     d = model.config.to_dict()
     del d["energy_window"], d["energy_ratio_max"]
     assert NetworkConfig.from_dict(d).energy_window == 0
-    for bad in (dict(energy_window=4), dict(energy_window=-1), dict(energy_window=1), dict(energy_ratio_max=0.5)):
+    for bad in (dict(energy_window=4), dict(energy_window=-1), dict(energy_window=1), dict(energy_ratio_max=0.5),
+                dict(energy_window_coarsest=5), dict(energy_window=5, energy_window_coarsest=4)):
         with pytest.raises(CheckpointError, match="energy"):
             NetworkConfig(**bad)
 

@@ -51,7 +51,8 @@ class Export:
 def exports(tmp_path_factory):
     root = tmp_path_factory.mktemp("onnx")
     torch.manual_seed(0)
-    config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5)
+    config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5,
+                           energy_window_coarsest=7)
     small = root / "small.pt"
     save_checkpoint(small, MultiScaleDenoiser(config), meta={"note": "random init for tests"})
     assert main(["export", "onnx", "--weights", str(small), "--out", str(root / "small")]) == 0
@@ -219,6 +220,8 @@ def renormalised(m, result, illum, coarse, size):
     k = cfg.get("energy_window", 0)
     if not k:
         return result
+    if coarse is None and cfg.get("energy_window_coarsest"):
+        k = cfg["energy_window_coarsest"]
     assert any("energy renormalisation" in step for step in m["combine"]["steps"])
     x = np.maximum(np.expm1(result), 0.0)
     if coarse is None:                                   # the coarsest scale: its own input

@@ -660,9 +660,9 @@ def test_energy_window_over_init_weights_keeps_them_and_guards_resume(tmp_path):
     first = train(_config(tmp_path, steps=1), progress=False)
     assert first.model.config.energy_window == 0
     ckpt = str(tmp_path / "run" / "checkpoint.pt")
-    _warm_start_one_step(tmp_path, ckpt, "--energy-window", "5")
+    _warm_start_one_step(tmp_path, ckpt, "--energy-window", "5", "--energy-window-coarsest", "9")
     warm, payload = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
-    assert warm.config.energy_window == 5
+    assert warm.config.energy_window == 5 and warm.config.energy_window_coarsest == 9
     start = load_checkpoint(ckpt)[0].state_dict()
     for k, v in warm.state_dict().items():                       # one step at lr 1e-9: still the start
         assert torch.allclose(v, start[k], atol=1e-6), k

@@ -527,13 +527,15 @@ def _combine(c) -> dict[str, Any]:
     out = _combine_steps(c)
     if c.energy_window:
         k, r = c.energy_window, c.energy_ratio_max
+        kc = c.energy_window_coarsest or k
         out["steps"] += [
             "energy renormalisation (docs/method.md), on the result_i above:",
             "x = max(expm1(result_i), 0)",
             "t = up(max(expm1(result_(i+1)), 0))                 (scales 1..N-1: the coarser result "
             "upsampled in the LINEAR domain)",
             "t = max(expm1(features[illum.RGB]), 0)              (coarsest scale N: its own input)",
-            f"result_i = log1p(x * clamp((box{k}(t) + 1e-6) / (box{k}(x) + 1e-6), {1 / r:g}, {r:g}))   (per channel)",
+            f"result_i = log1p(x * clamp((box<k>(t) + 1e-6) / (box<k>(x) + 1e-6), {1 / r:g}, {r:g}))   (per channel; "
+            f"k = {k} at scales 1..N-1, {kc} at the coarsest scale N)",
         ]
     return out
 

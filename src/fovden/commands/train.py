@@ -117,6 +117,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mean (linear) matches the coarser result's, the coarsest scale's its noisy input's "
                              "(K odd; 0: off, the default of new networks); with --init it overrides the "
                              "weights' setting (no new weights; docs/method.md)")
+    parser.add_argument("--energy-window-coarsest", type=int, default=None, metavar="K",
+                        help="the coarsest scale's energy window, whose target is the noisy input (K odd; "
+                             "default: --energy-window's)")
     parser.add_argument("--thin-input", type=float, default=d.thin_input, metavar="Q",
                         help="sample thinning: with probability Q a training clip's 1-spp colour is thinned "
                              "(Russian roulette, color * Bernoulli(p) / p, unbiased: p ~ U(--thin-keep-min, 1)), "
@@ -178,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
         freeze_scales=tuple(args.freeze_scales), detach_coarse=args.detach_coarse,
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,
         blank_albedo=args.unmodulated_blank_albedo, accumulate_input=args.accumulate_input,
-        energy_window=args.energy_window,
+        energy_window=args.energy_window, energy_window_coarsest=args.energy_window_coarsest,
         thin_input=args.thin_input, thin_keep_min=args.thin_keep_min, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,

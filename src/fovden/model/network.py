@@ -100,6 +100,8 @@ class NetworkConfig:
                                            # local mean of the coarser result (the coarsest: of its noisy
                                            # input), filtering.renormalise_energy; 0: off (the weights before it)
     energy_ratio_max: float = 2.0          # bound of that correction, [1 / max, max] at each scale
+    energy_window_coarsest: int = 0        # the coarsest scale's window (its target is the noisy input);
+                                           # 0: energy_window
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -117,6 +119,10 @@ class NetworkConfig:
             raise CheckpointError(f"accumulate_alpha_min must be in (0, 1], got {self.accumulate_alpha_min}")
         if self.energy_window and (self.energy_window < 3 or self.energy_window % 2 == 0):
             raise CheckpointError(f"energy_window must be 0 (off) or odd and >= 3, got {self.energy_window}")
+        if self.energy_window_coarsest and (not self.energy_window or self.energy_window_coarsest < 3
+                                            or self.energy_window_coarsest % 2 == 0):
+            raise CheckpointError("energy_window_coarsest must be 0 (energy_window's) or odd and >= 3, with "
+                                  f"energy_window on; got {self.energy_window_coarsest} ({self.energy_window})")
         if self.energy_ratio_max < 1.0:
             raise CheckpointError(f"energy_ratio_max must be >= 1, got {self.energy_ratio_max}")
         if self.feature_channels is None:
@@ -303,6 +309,8 @@ class MultiScaleDenoiser(nn.Module):
         k = self.config.energy_window
         if not k:
             return out
+        if coarse is None and self.config.energy_window_coarsest:
+            k = self.config.energy_window_coarsest
         if coarse is not None:
             t = upsample2x(torch.expm1(coarse).clamp_min(0.0), size=size)
         else:

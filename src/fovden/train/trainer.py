@@ -100,6 +100,7 @@ class TrainConfig:
                                        # (the same shapes: the UNets then filter the accumulated input)
     energy_window: int | None = None   # NetworkConfig.energy_window (0: off), also over --init's weights
                                        # (no new weights); None = the network's own
+    energy_window_coarsest: int | None = None   # NetworkConfig.energy_window_coarsest, likewise
     thin_input: float = 0.0            # probability that a training clip's colour is thinned (data.thin_samples)
     thin_keep_min: float = 0.25        # the thinned clip's keep probability ~ U(thin_keep_min, 1)
     stop_patience: int = 0             # stop after this many validations without a gain (0: run to --steps)
@@ -568,11 +569,15 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
         if config.accumulate_input and not config.network.history_length:
             raise CheckpointError("--accumulate-input needs the history length channel (--history-length)")
         config.network = dataclasses.replace(config.network, accumulate_input=config.accumulate_input)
-    if config.energy_window is not None and config.energy_window != config.network.energy_window:
+    net = config.network
+    energy = (net.energy_window if config.energy_window is None else config.energy_window,
+              net.energy_window_coarsest if config.energy_window_coarsest is None else config.energy_window_coarsest)
+    if energy != (net.energy_window, net.energy_window_coarsest):
         if resuming:
-            raise CheckpointError(f"{ckpt}: was trained with --energy-window {config.network.energy_window}; "
-                                  f"it cannot resume with {config.energy_window}")
-        config.network = dataclasses.replace(config.network, energy_window=config.energy_window)
+            raise CheckpointError(f"{ckpt}: was trained with --energy-window {net.energy_window} "
+                                  f"--energy-window-coarsest {net.energy_window_coarsest}; it cannot resume "
+                                  f"with {energy[0]} / {energy[1]}")
+        config.network = dataclasses.replace(net, energy_window=energy[0], energy_window_coarsest=energy[1])
     model = MultiScaleDenoiser(config.network).to(ctx.device)
     if init_weights is not None:
         model.load_state_dict(init_weights)

@@ -230,7 +230,10 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
         acc = (f", filtering the accumulated input (blend max({net.get('accumulate_alpha_min')}, 1/n))"
                if net.get("accumulate_input") else "")
         if net.get("energy_window"):
-            acc += f", energy renormalisation over {net['energy_window']}x{net['energy_window']} windows"
+            kc = net.get("energy_window_coarsest") or net["energy_window"]
+            acc += (f", energy renormalisation over {net['energy_window']}x{net['energy_window']} windows "
+                    f"({kc}x{kc} at the coarsest scale; ratio within 1/{net.get('energy_ratio_max')}.."
+                    f"{net.get('energy_ratio_max')})")
         lines.append(f"- network: widths {net.get('widths')}, {net.get('convs_per_level')} convs/level, "
                      f"{net.get('n_scales')} scales, {demod} demodulation, {length} the history length "
                      f"feature{acc}; loss {cfg.get('loss')}")
