@@ -67,6 +67,20 @@ def test_renormalisation_gives_the_target_local_mean_keeps_zeros_and_structure()
                           box_blur(box_blur(target, 3), 3)[inside], rtol=1e-4)
 
 
+def test_restored_light_is_not_concentrated_on_a_bright_residue():
+    """A firefly's residue in a dark window under a brighter, smooth target: a ratio alone would
+    lift it to ``ratio * x``; the cap keeps it at ``max(x, max of the target nearby)``."""
+    x = torch.zeros(1, 1, 15, 15)
+    x[..., 7, 7] = 5.0
+    target = torch.full_like(x, 2.0)
+    y = renormalise_energy(x, target, 5, ratio_max=100.0)
+    assert float(y[..., 7, 7]) == pytest.approx(5.0)          # not 5 * 10
+    assert float(y.max()) <= 5.0 and float(y[..., 0, 0]) == 0.0
+    # where the result is dim everywhere, it is lifted up to the target's level, not beyond
+    dim = torch.full_like(x, 0.5)
+    assert torch.allclose(renormalise_energy(dim, target, 5, ratio_max=100.0), target)
+
+
 def test_renormalisation_is_bounded():
     target = torch.full((1, 3, 16, 16), 10.0)
     x = torch.full((1, 3, 16, 16), 1.0)

@@ -229,7 +229,8 @@ def renormalised(m, result, illum, coarse, size):
     else:                                                # the coarser result, upsampled linearly
         t = up(np.maximum(np.expm1(coarse.astype(np.float64)), 0.0), size)
     r = cfg["energy_ratio_max"]
-    return np.log1p(x * np.clip((box(t, k) + 1e-6) / (box(x, k) + 1e-6), 1.0 / r, r))
+    y = x * np.clip((box(t, k) + 1e-6) / (box(x, k) + 1e-6), 1.0 / r, r)
+    return np.log1p(np.minimum(y, np.maximum(x, np.max(taps(t, k), axis=0))))
 
 
 def test_one_scale_step_from_the_manifest_matches_run_scale(export):

@@ -436,6 +436,7 @@ def _operators() -> dict[str, str]:
         "in_bounds": "1 where 0 <= x + 0.5 + motion.X <= W and 0 <= y + 0.5 + motion.Y <= H, else 0",
         "box<k>": "k x k box mean at each pixel, stride 1, coordinates clamped to the scale (replicate "
                   "borders), per channel",
+        "maxpool<k>": "k x k maximum at each pixel, stride 1, replicate borders, per channel",
         "sigmoid": "1 / (1 + exp(-x))",
         "softmax": "over the channels of one kernel at each pixel: exp(l_j - max_k l_k) / sum_m exp(l_m - max_k l_k)",
     }
@@ -534,8 +535,9 @@ def _combine(c) -> dict[str, Any]:
             "t = up(max(expm1(result_(i+1)), 0))                 (scales 1..N-1: the coarser result "
             "upsampled in the LINEAR domain)",
             "t = max(expm1(features[illum.RGB]), 0)              (coarsest scale N: its own input)",
-            f"result_i = log1p(x * clamp((box<k>(t) + 1e-6) / (box<k>(x) + 1e-6), {1 / r:g}, {r:g}))   (per channel; "
+            f"y = x * clamp((box<k>(t) + 1e-6) / (box<k>(x) + 1e-6), {1 / r:g}, {r:g})   (per channel; "
             f"k = {k} at scales 1..N-1, {kc} at the coarsest scale N)",
+            "result_i = log1p(min(y, max(x, maxpool<k>(t))))",
         ]
     return out
 

@@ -94,12 +94,17 @@ def box_blur(x: torch.Tensor, k: int) -> torch.Tensor:
 
 def renormalise_energy(x: torch.Tensor, target: torch.Tensor, k: int, ratio_max: float,
                        eps: float = 1e-6) -> torch.Tensor:
-    """Scale ``x`` so that its local k x k mean matches ``target``'s: ``x * B(t) / B(x)``.
+    """Scale ``x`` so that its local k x k mean matches ``target``'s: ``x * B(t) / B(x)``, capped.
 
     ``B`` is the k x k box mean; the ratio is per channel and clamped to ``[1 / ratio_max,
     ratio_max]``. A multiplicative correction keeps zeros zero (no light leaks into black pixels
     beside lit ones) and leaves ``x`` unchanged where it already has the target's local mean;
-    ``x`` decides where the light goes within the window, ``target`` how much there is.
+    ``x`` decides where the light goes within the window, ``target`` how much there is. The
+    result is then capped at ``max(x, M_k(t))``, ``M_k`` the k x k maximum: restoring light
+    never lifts a pixel above both its own value and the target's brightest value nearby. Without
+    the cap a firefly's residue (a bright pixel in a window the filter otherwise darkened) took
+    the whole window's deficit: on a 1080p interior of the selection set one doubled at each of
+    three scales, to 4.7x the peak bound; with it 2.2x (the same weights, no retraining).
 
     Two alternatives were measured on kernel-real-v6 without retraining and not kept (1080p
     dining room of the selection set): adding the deficit evenly, ``x + B(t) - B(x)``, leaked
@@ -117,4 +122,9 @@ def renormalise_energy(x: torch.Tensor, target: torch.Tensor, k: int, ratio_max:
         (N, C, h, w) corrected ``x``, non-negative.
     """
     ratio = (box_blur(target, k) + eps) / (box_blur(x, k) + eps)
-    return x * ratio.clamp(1.0 / ratio_max, ratio_max)
+    y = x * ratio.clamp(1.0 / ratio_max, ratio_max)
+    # restoring light never lifts a pixel above both its own value and the target's brightest
+    # value in the window: the deficit is put back where the target has it, not concentrated
+    r = k // 2
+    cap = torch.maximum(x, F.max_pool2d(F.pad(target, (r, r, r, r), mode="replicate"), k, stride=1))
+    return torch.minimum(y, cap)
