@@ -229,7 +229,8 @@ def renormalised(m, result, illum, coarse, size):
     else:                                                # the coarser result, upsampled linearly
         t = up(np.maximum(np.expm1(coarse.astype(np.float64)), 0.0), size)
     r = cfg["energy_ratio_max"]
-    y = x * np.clip((box(t, k) + 1e-6) / (box(x, k) + 1e-6), 1.0 / r, r)
+    u = x if coarse is None else low_pass(x)
+    y = x * np.clip((box(t, k) + 1e-6) / (box(u, k) + 1e-6), 1.0 / r, r)
     return np.log1p(np.minimum(y, np.maximum(x, np.max(taps(t, k), axis=0))))
 
 

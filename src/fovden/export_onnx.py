@@ -535,7 +535,9 @@ def _combine(c) -> dict[str, Any]:
             "t = up(max(expm1(result_(i+1)), 0))                 (scales 1..N-1: the coarser result "
             "upsampled in the LINEAR domain)",
             "t = max(expm1(features[illum.RGB]), 0)              (coarsest scale N: its own input)",
-            f"y = x * clamp((box<k>(t) + 1e-6) / (box<k>(x) + 1e-6), {1 / r:g}, {r:g})   (per channel; "
+            "u = low_pass(x)                                      (scales 1..N-1: x blurred as t is)",
+            "u = x                                                (coarsest scale N)",
+            f"y = x * clamp((box<k>(t) + 1e-6) / (box<k>(u) + 1e-6), {1 / r:g}, {r:g})   (per channel; "
             f"k = {k} at scales 1..N-1, {kc} at the coarsest scale N)",
             "result_i = log1p(min(y, max(x, maxpool<k>(t))))",
         ]

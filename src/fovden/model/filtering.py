@@ -93,7 +93,7 @@ def box_blur(x: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def renormalise_energy(x: torch.Tensor, target: torch.Tensor, k: int, ratio_max: float,
-                       eps: float = 1e-6) -> torch.Tensor:
+                       x_like_target: torch.Tensor | None = None, eps: float = 1e-6) -> torch.Tensor:
     """Scale ``x`` so that its local k x k mean matches ``target``'s: ``x * B(t) / B(x)``, capped.
 
     ``B`` is the k x k box mean; the ratio is per channel and clamped to ``[1 / ratio_max,
@@ -111,17 +111,25 @@ def renormalise_energy(x: torch.Tensor, target: torch.Tensor, k: int, ratio_max:
     light into black pixels beside the window (600 pixels a frame over the peak bound); spreading
     it in proportion to the 3 x 3 mean of ``x`` made the worst firefly brighter still.
 
+    Where the target is blurrier than ``x`` (the coarser result, upsampled), the ratio compares
+    ``target`` with ``x`` blurred the same way (``x_like_target``: ``up(down(x))``), so that near
+    a small bright feature (an emitter) the target's wider spill does not count as missing light:
+    compared with ``x`` itself, every pixel within the spill but outside the feature got the
+    ratio's bound, a glow 2-3 px wide around each small emitter at every scale (measured on the
+    procedural validation set: relMSE 0.028 against 0.017 without the correction).
+
     Args:
         x: (N, C, h, w) the scale's filtered result (linear, non-negative).
         target: (N, C, h, w) linear, non-negative values whose local mean is kept (the coarser
             scale's result, or at the coarsest scale its unbiased noisy input).
         k: odd window size (pixels at this scale).
         ratio_max: bound of the correction (>= 1).
+        x_like_target: (N, C, h, w) ``x`` filtered as ``target`` was, or None: ``x``.
 
     Returns:
         (N, C, h, w) corrected ``x``, non-negative.
     """
-    ratio = (box_blur(target, k) + eps) / (box_blur(x, k) + eps)
+    ratio = (box_blur(target, k) + eps) / (box_blur(x if x_like_target is None else x_like_target, k) + eps)
     y = x * ratio.clamp(1.0 / ratio_max, ratio_max)
     # restoring light never lifts a pixel above both its own value and the target's brightest
     # value in the window: the deficit is put back where the target has it, not concentrated

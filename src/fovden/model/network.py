@@ -236,7 +236,7 @@ class MultiScaleDenoiser(nn.Module):
         2 for the compositor's ``up(down(f))``, 1 for the bilinear upsampling of the coarse
         result and the energy window's radius, rounded up to :attr:`alignment`.
         """
-        energy = self.config.energy_window // 2                   # its k x k means
+        energy = self.config.energy_window // 2 + 2 if self.config.energy_window else 0   # k x k of up(down(x))
         r = max(u.receptive_radius for u in self.unets) + self.kernel_radius + energy + 3
         return int(math.ceil(r / self.alignment) * self.alignment)
 
@@ -311,12 +311,13 @@ class MultiScaleDenoiser(nn.Module):
             return out
         if coarse is None and self.config.energy_window_coarsest:
             k = self.config.energy_window_coarsest
-        if coarse is not None:
-            t = upsample2x(torch.expm1(coarse).clamp_min(0.0), size=size)
-        else:
-            t = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)
         x = torch.expm1(out.result).clamp_min(0.0)
-        result = torch.log1p(renormalise_energy(x, t, k, self.config.energy_ratio_max))
+        if coarse is not None:     # the coarser result, and x blurred alike: up(down(x))
+            t = upsample2x(torch.expm1(coarse).clamp_min(0.0), size=size)
+            like = low_pass(x)
+        else:                      # the scale's own (accumulated) noisy input
+            t, like = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0), None
+        result = torch.log1p(renormalise_energy(x, t, k, self.config.energy_ratio_max, like))
         return ScaleOutput(result, out.intermediate, out.composited, out.a, out.alpha)
 
     @staticmethod
