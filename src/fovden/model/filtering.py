@@ -79,17 +79,42 @@ def apply_masked_kernel(x: torch.Tensor, logits: torch.Tensor, mask: torch.Tenso
     return num / den.clamp_min(eps), den
 
 
+def _window_reduce(x: torch.Tensor, k: int, op) -> torch.Tensor:
+    """Reduce every k x k window (replicate-padded, stride 1) with a separable ``op``.
+
+    ``op`` is ``torch.add`` (the window's sum) or ``torch.maximum``; each pass over one axis takes
+    k - 1 element-wise ops on shifted views, which on the CPU is 5-20x faster than
+    ``avg_pool2d`` / ``max_pool2d`` with stride 1 at these sizes (measured at 1920x1080, 2 threads:
+    a 5x5 max 232 ms with ``max_pool2d``).
+    """
+    r = k // 2
+    h, w = x.shape[-2:]
+    xp = F.pad(x, (r, r, r, r), mode="replicate")
+    rows = xp[..., 0:h, :]
+    for i in range(1, k):
+        rows = op(rows, xp[..., i:i + h, :])
+    out = rows[..., :, 0:w]
+    for i in range(1, k):
+        out = op(out, rows[..., :, i:i + w])
+    return out
+
+
 def box_blur(x: torch.Tensor, k: int) -> torch.Tensor:
     """k x k box mean, separable, replicate-padded: (N, C, h, w) -> (N, C, h, w).
 
     Translation-invariant (no stride), so on a crop whose border is more than ``k // 2`` pixels
     from what is kept it gives the crop of the whole-frame result.
     """
-    r = k // 2
-    if r == 0:
+    if k // 2 == 0:
         return x
-    xp = F.pad(x, (r, r, r, r), mode="replicate")
-    return F.avg_pool2d(F.avg_pool2d(xp, (k, 1), stride=1), (1, k), stride=1)
+    return _window_reduce(x, k, torch.add) * (1.0 / (k * k))
+
+
+def window_max(x: torch.Tensor, k: int) -> torch.Tensor:
+    """k x k maximum, separable, replicate-padded: (N, C, h, w) -> (N, C, h, w)."""
+    if k // 2 == 0:
+        return x
+    return _window_reduce(x, k, torch.maximum)
 
 
 def renormalise_energy(x: torch.Tensor, target: torch.Tensor, k: int, ratio_max: float,
@@ -133,6 +158,4 @@ def renormalise_energy(x: torch.Tensor, target: torch.Tensor, k: int, ratio_max:
     y = x * ratio.clamp(1.0 / ratio_max, ratio_max)
     # restoring light never lifts a pixel above both its own value and the target's brightest
     # value in the window: the deficit is put back where the target has it, not concentrated
-    r = k // 2
-    cap = torch.maximum(x, F.max_pool2d(F.pad(target, (r, r, r, r), mode="replicate"), k, stride=1))
-    return torch.minimum(y, cap)
+    return torch.minimum(y, torch.maximum(x, window_max(target, k)))
