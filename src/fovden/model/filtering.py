@@ -21,6 +21,8 @@ import torch.nn.functional as F
 def _taps(x: torch.Tensor, k: int):
     """Yield ``(index, shifted x)`` for the k*k offsets of a window, row-major, replicate-padded."""
     r = k // 2
+    if r == 0:
+        return x
     h, w = x.shape[-2:]
     xp = F.pad(x, (r, r, r, r), mode="replicate") if r else x
     j = 0
@@ -88,6 +90,8 @@ def _window_reduce(x: torch.Tensor, k: int, op) -> torch.Tensor:
     a 5x5 max 232 ms with ``max_pool2d``).
     """
     r = k // 2
+    if r == 0:
+        return x
     h, w = x.shape[-2:]
     xp = F.pad(x, (r, r, r, r), mode="replicate")
     rows = xp[..., 0:h, :]
@@ -105,15 +109,11 @@ def box_blur(x: torch.Tensor, k: int) -> torch.Tensor:
     Translation-invariant (no stride), so on a crop whose border is more than ``k // 2`` pixels
     from what is kept it gives the crop of the whole-frame result.
     """
-    if k // 2 == 0:
-        return x
-    return _window_reduce(x, k, torch.add) * (1.0 / (k * k))
+    return x if k // 2 == 0 else _window_reduce(x, k, torch.add) * (1.0 / (k * k))
 
 
 def window_max(x: torch.Tensor, k: int) -> torch.Tensor:
     """k x k maximum, separable, replicate-padded: (N, C, h, w) -> (N, C, h, w)."""
-    if k // 2 == 0:
-        return x
     return _window_reduce(x, k, torch.maximum)
 
 
@@ -140,8 +140,10 @@ def renormalise_energy(x: torch.Tensor, target: torch.Tensor, k: int, ratio_max:
     ``target`` with ``x`` blurred the same way (``x_like_target``: ``up(down(x))``), so that near
     a small bright feature (an emitter) the target's wider spill does not count as missing light:
     compared with ``x`` itself, every pixel within the spill but outside the feature got the
-    ratio's bound, a glow 2-3 px wide around each small emitter at every scale (measured on the
-    procedural validation set: relMSE 0.028 against 0.017 without the correction).
+    ratio's bound, a glow 2-3 px wide around each small emitter at every scale (the 96x64 scenes of
+    ``tests/test_weights_quality.py``: 0.46 of the noisy input's relMSE, 0.31 with ``up(down(x))``,
+    0.26 without the correction; the procedural validation set's relMSE stays 0.028 either way,
+    against 0.017 without it: BENCHMARKS.md, "Energy renormalisation (session 9)").
 
     Args:
         x: (N, C, h, w) the scale's filtered result (linear, non-negative).
