@@ -21,8 +21,6 @@ import torch.nn.functional as F
 def _taps(x: torch.Tensor, k: int):
     """Yield ``(index, shifted x)`` for the k*k offsets of a window, row-major, replicate-padded."""
     r = k // 2
-    if r == 0:
-        return x
     h, w = x.shape[-2:]
     xp = F.pad(x, (r, r, r, r), mode="replicate") if r else x
     j = 0
