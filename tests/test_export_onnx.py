@@ -52,9 +52,13 @@ def exports(tmp_path_factory):
     root = tmp_path_factory.mktemp("onnx")
     torch.manual_seed(0)
     config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5,
-                           energy_window_coarsest=7)
+                           energy_window_coarsest=7, band_gain=True)
     small = root / "small.pt"
-    save_checkpoint(small, MultiScaleDenoiser(config), meta={"note": "random init for tests"})
+    model = MultiScaleDenoiser(config)
+    with torch.no_grad():                 # b = min(2 sigmoid(logit), 1) about 0.4: the detail band gain matters
+        for unet in model.unets:
+            unet.head.bias[-1] = -1.5
+    save_checkpoint(small, model, meta={"note": "random init for tests"})
     assert main(["export", "onnx", "--weights", str(small), "--out", str(root / "small")]) == 0
     assert main(["export", "onnx", "--out", str(root / "shipped")]) == 0   # default: the shipped weights
     return {"small": Export(root / "small", small), "shipped": Export(root / "shipped", default_weights_path())}
@@ -201,7 +205,14 @@ def scale_step(export, scale, features, coarse):
     hkern = softmax(raw[:, [i for i, n in enumerate(outs) if n.startswith("hkernel.")]])
     l_in = np.maximum(np.expm1(illum), 0.0)
     F = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l_in, k)))
-    C = F if coarse_up is None else np.maximum(F - a * low_pass(F) + a * np.maximum(np.expm1(coarse_up), 0.0), 0.0)
+    C = F
+    if coarse_up is not None:
+        b = 1.0
+        if "compositor.b" in outs:                           # network_config.band_gain
+            assert any("(1 - b)" in step for step in m["combine"]["steps"])
+            b = np.minimum(2.0 * sigmoid(raw[:, [channel(outs, "compositor.b")]]), 1.0)
+        lp = low_pass(F)
+        C = np.maximum(F - a * lp + a * np.maximum(np.expm1(coarse_up), 0.0) - (1.0 - b) * (F - lp), 0.0)
     l_hist = np.maximum(np.expm1(hist), 0.0)
     num = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(l_hist * v, kh)))
     den = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(v, kh)))

@@ -134,10 +134,10 @@ def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, histor
         assert torch.allclose(got, ref, rtol=1e-4, atol=1e-5), f"level {k + 1}: max diff {(got - ref).abs().max()}"
 
 
-def _combine_inputs(h, w, k, kh, coarse, extreme, seed=0):
+def _combine_inputs(h, w, k, kh, coarse, extreme, seed=0, band_gain=False):
     """Random UNet logits and features for the kernel-prediction combine (log domain)."""
     g = torch.Generator().manual_seed(seed)
-    raw = torch.randn(1, k * k + kh * kh + 2, h, w, generator=g) * 3
+    raw = torch.randn(1, k * k + kh * kh + 2 + int(band_gain), h, w, generator=g) * 3
     if extreme:   # one-hot kernels, saturated sigmoids, logits far below the maximum
         raw = raw * 40
         raw[:, :, ::3] = raw[:, :, ::3].sign() * 1e4
@@ -193,6 +193,27 @@ def test_kernel_combine_equals_the_reference(fused, size, coarse, layout, extrem
     assert got.shape == (1, 3, h, w) and got.is_contiguous()
     assert torch.isfinite(got).all()
     _assert_combine_close(got, ref)
+
+
+@pytest.mark.parametrize("size", [(37, 53), (2, 3), (9, 150)])
+@pytest.mark.parametrize("coarse", [True, False], ids=["compositor", "coarsest"])
+@pytest.mark.parametrize("extreme", [False, True], ids=["logits", "extreme-logits"])
+def test_kernel_combine_with_the_band_gain_equals_the_reference(fused, size, coarse, extreme):
+    """NetworkConfig.band_gain: the fused combine reads compositor.b (the last logit) as the reference does,
+    channels-last as at inference; and without the flag the same logits give another result (b is read)."""
+    h, w = size
+    model = MultiScaleDenoiser(NetworkConfig(band_gain=True, widths=(4, 4)))
+    k, kh = model.config.kernel_size, model.config.history_kernel_size
+    raw, feats, coarse_up = _combine_inputs(h, w, k, kh, coarse, extreme, seed=7, band_gain=True)
+    ref = model._combine_kernel(raw, feats, coarse_up).result
+    got = fused.kernel_combine(raw.contiguous(memory_format=torch.channels_last), feats, coarse_up, k, kh, True)
+    assert torch.isfinite(got).all()
+    _assert_combine_close(got, ref)
+    plain = MultiScaleDenoiser(NetworkConfig(widths=(4, 4)))._combine_kernel(raw[:, :-1], feats, coarse_up).result
+    if coarse and h * w > 6:
+        assert not torch.allclose(ref, plain, atol=1e-3)
+    elif not coarse:                      # no compositor at the coarsest scale: b is not read
+        assert torch.equal(ref, plain)
 
 
 @pytest.mark.parametrize("layout", ["nchw", "channels_last"])

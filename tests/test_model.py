@@ -12,6 +12,7 @@ import torch
 from fovden.errors import CheckpointError
 from fovden.model import MultiScaleDenoiser, NetworkConfig, load_checkpoint, save_checkpoint
 from fovden.model import channels as ch
+from fovden.pyramid import low_pass
 from fovden.model.features import feature_pyramid, frame_depth_scale, linear_features
 from fovden.model.network import CHECKPOINT_VERSION, default_weights_path
 from fovden.train.losses import LossConfig, clip_loss
@@ -391,6 +392,52 @@ def test_warm_start_adds_the_history_length_with_the_same_outputs():
         assert torch.allclose(a.radiance, b.radiance, rtol=1e-5, atol=1e-6), f"frame {t}"
     with pytest.raises(CheckpointError, match="already"):
         with_history_length(new)
+
+
+def test_warm_start_adds_the_band_gain_with_the_same_outputs():
+    """with_band_gain: one more head row (compositor.b, zero), b = 1, the same results bit for bit."""
+    from fovden.model.network import with_band_gain
+
+    old = _model(NetworkConfig(widths=(8, 12), convs_per_level=1), seed=2)
+    new = with_band_gain(old)
+    assert new.config.band_gain and new.config.output_channels == old.config.output_channels + ("compositor.b",)
+    for a, b in zip(old.unets, new.unets):
+        assert torch.equal(b.head.weight[:-1], a.head.weight) and torch.all(b.head.weight[-1] == 0)
+        assert torch.equal(b.head.bias[:-1], a.head.bias) and float(b.head.bias.detach()[-1]) == 0.0
+    frames = _length_frames()
+    with torch.no_grad():
+        ra, rb = unroll(old, frames), unroll(new, frames)
+    for t, (a, b) in enumerate(zip(ra, rb)):
+        assert torch.equal(a.radiance, b.radiance), f"frame {t}"
+    with pytest.raises(CheckpointError, match="already"):
+        with_band_gain(new)
+    with pytest.raises(CheckpointError, match="kernel"):
+        with_band_gain(_model(NetworkConfig(widths=(8, 12), convs_per_level=1, prediction="direct"), seed=2))
+    with pytest.raises(CheckpointError, match="kernel prediction"):
+        NetworkConfig(prediction="direct", band_gain=True)
+
+
+def test_band_gain_zero_takes_the_coarser_result_alone():
+    """b = 0, a = 1, alpha = 0: the scale's result is the upsampled coarser result (its own detail band
+    dropped); b = 1 is the plain compositor (F's detail band kept)."""
+    model = MultiScaleDenoiser(NetworkConfig(widths=(4, 4), band_gain=True))
+    k, kh = model.config.kernel_size, model.config.history_kernel_size
+    n2 = k * k + kh * kh
+    g = torch.Generator().manual_seed(1)
+    feats = torch.rand(1, 11, 12, 16, generator=g) * 3
+    coarse_up = torch.rand(1, 3, 12, 16, generator=g) * 2
+    raw = torch.randn(1, n2 + 3, 12, 16, generator=g)
+    raw[:, n2] = 30.0                     # a = 1
+    raw[:, n2 + 1] = -30.0                # alpha = 0
+    raw[:, n2 + 2] = -30.0                # b = 0
+    out = model._combine_kernel(raw, feats, coarse_up)
+    assert torch.allclose(out.result, coarse_up, atol=1e-5)
+    raw[:, n2 + 2] = 0.0                  # b = 1: F - low_pass(F) + up(coarse)
+    keep = model._combine_kernel(raw, feats, coarse_up)
+    f = torch.expm1(keep.intermediate)
+    want = (f - low_pass(f) + torch.expm1(coarse_up)).clamp_min(0.0)
+    assert torch.allclose(torch.expm1(keep.result), want, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(keep.result, out.result, atol=1e-2)
 
 
 def test_blank_albedo_is_not_demodulated():

@@ -675,3 +675,34 @@ def test_energy_window_over_init_weights_keeps_them_and_guards_resume(tmp_path):
               resume=True, progress=False)
     with pytest.raises(FovdenError, match="energy_window must be"):
         train(_config(tmp_path, out=str(tmp_path / "c"), steps=1, init=ckpt, energy_window=4), progress=False)
+
+
+def test_band_gain_warm_start_from_weights_without_it_and_resume_guard(tmp_path):
+    """--init W --band-gain: W's weights and a zero compositor.b head row (b = 1), so the run starts from
+    exactly W's outputs; resuming without the flag's setting, or dropping the gain from weights that have
+    it, is an error."""
+    from fovden.model import load_checkpoint
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    first = train(_config(tmp_path, steps=1), progress=False)
+    assert not first.model.config.band_gain
+    ckpt = str(tmp_path / "run" / "checkpoint.pt")
+    _warm_start_one_step(tmp_path, ckpt, "--band-gain")
+    warm, _ = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert warm.config.band_gain and warm.config.output_channels[-1] == "compositor.b"
+    start = load_checkpoint(ckpt)[0].state_dict()
+    for k, v in warm.state_dict().items():                       # one step at lr 1e-9: still the start
+        if k.endswith(("head.weight", "head.bias")):
+            assert torch.allclose(v[:-1], start[k], atol=1e-6) and v[-1].abs().max() < 1e-6, k
+        else:
+            assert torch.allclose(v, start[k], atol=1e-6), k
+    frames = _frames(tmp_path, n=3)
+    with torch.no_grad():
+        a, b = unroll(first.model.eval(), frames), unroll(warm.eval(), frames)
+    assert torch.allclose(a[-1].radiance, b[-1].radiance, rtol=1e-4, atol=1e-6)
+    with pytest.raises(FovdenError, match="cannot resume"):
+        train(_config(tmp_path, out=str(tmp_path / "b"), steps=2, band_gain=False, network=NetworkConfig()),
+              resume=True, progress=False)
+    with pytest.raises(FovdenError, match="cannot drop"):
+        train(_config(tmp_path, out=str(tmp_path / "c"), steps=1, init=str(tmp_path / "b" / "checkpoint.pt"),
+                      band_gain=False, network=NetworkConfig()), progress=False)

@@ -1289,6 +1289,7 @@ constexpr int kTile = 64;   // pixels per logit tile: (36, 64) floats, 9 KB, sta
 struct CombineSetup {
   View raw, feat, coarse;
   bool has_coarse = false;
+  bool band = false;   // NetworkConfig.band_gain: logit C - 1 is compositor.b
   int h = 0, w = 0, hc = 0, wc = 0;
   int k = 5, kh = 3, r = 2, rh = 1, K2 = 25, KH2 = 9, n2 = 34, C = 36;
   Taps rows, cols;   // low_pass's bilinear taps (scale 2) of every frame row / column
@@ -1296,20 +1297,25 @@ struct CombineSetup {
 
 // Per-thread row buffers. Rings keyed by row index (tag = the row a slot holds): the linear
 // illumination (3 planes, replicate-padded by r), the masked history (hist * valid RGB and valid,
-// padded by rh), the per-row results of pass 1 (f RGB, h RGB, alpha, a) and the column-upsampled
+// padded by rh), the per-row results of pass 1 (f RGB, h RGB, alpha, a, and sigmoid of
+// compositor.b with the band gain; kStagePlanes) and the column-upsampled
 // rows of down(f) (3 planes).
+constexpr int kStagePlanes = 9;
+
 struct CombineWork {
   explicit CombineWork(const CombineSetup& S)
       : wp(S.w + 2 * S.r), wq(S.w + 2 * S.rh), ni(2 * S.r + 2), nh(2 * S.rh + 2),
         illum(static_cast<size_t>(ni) * 3 * wp), hist(static_cast<size_t>(nh) * 4 * wq),
-        itag(ni, -1), htag(nh, -1), stage(4 * 8 * static_cast<size_t>(S.w)), up(2 * 3 * static_cast<size_t>(S.w)),
+        itag(ni, -1), htag(nh, -1), stage(4 * kStagePlanes * static_cast<size_t>(S.w)), up(2 * 3 * static_cast<size_t>(S.w)),
         down(3 * static_cast<size_t>(S.wc) + 8), coarse(3 * static_cast<size_t>(S.w)),
         L(static_cast<size_t>(S.C) * kTile) {}
   int wp, wq, ni, nh;
   std::vector<float> illum, hist;
   std::vector<int> itag, htag;
   std::vector<float> stage, up, down, coarse, L;
-  float* stage_row(const CombineSetup& S, int y) { return stage.data() + static_cast<size_t>(y & 3) * 8 * S.w; }
+  float* stage_row(const CombineSetup& S, int y) {
+    return stage.data() + static_cast<size_t>(y & 3) * kStagePlanes * S.w;
+  }
   float* up_row(const CombineSetup& S, int ci) { return up.data() + static_cast<size_t>(ci & 1) * 3 * S.w; }
 };
 
@@ -1400,6 +1406,7 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   const V valid = V::load(hrow[S.rh] + 3 * wq + S.rh + x);
   (sigmoid_v(V::load(L + (S.n2 + 1) * kTile + i)) * valid).store(out + 6 * ws + x);
   sigmoid_v(V::load(L + S.n2 * kTile + i)).store(out + 7 * ws + x);
+  if (S.band) sigmoid_v(V::load(L + (S.n2 + 2) * kTile + i)).store(out + 8 * ws + x);
 }
 
 // Pass 1 of row y into its stage slot, in tiles of kTile pixels whose logits are first gathered
@@ -1455,12 +1462,14 @@ void combine_down_up(const CombineSetup& S, CombineWork& W, int ci) {
 }
 
 // Pass 2 of row y: the compositor max(f - a low_pass(f) + a max(expm1(coarse), 0), 0) (f itself at
-// the coarsest scale), the temporal blend c + alpha (h - c) and log1p, into out (3 planes of h x w).
+// the coarsest scale; with the band gain b = min(2 sigmoid(logit), 1) minus (1 - b)(f - low_pass(f))
+// before the max), the temporal blend c + alpha (h - c) and log1p, into out (3 planes of h x w).
 void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
   const int64_t w = S.w, plane = static_cast<int64_t>(S.h) * w;
   const float* st = W.stage_row(S, y);
   const float* alpha = st + 6 * w;
   const float* a = st + 7 * w;
+  const float* sb = st + 8 * w;   // sigmoid(compositor.b), with S.band
   const float *u0 = nullptr, *u1 = nullptr;
   float l0 = 0.f, l1 = 0.f;
   if (S.has_coarse) {
@@ -1475,7 +1484,20 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
     const float* f = st + c * w;
     const float* hv = st + (3 + c) * w;
     float* o = out + c * plane + y * w;
-    if (S.has_coarse) {
+    if (S.has_coarse && S.band) {
+      const float* cu = W.coarse.data() + c * w;
+      const float* t0 = u0 + c * w;
+      const float* t1 = u1 + c * w;
+      #pragma omp simd
+      for (int64_t x = 0; x < w; ++x) {
+        const float lp = t0[x] * l0 + t1[x] * l1;
+        const float cl = vmax(expm1_(cu[x]), 0.f);
+        const float b = vmin(2.f * sb[x], 1.f);
+        const float cv = vmax(f[x] - a[x] * lp + a[x] * cl - (1.f - b) * (f[x] - lp), 0.f);
+        const float rv = cv + alpha[x] * (hv[x] - cv);
+        o[x] = log1p_pos(vmax(rv, 0.f));
+      }
+    } else if (S.has_coarse) {
       const float* cu = W.coarse.data() + c * w;
       const float* t0 = u0 + c * w;
       const float* t1 = u1 + c * w;
@@ -1506,12 +1528,13 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
 // two coarse rows under it are; a band recomputes pass 1 of the <= 2 rows on each side it shares
 // with its neighbours (the compositor's reach), so nothing frame-sized is stored but the output.
 //
-// raw: (1, k^2 + kh^2 + 2, h, w) UNet output (kernel logits, history kernel logits, a, alpha);
+// raw: (1, k^2 + kh^2 + 2 [+ 1], h, w) UNet output (kernel logits, history kernel logits, a, alpha
+// [, b with band_gain]);
 // features: (1, C >= 10, h, w) (channels 0-2 and 6-9 are read); coarse_up: (1, 3, h, w) upsampled coarser result, or None / empty at the
 // coarsest scale. Any strides (NCHW and channels-last are read fastest); float32. Returns the
 // (1, 3, h, w) NCHW log-illumination log1p(result).
 torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::optional<torch::Tensor> coarse_up,
-                             int64_t k, int64_t kh) {
+                             int64_t k, int64_t kh, bool band_gain) {
   TORCH_CHECK(k >= 1 && k % 2 == 1 && k <= 31 && kh >= 1 && kh % 2 == 1 && kh <= 31,
               "kernel sizes must be odd, 1 .. 31; got ", k, " and ", kh);
   TORCH_CHECK(features.dim() == 4, "features must be (1, C >= 10, h, w), got ", features.sizes());
@@ -1519,7 +1542,8 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
   CombineSetup S;
   S.k = static_cast<int>(k); S.kh = static_cast<int>(kh);
   S.r = S.k / 2; S.rh = S.kh / 2;
-  S.K2 = S.k * S.k; S.KH2 = S.kh * S.kh; S.n2 = S.K2 + S.KH2; S.C = S.n2 + 2;
+  S.band = band_gain;
+  S.K2 = S.k * S.k; S.KH2 = S.kh * S.kh; S.n2 = S.K2 + S.KH2; S.C = S.n2 + 2 + (S.band ? 1 : 0);
   S.feat = make_view(features, "features", kFeat, h, w, true);   // 10, or 11 with the history length
   S.raw = make_view(raw, "raw", S.C, h, w, false);
   S.has_coarse = coarse_up.has_value() && coarse_up->defined() && coarse_up->numel() > 0;
@@ -1666,7 +1690,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("alpha_min") = 0.0, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
-        py::arg("k"), py::arg("kh"), "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
+        py::arg("k"), py::arg("kh"), py::arg("band_gain") = false,
+        "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
   m.def("unmodulated_albedo", &unmodulated_albedo, "features.unmodulated_albedo (the blank-albedo rule), one pass");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");

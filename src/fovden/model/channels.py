@@ -75,26 +75,33 @@ OUTPUT_CHANNELS: tuple[str, ...] = (
 PREDICTIONS = ("direct", "kernel")
 
 
-def kernel_output_channels(kernel_size: int, history_kernel_size: int) -> tuple[str, ...]:
+def kernel_output_channels(kernel_size: int, history_kernel_size: int, band_gain: bool = False) -> tuple[str, ...]:
     """UNet outputs of a kernel-predicting scale, in tensor order.
 
     ``kernel.<dy>.<dx>``: logits of the softmax weights over the ``kernel_size``^2 neighbourhood
     of the scale's noisy illumination (row-major, offsets from -k//2); ``hkernel.<dy>.<dx>``:
-    the same over the warped history; then the compositor and temporal weights of the direct mode.
+    the same over the warped history; then the compositor and temporal weights of the direct mode;
+    with ``band_gain`` (``NetworkConfig.band_gain``) last ``compositor.b``, the logit of the gain
+    ``b = min(2 sigmoid(logit), 1)`` of the filtered result's detail band (read at scales 1..N-1).
     """
     def taps(prefix: str, k: int) -> tuple[str, ...]:
         r = k // 2
         return tuple(f"{prefix}.{dy}.{dx}" for dy in range(-r, r + 1) for dx in range(-r, r + 1))
 
-    return taps("kernel", kernel_size) + taps("hkernel", history_kernel_size) + ("compositor.a", "temporal.alpha")
+    return (taps("kernel", kernel_size) + taps("hkernel", history_kernel_size) + ("compositor.a", "temporal.alpha")
+            + (("compositor.b",) if band_gain else ()))
 
 
-def output_channels(prediction: str, kernel_size: int = 5, history_kernel_size: int = 3) -> tuple[str, ...]:
-    """The UNet output channels of ``prediction`` mode (see :data:`PREDICTIONS`)."""
+def output_channels(prediction: str, kernel_size: int = 5, history_kernel_size: int = 3,
+                    band_gain: bool = False) -> tuple[str, ...]:
+    """The UNet output channels of ``prediction`` mode (see :data:`PREDICTIONS`); ``band_gain``
+    (kernel prediction only) adds ``compositor.b``."""
     if prediction == "direct":
+        if band_gain:
+            raise ValueError("the detail band gain (band_gain) exists for kernel prediction only")
         return OUTPUT_CHANNELS
     if prediction == "kernel":
-        return kernel_output_channels(kernel_size, history_kernel_size)
+        return kernel_output_channels(kernel_size, history_kernel_size, band_gain)
     raise ValueError(f"unknown prediction {prediction!r}; choose from {PREDICTIONS}")
 
 

@@ -21,8 +21,9 @@ illumination and of a kh x kh kernel over its warped history, and everything is 
 **linear** demodulated domain (``L = expm1(log-illumination)``):
 
     F = K * L_in                                             # convex: no new light
-    C = max(F - a * up(down(F)) + a * max(expm1(up(result_{i+1})), 0), 0)   # Vogels et al. 2018, Sec. 5;
-                                                             # the coarse result is upsampled in the log domain
+    C = max(F - a * up(down(F)) + a * max(expm1(up(result_{i+1})), 0)     # Vogels et al. 2018, Sec. 5;
+            - (1 - b) * (F - up(down(F))), 0)                # the coarse result is upsampled in the log domain;
+                                                             # b = 1 unless NetworkConfig.band_gain
     H = K_h * L_hist over valid taps                         # convex, Hasselgren et al. 2020
     L_i = C + alpha * v * (H - C),   result_i = log1p(L_i)
 
@@ -102,6 +103,9 @@ class NetworkConfig:
     energy_ratio_max: float = 2.0          # bound of that correction, [1 / max, max] at each scale
     energy_window_coarsest: int = 0        # the coarsest scale's window (its target is the noisy input);
                                            # 0: energy_window
+    band_gain: bool = False                # kernel prediction: each scale with a coarser one also predicts
+                                           # the gain b of its filtered result's detail band (compositor.b;
+                                           # _combine_kernel); False: the weights before it
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -127,8 +131,11 @@ class NetworkConfig:
             raise CheckpointError(f"energy_ratio_max must be >= 1, got {self.energy_ratio_max}")
         if self.feature_channels is None:
             self.feature_channels = ch.feature_channels(self.history_length)
+        if self.band_gain and self.prediction != "kernel":
+            raise CheckpointError("band_gain (the detail band gain) needs kernel prediction")
         if self.output_channels is None:
-            self.output_channels = ch.output_channels(self.prediction, self.kernel_size, self.history_kernel_size)
+            self.output_channels = ch.output_channels(self.prediction, self.kernel_size, self.history_kernel_size,
+                                                      self.band_gain)
         if self.scale_widths is not None:
             self.scale_widths = tuple(tuple(int(c) for c in w) for w in self.scale_widths)
             if len(self.scale_widths) != self.n_scales or any(not w for w in self.scale_widths):
@@ -197,7 +204,7 @@ class MultiScaleDenoiser(nn.Module):
         super().__init__()
         self.config = config or NetworkConfig()
         c = self.config
-        outputs = ch.output_channels(c.prediction, c.kernel_size, c.history_kernel_size)
+        outputs = ch.output_channels(c.prediction, c.kernel_size, c.history_kernel_size, c.band_gain)
         inputs = ch.input_channels(True, c.history_length)
         if tuple(c.feature_channels) != ch.feature_channels(c.history_length) \
                 or tuple(c.coarse_channels) != ch.COARSE_CHANNELS or tuple(c.output_channels) != outputs:
@@ -282,7 +289,8 @@ class MultiScaleDenoiser(nn.Module):
             module = self._fused_combine(raw, features, coarse_up) if fused else None
             if module is not None:
                 c = self.config
-                result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size)
+                result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
+                                               c.band_gain)
                 out = ScaleOutput(result, None, None, None, None)
             else:
                 out = self._combine_kernel(raw, features, coarse_up)
@@ -356,7 +364,11 @@ class MultiScaleDenoiser(nn.Module):
         if coarse_up is not None:
             a = torch.sigmoid(raw[:, n2:n2 + 1])
             coarse_lin = torch.expm1(coarse_up).clamp_min(0.0)
-            c_lin = (f_lin - a * low_pass(f_lin) + a * coarse_lin).clamp_min(0.0)   # Vogels et al. 2018
+            lp = low_pass(f_lin)
+            c_lin = f_lin - a * lp + a * coarse_lin                         # Vogels et al. 2018
+            if self.config.band_gain:       # the detail band f - up(down(f)) scaled by b in [0, 1]
+                c_lin = c_lin - (1.0 - band_gain_of(raw[:, n2 + 2:n2 + 3])) * (f_lin - lp)
+            c_lin = c_lin.clamp_min(0.0)
         else:
             a = torch.zeros_like(raw[:, n2:n2 + 1])
             c_lin = f_lin
@@ -387,6 +399,47 @@ class MultiScaleDenoiser(nn.Module):
             outs[scale - 1] = out
             coarse = out.result.detach() if detach_coarse else out.result
         return outs  # type: ignore[return-value]
+
+
+def band_gain_of(logit: torch.Tensor) -> torch.Tensor:
+    """The detail band gain ``b = min(2 sigmoid(logit), 1)`` in [0, 1] (``NetworkConfig.band_gain``).
+
+    Logit 0 (the zero-initialised head of :func:`with_band_gain`) gives b = 1, the compositor of
+    Vogels et al. 2018 exactly, with the gradient 0.5 towards smaller b; b = 0 drops the scale's
+    own detail band, leaving ``a up(coarse) + (1 - a) up(down(f))``.
+    """
+    return (2.0 * torch.sigmoid(logit)).clamp_max(1.0)
+
+
+def with_band_gain(model: MultiScaleDenoiser) -> MultiScaleDenoiser:
+    """A copy of a kernel network without the detail band gain that has it, computing the same.
+
+    Every weight is copied; each UNet's 1x1 head gets one more output row (``compositor.b``, the
+    last output channel) with zero weights and bias: logit 0, so b = 1 (:func:`band_gain_of`) and
+    the outputs equal the old network's exactly. The warm start of ``fovden train --init W
+    --band-gain``.
+    """
+    c = model.config
+    if c.prediction != "kernel":
+        raise CheckpointError("the detail band gain needs a kernel-predicting network")
+    if c.band_gain:
+        raise CheckpointError("the network already has the detail band gain")
+    new = MultiScaleDenoiser(dataclasses.replace(c, band_gain=True, output_channels=None))
+    new = new.to(next(model.parameters()).device)
+    old_state, state = model.state_dict(), new.state_dict()
+    for key, value in state.items():
+        src = old_state[key]
+        if src.shape == value.shape:
+            state[key] = src.clone()
+            continue
+        # unets.<i>.head.weight: (out, in, 1, 1) / head.bias: (out,), one more output row
+        if not (key.endswith(("head.weight", "head.bias")) and src.shape[0] + 1 == value.shape[0]):
+            raise CheckpointError(f"{key}: cannot map {tuple(src.shape)} to {tuple(value.shape)}")
+        w = torch.zeros_like(value)
+        w[:src.shape[0]] = src
+        state[key] = w
+    new.load_state_dict(state)
+    return new.train(model.training)
 
 
 def with_history_length(model: MultiScaleDenoiser) -> MultiScaleDenoiser:

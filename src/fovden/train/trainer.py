@@ -40,7 +40,7 @@ import torch.nn as nn
 
 from ..errors import CheckpointError, FovdenError
 from ..model.network import (MultiScaleDenoiser, NetworkConfig, load_checkpoint, read_checkpoint, save_checkpoint,
-                             with_history_length)
+                             with_band_gain, with_history_length)
 from ..report_format import format_number
 from .data import SequenceClips, find_sequences
 from .losses import LossConfig, clip_loss
@@ -101,6 +101,9 @@ class TrainConfig:
     energy_window: int | None = None   # NetworkConfig.energy_window (0: off), also over --init's weights
                                        # (no new weights); None = the network's own
     energy_window_coarsest: int | None = None   # NetworkConfig.energy_window_coarsest, likewise
+    band_gain: bool | None = None      # NetworkConfig.band_gain; True over --init weights without it adds
+                                       # the output with zero weights (network.with_band_gain: the same
+                                       # outputs to start from); None = the network's own
     thin_input: float = 0.0            # probability that a training clip's colour is thinned (data.thin_samples)
     thin_keep_min: float = 0.25        # the thinned clip's keep probability ~ U(thin_keep_min, 1)
     stop_patience: int = 0             # stop after this many validations without a gain (0: run to --steps)
@@ -569,6 +572,18 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
         if config.accumulate_input and not config.network.history_length:
             raise CheckpointError("--accumulate-input needs the history length channel (--history-length)")
         config.network = dataclasses.replace(config.network, accumulate_input=config.accumulate_input)
+    if config.band_gain is not None and config.band_gain != config.network.band_gain:
+        if resuming:
+            raise CheckpointError(f"{ckpt}: was trained {'without' if config.band_gain else 'with'} "
+                                  "--band-gain; it cannot resume with the other setting")
+        if init_weights is not None:
+            if not config.band_gain:
+                raise CheckpointError(f"{config.init}: these weights predict the detail band gain; "
+                                      "--no-band-gain cannot drop it from them")
+            plain = MultiScaleDenoiser(config.network)
+            plain.load_state_dict(init_weights)
+            init_weights = with_band_gain(plain).state_dict()   # same outputs, zero new weights
+        config.network = dataclasses.replace(config.network, band_gain=config.band_gain, output_channels=None)
     net = config.network
     energy = (net.energy_window if config.energy_window is None else config.energy_window,
               net.energy_window_coarsest if config.energy_window_coarsest is None else config.energy_window_coarsest)
