@@ -55,7 +55,7 @@ def exports(tmp_path_factory):
                            energy_window_coarsest=7, band_gain=True)
     small = root / "small.pt"
     model = MultiScaleDenoiser(config)
-    with torch.no_grad():                 # b = min(2 sigmoid(logit), 1) about 0.4: the detail band gain matters
+    with torch.no_grad():                 # b = sigmoid(4 logit + 3) about 0.05: the detail band gain matters
         for unet in model.unets:
             unet.head.bias[-1] = -1.5
     save_checkpoint(small, model, meta={"note": "random init for tests"})
@@ -210,7 +210,7 @@ def scale_step(export, scale, features, coarse):
         b = 1.0
         if "compositor.b" in outs:                           # network_config.band_gain
             assert any("(1 - b)" in step for step in m["combine"]["steps"])
-            b = np.minimum(2.0 * sigmoid(raw[:, [channel(outs, "compositor.b")]]), 1.0)
+            b = sigmoid(4.0 * raw[:, [channel(outs, "compositor.b")]] + 3.0)
         lp = low_pass(F)
         C = np.maximum(F - a * lp + a * np.maximum(np.expm1(coarse_up), 0.0) - (1.0 - b) * (F - lp), 0.0)
     l_hist = np.maximum(np.expm1(hist), 0.0)

@@ -678,8 +678,8 @@ def test_energy_window_over_init_weights_keeps_them_and_guards_resume(tmp_path):
 
 
 def test_band_gain_warm_start_from_weights_without_it_and_resume_guard(tmp_path):
-    """--init W --band-gain: W's weights and a zero compositor.b head row (b = 1), so the run starts from
-    exactly W's outputs; resuming without the flag's setting, or dropping the gain from weights that have
+    """--init W --band-gain: W's weights and a zero compositor.b head row (b = 0.953), so the run starts
+    from W's outputs with 5 % of the finer scales' detail band off; resuming without the flag's setting, or dropping the gain from weights that have
     it, is an error."""
     from fovden.model import load_checkpoint
 
@@ -699,7 +699,8 @@ def test_band_gain_warm_start_from_weights_without_it_and_resume_guard(tmp_path)
     frames = _frames(tmp_path, n=3)
     with torch.no_grad():
         a, b = unroll(first.model.eval(), frames), unroll(warm.eval(), frames)
-    assert torch.allclose(a[-1].radiance, b[-1].radiance, rtol=1e-4, atol=1e-6)
+    diff = (a[-1].radiance - b[-1].radiance).abs().mean()
+    assert 0 < float(diff) < 0.05 * float(a[-1].radiance.abs().mean())
     with pytest.raises(FovdenError, match="cannot resume"):
         train(_config(tmp_path, out=str(tmp_path / "b"), steps=2, band_gain=False, network=NetworkConfig()),
               resume=True, progress=False)

@@ -498,7 +498,7 @@ def _output_channels(c) -> list[dict[str, str]]:
             what = "noisy illumination L_in" if kind == "kernel" else "warped history L_hist"
             meaning = f"logit of the weight of {what} at (x {int(dx):+d}, y {int(dy):+d})"
         elif name == "compositor.b":
-            meaning = "logit of the detail band gain b = min(2 sigmoid(logit), 1)"
+            meaning = "logit of the detail band gain b = sigmoid(4 logit + 3)"
         else:
             meaning = "logit of a (sigmoid)" if kind == "compositor" else "logit of alpha (sigmoid)"
         out.append({"index": k, "name": name, "meaning": meaning})
@@ -570,7 +570,7 @@ def _combine_steps(c) -> dict[str, Any]:
             f"F = sum_j w_j * L_in(x + dx_j, y + dy_j)           ({k}x{k}, coordinates clamped to the scale: "
             "replicate borders; Bako et al. 2017)",
             "a = sigmoid(raw[compositor.a])                      (scales 1..N-1)",
-            *(["b = min(2 * sigmoid(raw[compositor.b]), 1)         (scales 1..N-1: the detail band gain)",
+            *(["b = sigmoid(4 * raw[compositor.b] + 3)             (scales 1..N-1: the detail band gain)",
                "C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0) - (1 - b) * (F - low_pass(F)), 0)"
                "   (scales 1..N-1; Vogels et al. 2018, the detail band scaled by b)"] if c.band_gain else
               ["C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0), 0)   (scales 1..N-1; Vogels et al. 2018)"]),

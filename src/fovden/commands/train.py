@@ -121,8 +121,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="kernel prediction: every scale with a coarser one also predicts the gain b in "
                              "[0, 1] of its filtered result's detail band (compositor.b), so a flat, noisy "
                              "region can take the coarser scale's result alone (docs/method.md); with --init "
-                             "weights without it, the output is added with zero weights (b = 1: training starts "
-                             "from exactly what they computed)")
+                             "weights without it, the output is added with zero weights (b = 0.953: training starts "
+                             "from what they computed, 5 %% of the finer scales' detail band off)")
     parser.add_argument("--energy-window-coarsest", type=int, default=None, metavar="K",
                         help="the coarsest scale's energy window, whose target is the noisy input (K odd; "
                              "default: --energy-window's)")

@@ -1406,7 +1406,7 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   const V valid = V::load(hrow[S.rh] + 3 * wq + S.rh + x);
   (sigmoid_v(V::load(L + (S.n2 + 1) * kTile + i)) * valid).store(out + 6 * ws + x);
   sigmoid_v(V::load(L + S.n2 * kTile + i)).store(out + 7 * ws + x);
-  if (S.band) sigmoid_v(V::load(L + (S.n2 + 2) * kTile + i)).store(out + 8 * ws + x);
+  if (S.band) sigmoid_v(fma_(V::load(L + (S.n2 + 2) * kTile + i), V::all(4.f), V::all(3.f))).store(out + 8 * ws + x);
 }
 
 // Pass 1 of row y into its stage slot, in tiles of kTile pixels whose logits are first gathered
@@ -1462,14 +1462,14 @@ void combine_down_up(const CombineSetup& S, CombineWork& W, int ci) {
 }
 
 // Pass 2 of row y: the compositor max(f - a low_pass(f) + a max(expm1(coarse), 0), 0) (f itself at
-// the coarsest scale; with the band gain b = min(2 sigmoid(logit), 1) minus (1 - b)(f - low_pass(f))
+// the coarsest scale; with the band gain b = sigmoid(4 logit + 3) minus (1 - b)(f - low_pass(f))
 // before the max), the temporal blend c + alpha (h - c) and log1p, into out (3 planes of h x w).
 void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
   const int64_t w = S.w, plane = static_cast<int64_t>(S.h) * w;
   const float* st = W.stage_row(S, y);
   const float* alpha = st + 6 * w;
   const float* a = st + 7 * w;
-  const float* sb = st + 8 * w;   // sigmoid(compositor.b), with S.band
+  const float* sb = st + 8 * w;   // b = sigmoid(4 compositor.b + 3), with S.band
   const float *u0 = nullptr, *u1 = nullptr;
   float l0 = 0.f, l1 = 0.f;
   if (S.has_coarse) {
@@ -1492,7 +1492,7 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
       for (int64_t x = 0; x < w; ++x) {
         const float lp = t0[x] * l0 + t1[x] * l1;
         const float cl = vmax(expm1_(cu[x]), 0.f);
-        const float b = vmin(2.f * sb[x], 1.f);
+        const float b = sb[x];
         const float cv = vmax(f[x] - a[x] * lp + a[x] * cl - (1.f - b) * (f[x] - lp), 0.f);
         const float rv = cv + alpha[x] * (hv[x] - cv);
         o[x] = log1p_pos(vmax(rv, 0.f));

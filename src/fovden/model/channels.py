@@ -82,7 +82,7 @@ def kernel_output_channels(kernel_size: int, history_kernel_size: int, band_gain
     of the scale's noisy illumination (row-major, offsets from -k//2); ``hkernel.<dy>.<dx>``:
     the same over the warped history; then the compositor and temporal weights of the direct mode;
     with ``band_gain`` (``NetworkConfig.band_gain``) last ``compositor.b``, the logit of the gain
-    ``b = min(2 sigmoid(logit), 1)`` of the filtered result's detail band (read at scales 1..N-1).
+    ``b = sigmoid(4 logit + 3)`` of the filtered result's detail band (read at scales 1..N-1).
     """
     def taps(prefix: str, k: int) -> tuple[str, ...]:
         r = k // 2

@@ -401,23 +401,32 @@ class MultiScaleDenoiser(nn.Module):
         return outs  # type: ignore[return-value]
 
 
-def band_gain_of(logit: torch.Tensor) -> torch.Tensor:
-    """The detail band gain ``b = min(2 sigmoid(logit), 1)`` in [0, 1] (``NetworkConfig.band_gain``).
+#: ``b = sigmoid(BAND_GAIN_SCALE * logit + BAND_GAIN_OFFSET)`` (:func:`band_gain_of`).
+BAND_GAIN_SCALE = 4.0
+BAND_GAIN_OFFSET = 3.0
 
-    Logit 0 (the zero-initialised head of :func:`with_band_gain`) gives b = 1, the compositor of
-    Vogels et al. 2018 exactly, with the gradient 0.5 towards smaller b; b = 0 drops the scale's
-    own detail band, leaving ``a up(coarse) + (1 - a) up(down(f))``.
+
+def band_gain_of(logit: torch.Tensor) -> torch.Tensor:
+    """The detail band gain ``b = sigmoid(4 logit + 3)`` in (0, 1) (``NetworkConfig.band_gain``).
+
+    Logit 0 (the zero-initialised head row of :func:`with_band_gain`) gives b = 0.953: the
+    compositor of Vogels et al. 2018 with 5 % of the detail band taken off; b -> 0 drops the
+    scale's own detail band, leaving ``a up(coarse) + (1 - a) up(down(f))``. Why this form: a
+    first form, ``min(2 sigmoid(logit), 1)``, started at b = 1 exactly but has no gradient above
+    it, and in training (from kernel-real-v6, lr 5e-4) scales 2 and 3 drifted there within 100
+    steps and stayed at b = 1; the factor 4 lets the head row, trained at the run's learning rate
+    (Adam moves a weight by about the learning rate a step), move b as far as a kernel logit moves.
     """
-    return (2.0 * torch.sigmoid(logit)).clamp_max(1.0)
+    return torch.sigmoid(BAND_GAIN_SCALE * logit + BAND_GAIN_OFFSET)
 
 
 def with_band_gain(model: MultiScaleDenoiser) -> MultiScaleDenoiser:
     """A copy of a kernel network without the detail band gain that has it, computing the same.
 
     Every weight is copied; each UNet's 1x1 head gets one more output row (``compositor.b``, the
-    last output channel) with zero weights and bias: logit 0, so b = 1 (:func:`band_gain_of`) and
-    the outputs equal the old network's exactly. The warm start of ``fovden train --init W
-    --band-gain``.
+    last output channel) with zero weights and bias: logit 0, so b = 0.953 (:func:`band_gain_of`)
+    everywhere, and the outputs are the old network's with 5 % of each finer scale's detail band
+    taken off. The warm start of ``fovden train --init W --band-gain``.
     """
     c = model.config
     if c.prediction != "kernel":

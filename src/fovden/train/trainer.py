@@ -102,8 +102,8 @@ class TrainConfig:
                                        # (no new weights); None = the network's own
     energy_window_coarsest: int | None = None   # NetworkConfig.energy_window_coarsest, likewise
     band_gain: bool | None = None      # NetworkConfig.band_gain; True over --init weights without it adds
-                                       # the output with zero weights (network.with_band_gain: the same
-                                       # outputs to start from); None = the network's own
+                                       # the output with zero weights (network.with_band_gain: b = 0.953
+                                       # to start from); None = the network's own
     thin_input: float = 0.0            # probability that a training clip's colour is thinned (data.thin_samples)
     thin_keep_min: float = 0.25        # the thinned clip's keep probability ~ U(thin_keep_min, 1)
     stop_patience: int = 0             # stop after this many validations without a gain (0: run to --steps)
@@ -582,7 +582,7 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
                                       "--no-band-gain cannot drop it from them")
             plain = MultiScaleDenoiser(config.network)
             plain.load_state_dict(init_weights)
-            init_weights = with_band_gain(plain).state_dict()   # same outputs, zero new weights
+            init_weights = with_band_gain(plain).state_dict()   # zero new weights: b = 0.953
         config.network = dataclasses.replace(config.network, band_gain=config.band_gain, output_channels=None)
     net = config.network
     energy = (net.energy_window if config.energy_window is None else config.energy_window,
