@@ -34,7 +34,12 @@ def _frame(seed=0, shift=0.0, h=H, w=W):
 
 def _model(window=5, **kw):
     torch.manual_seed(0)
-    return MultiScaleDenoiser(NetworkConfig(energy_window=window, accumulate_input=True, **kw)).eval()
+    model = MultiScaleDenoiser(NetworkConfig(energy_window=window, accumulate_input=True, **kw)).eval()
+    if model.config.band_gain:            # b = sigmoid(4 logit + 3) about 0.5, varying: the band gain matters
+        with torch.no_grad():
+            for unet in model.unets:
+                unet.head.bias[-1] = -0.75
+    return model
 
 
 # ------------------------------------------------------------------------------ the operator
@@ -138,9 +143,10 @@ def test_each_scale_keeps_the_coarser_results_energy_and_the_coarsest_its_inputs
     assert abs(means_on[0] / means_on[-1] - 1) < abs(means_off[0] / means_off[-1] - 1)
 
 
+@pytest.mark.parametrize("band_gain", [False, True], ids=["", "band-gain"])
 @pytest.mark.parametrize("gaze", [(75.3, 50.7), (0.0, 0.0)])
-def test_foveated_crops_equal_the_full_run_with_the_exact_halo(gaze):
-    model = _model(window=5)
+def test_foveated_crops_equal_the_full_run_with_the_exact_halo(gaze, band_gain):
+    model = _model(window=5, band_gain=band_gain)
     assert model.halo >= MultiScaleDenoiser(NetworkConfig(accumulate_input=True)).halo
     f = _frame()            # one frame: after it the foveated history is the composite, not the full output
     a = FoveatedDenoiser(model=model, halo=model.halo)(f, gaze=gaze)
@@ -153,9 +159,11 @@ def test_foveated_crops_equal_the_full_run_with_the_exact_halo(gaze):
         assert torch.allclose(layer.log_illum, b.layers[i].log_illum[..., y0:y1, x0:x1], atol=1e-5), f"layer {i}"
 
 
+@pytest.mark.parametrize("band_gain", [False, True], ids=["", "band-gain"])
 @pytest.mark.parametrize("full", [False, True], ids=["foveated", "full"])
-def test_both_inference_paths_and_training_agree(full):
-    model = _model(window=5)
+def test_both_inference_paths_and_training_agree(full, band_gain):
+    """The fused CPU path, the PyTorch path and the training unroll (NetworkConfig.band_gain too)."""
+    model = _model(window=5, band_gain=band_gain)
     frames = [_frame(seed=t, shift=1.0 if t else 0.0) for t in range(3)]
     fused = FoveatedDenoiser(model=model, full=full, half_history=False)
     ref = FoveatedDenoiser(model=model, full=full, fused=False, half_history=False)

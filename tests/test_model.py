@@ -116,7 +116,9 @@ def _chain_on_crop(model: MultiScaleDenoiser, pyr: list[torch.Tensor], box: tupl
 PER_SCALE = NetworkConfig(scale_widths=((8, 12, 16, 24), (8, 12), (8, 12), (8,)), scale_convs=(1, 2, 2, 1))
 
 
-@pytest.mark.parametrize("config", [TINY, NetworkConfig(), PER_SCALE], ids=["tiny", "default", "per-scale"])
+@pytest.mark.parametrize("config", [TINY, NetworkConfig(), PER_SCALE, dataclasses.replace(TINY, band_gain=True,
+                                                                                           output_channels=None)],
+                         ids=["tiny", "default", "per-scale", "band-gain"])
 def test_coarse_to_fine_chain_on_crops_equals_full_run(config):
     model = _model(config)
     pyr = _pyramid(256, 240, seed=2)
