@@ -1484,28 +1484,17 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
     const float* f = st + c * w;
     const float* hv = st + (3 + c) * w;
     float* o = out + c * plane + y * w;
-    if (S.has_coarse && S.band) {
+    if (S.has_coarse) {
       const float* cu = W.coarse.data() + c * w;
       const float* t0 = u0 + c * w;
       const float* t1 = u1 + c * w;
+      const bool band = S.band;
       #pragma omp simd
       for (int64_t x = 0; x < w; ++x) {
         const float lp = t0[x] * l0 + t1[x] * l1;
         const float cl = vmax(expm1_(cu[x]), 0.f);
-        const float b = sb[x];
-        const float cv = vmax(f[x] - a[x] * lp + a[x] * cl - (1.f - b) * (f[x] - lp), 0.f);
-        const float rv = cv + alpha[x] * (hv[x] - cv);
-        o[x] = log1p_pos(vmax(rv, 0.f));
-      }
-    } else if (S.has_coarse) {
-      const float* cu = W.coarse.data() + c * w;
-      const float* t0 = u0 + c * w;
-      const float* t1 = u1 + c * w;
-      #pragma omp simd
-      for (int64_t x = 0; x < w; ++x) {
-        const float lp = t0[x] * l0 + t1[x] * l1;
-        const float cl = vmax(expm1_(cu[x]), 0.f);
-        const float cv = vmax(f[x] - a[x] * lp + a[x] * cl, 0.f);
+        const float drop = band ? (1.f - sb[x]) * (f[x] - lp) : 0.f;   // 0: the plain compositor's bits
+        const float cv = vmax(f[x] - a[x] * lp + a[x] * cl - drop, 0.f);
         const float rv = cv + alpha[x] * (hv[x] - cv);
         o[x] = log1p_pos(vmax(rv, 0.f));
       }
