@@ -41,7 +41,7 @@ from . import __version__
 from .errors import FovdenError
 from .model import channels as ch
 from .model.features import BLANK_ALBEDO
-from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
+from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
 
 #: Manifest format name and version; bump the version when a field changes meaning.
@@ -498,7 +498,7 @@ def _output_channels(c) -> list[dict[str, str]]:
             what = "noisy illumination L_in" if kind == "kernel" else "warped history L_hist"
             meaning = f"logit of the weight of {what} at (x {int(dx):+d}, y {int(dy):+d})"
         elif name == "compositor.b":
-            meaning = "logit of the detail band gain b = sigmoid(4 logit + 3)"
+            meaning = f"logit of the detail band gain b = sigmoid({BAND_GAIN_SCALE:g} logit + {BAND_GAIN_OFFSET:g})"
         else:
             meaning = "logit of a (sigmoid)" if kind == "compositor" else "logit of alpha (sigmoid)"
         out.append({"index": k, "name": name, "meaning": meaning})
@@ -570,7 +570,8 @@ def _combine_steps(c) -> dict[str, Any]:
             f"F = sum_j w_j * L_in(x + dx_j, y + dy_j)           ({k}x{k}, coordinates clamped to the scale: "
             "replicate borders; Bako et al. 2017)",
             "a = sigmoid(raw[compositor.a])                      (scales 1..N-1)",
-            *(["b = sigmoid(4 * raw[compositor.b] + 3)             (scales 1..N-1: the detail band gain)",
+            *([f"b = sigmoid({BAND_GAIN_SCALE:g} * raw[compositor.b] + {BAND_GAIN_OFFSET:g})             "
+               "(scales 1..N-1: the detail band gain)",
                "C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0) - (1 - b) * (F - low_pass(F)), 0)"
                "   (scales 1..N-1; Vogels et al. 2018, the detail band scaled by b)"] if c.band_gain else
               ["C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0), 0)   (scales 1..N-1; Vogels et al. 2018)"]),

@@ -1406,6 +1406,7 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   const V valid = V::load(hrow[S.rh] + 3 * wq + S.rh + x);
   (sigmoid_v(V::load(L + (S.n2 + 1) * kTile + i)) * valid).store(out + 6 * ws + x);
   sigmoid_v(V::load(L + S.n2 * kTile + i)).store(out + 7 * ws + x);
+  // network.band_gain_of: b = sigmoid(BAND_GAIN_SCALE logit + BAND_GAIN_OFFSET), 4 and 3
   if (S.band) sigmoid_v(fma_(V::load(L + (S.n2 + 2) * kTile + i), V::all(4.f), V::all(3.f))).store(out + 8 * ws + x);
 }
 

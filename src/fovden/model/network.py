@@ -421,7 +421,7 @@ def band_gain_of(logit: torch.Tensor) -> torch.Tensor:
 
 
 def with_band_gain(model: MultiScaleDenoiser) -> MultiScaleDenoiser:
-    """A copy of a kernel network without the detail band gain that has it, computing the same.
+    """A copy of a kernel network without the detail band gain that has it, computing nearly the same.
 
     Every weight is copied; each UNet's 1x1 head gets one more output row (``compositor.b``, the
     last output channel) with zero weights and bias: logit 0, so b = 0.953 (:func:`band_gain_of`)
@@ -429,11 +429,9 @@ def with_band_gain(model: MultiScaleDenoiser) -> MultiScaleDenoiser:
     taken off. The warm start of ``fovden train --init W --band-gain``.
     """
     c = model.config
-    if c.prediction != "kernel":
-        raise CheckpointError("the detail band gain needs a kernel-predicting network")
     if c.band_gain:
         raise CheckpointError("the network already has the detail band gain")
-    new = MultiScaleDenoiser(dataclasses.replace(c, band_gain=True, output_channels=None))
+    new = MultiScaleDenoiser(dataclasses.replace(c, band_gain=True, output_channels=None))   # kernel only
     new = new.to(next(model.parameters()).device)
     old_state, state = model.state_dict(), new.state_dict()
     for key, value in state.items():
