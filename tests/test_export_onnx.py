@@ -52,7 +52,7 @@ def exports(tmp_path_factory):
     root = tmp_path_factory.mktemp("onnx")
     torch.manual_seed(0)
     config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5,
-                           energy_window_coarsest=7, band_gain=True)
+                           energy_window_coarsest=7, band_gain=True, input_std=True)
     small = root / "small.pt"
     model = MultiScaleDenoiser(config)
     with torch.no_grad():                 # b = sigmoid(4 logit + 3) about 0.05: the detail band gain matters
@@ -306,9 +306,21 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
         parts.append(1.0 / n)
         if cfg.get("accumulate_input"):                            # SVGF's accumulation of the input
             prev_acc = warp(v["prev_acc"], motion)
-            acc = prev_acc + np.maximum(cfg["accumulate_alpha_min"], 1.0 / n) * (color - prev_acc)
+            acc = prev_acc[:, 0:3] + np.maximum(cfg["accumulate_alpha_min"], 1.0 / n) * (color - prev_acc[:, 0:3])
+            if cfg.get("input_std"):                               # its moments and accum.relstd
+                lw = np.array(k["luminance"]).reshape(1, 3, 1, 1)
+                alpha = np.maximum(cfg["accumulate_alpha_min"], 1.0 / n)
+                l2 = ((color * lw).sum(axis=1, keepdims=True)) ** 2
+                rms = np.sqrt(prev_acc[:, 3:4] ** 2 + alpha * (l2 - prev_acc[:, 3:4] ** 2))
+                acc = np.concatenate((acc[:, 0:3], rms), axis=1)
+                mean = (acc[:, 0:3] * lw).sum(axis=1, keepdims=True)
+                relstd = np.minimum(np.sqrt(np.maximum(rms ** 2 - mean ** 2, 0)) / (np.maximum(mean, 0)
+                                                                                      + k["relstd_eps"]), k["relstd_max"])
+                assert relstd.max() > 0.05                            # the moments differ from the mean's square
             _close(acc, v["acc"], rel=1e-5)
-            parts[0] = acc
+            parts[0] = acc[:, 0:3]
+            if cfg.get("input_std"):
+                parts.append(relstd)
     # feature pyramid: average the linear values, demodulate per scale, log1p
     lin, dd = np.concatenate(parts, axis=1), d                   # the manifest's feature order
     feats = [f["name"] for f in m["feature_channels"]]
@@ -324,7 +336,13 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
             f[:, illum] /= dd
             f[:, hist] /= dd
         f[:, illum], f[:, hist] = np.log1p(np.maximum(f[:, illum], 0)), np.log1p(np.maximum(f[:, hist], 0))
-        _close(f, export.vector(f"scale{i}", "features"), rel=1e-5)
+        want = export.vector(f"scale{i}", "features")
+        if cfg.get("input_std"):   # sqrt(rms^2 - L^2) of a low-variance pixel: float32 rounding of rms^2
+            r = feats.index("accum.relstd")   # (~2.4e-7 rms^2) becomes up to ~5e-4 of relstd
+            assert np.abs(f[:, r] - want[:, r]).max() < 2e-3
+            _close(np.delete(f, r, axis=1), np.delete(want, r, axis=1), rel=1e-5)
+        else:
+            _close(f, want, rel=1e-5)
         pyramid.append(f.astype(np.float32))
         lin, dd = down(lin), down(dd)
     # scales coarse to fine, then re-modulation

@@ -707,3 +707,32 @@ def test_band_gain_warm_start_from_weights_without_it_and_resume_guard(tmp_path)
     with pytest.raises(FovdenError, match="cannot drop"):
         train(_config(tmp_path, out=str(tmp_path / "c"), steps=1, init=str(tmp_path / "b" / "checkpoint.pt"),
                       band_gain=False, network=NetworkConfig()), progress=False)
+
+
+def test_input_std_warm_start_from_weights_without_it_and_guards(tmp_path):
+    """--init W --input-std: W's weights, a zero accum.relstd column, the same outputs at the start;
+    resuming with the other setting, dropping it from weights that have it, or asking for it without
+    the accumulated input is an error."""
+    from fovden.model import load_checkpoint
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    net = dataclasses.replace(TINY, accumulate_input=True)
+    first = train(_config(tmp_path, steps=1, network=net), progress=False)
+    assert first.model.config.accumulate_input and not first.model.config.input_std
+    ckpt = str(tmp_path / "run" / "checkpoint.pt")
+    _warm_start_one_step(tmp_path, ckpt, "--input-std")
+    warm, _ = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert warm.config.input_std and warm.config.feature_channels[-1] == "accum.relstd"
+    frames = _frames(tmp_path, n=3)
+    with torch.no_grad():
+        a, b = unroll(first.model.eval(), frames), unroll(warm.eval(), frames)
+    assert b[-1].state.acc.shape[1] == 4
+    assert torch.allclose(a[-1].radiance, b[-1].radiance, rtol=1e-4, atol=1e-5)   # lr 1e-9: still the start
+    with pytest.raises(FovdenError, match="cannot resume"):
+        train(_config(tmp_path, out=str(tmp_path / "b"), steps=2, input_std=False, network=NetworkConfig()),
+              resume=True, progress=False)
+    with pytest.raises(FovdenError, match="cannot drop"):
+        train(_config(tmp_path, out=str(tmp_path / "c"), steps=1, init=str(tmp_path / "b" / "checkpoint.pt"),
+                      input_std=False, network=NetworkConfig()), progress=False)
+    with pytest.raises(FovdenError, match="accumulate"):
+        train(_config(tmp_path, out=str(tmp_path / "d"), steps=1, input_std=True), progress=False)

@@ -40,7 +40,7 @@ import torch
 from . import __version__
 from .errors import FovdenError
 from .model import channels as ch
-from .model.features import BLANK_ALBEDO
+from .model.features import BLANK_ALBEDO, LUMINANCE, RELSTD_EPS, RELSTD_MAX
 from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
 
@@ -169,7 +169,7 @@ def export_unet(model: MultiScaleDenoiser, scale: int, path: str | os.PathLike, 
 
     c = model.config
     unet = model.unets[scale - 1].eval()
-    inputs = ch.input_channels(scale < model.n_scales, c.history_length)
+    inputs = ch.input_channels(scale < model.n_scales, c.history_length, c.input_std)
     align = unet.alignment
     example = torch.zeros(2, len(inputs), 2 * align, 3 * align)   # batch 2: not specialised to 1
     dims = {0: Dim("batch"), 2: align * Dim(f"height_div{align}"), 3: align * Dim(f"width_div{align}")}
@@ -400,6 +400,8 @@ def _constants(c) -> dict[str, Any]:
         out["history_length_max"] = ch.HISTORY_LENGTH_MAX
         if c.accumulate_input:   # acc = lerp(warp(prev_acc), color, max(alpha_min, 1 / n)), docs/onnx.md step 2
             out["accumulate_alpha_min"] = c.accumulate_alpha_min
+        if c.input_std:          # the moments and accum.relstd, docs/onnx.md step 2
+            out.update(luminance=list(LUMINANCE), relstd_eps=RELSTD_EPS, relstd_max=RELSTD_MAX)
     if c.prediction == "kernel":
         out.update(kernel_size=c.kernel_size, history_kernel_size=c.history_kernel_size, masked_kernel_eps=1e-6)
     return out
@@ -462,6 +464,15 @@ def _definitions(c) -> dict[str, str]:
     if c.history_length:
         out["n"] = (f"history length: n = min(warp_nearest(prev_n) + 1, {ch.HISTORY_LENGTH_MAX}) where "
                     "valid = 1, else 1; n = 1 everywhere on the first frame; kept at full resolution")
+    if c.accumulate_input:
+        out["acc"] = (f"acc.RGB = lerp(warp(prev_acc.RGB), color, max({c.accumulate_alpha_min}, 1 / n)), "
+                      "lerp(a, b, t) = a + t (b - a); acc = color on the first frame; kept at full resolution")
+    if c.input_std:
+        out["acc_rms"] = (f"acc.rms = sqrt(lerp(warp(prev_acc.rms)^2, l^2, max({c.accumulate_alpha_min}, 1 / n))), "
+                          f"l = {LUMINANCE[0]} color.R + {LUMINANCE[1]} color.G + {LUMINANCE[2]} color.B; "
+                          "acc.rms = |l| on the first frame; kept with acc.RGB as its 4th channel")
+        out["relstd"] = (f"min(sqrt(max(acc.rms^2 - L^2, 0)) / (max(L, 0) + {RELSTD_EPS}), {RELSTD_MAX}), "
+                         "L the same luminance of acc.RGB; full resolution (features.relative_std)")
     return out
 
 
@@ -479,6 +490,7 @@ def _feature_transform(name: str, c) -> str:
         "depth.Z": "down_i(depth / depth_scale)",
         "history.valid": "down_i(valid)",
         "history.length": "down_i(1 / n)",
+        "accum.relstd": "down_i(relstd)",
     }[name]
 
 
@@ -513,7 +525,7 @@ def _scale_entry(model: MultiScaleDenoiser, scale: int, file: str) -> dict[str, 
         "file": file,
         "input": INPUT_NAME,
         "output": OUTPUT_NAME,
-        "input_channels": list(ch.input_channels(scale < model.n_scales, c.history_length)),
+        "input_channels": list(ch.input_channels(scale < model.n_scales, c.history_length, c.input_std)),
         "output_channel_count": len(c.output_channels),   # names: the top-level output_channels
         "alignment": unet.alignment,
         "padding": f"pad the input (features, then coarse) at the bottom and right to multiples of "

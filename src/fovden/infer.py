@@ -46,7 +46,7 @@ from .boxes import Box, box_area, expand_box  # noqa: F401 (box_area re-exported
 from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout, parse_display
 from . import kernels
 from .model.channels import HISTORY_LENGTH_MAX
-from .model.features import (BLANK_ALBEDO, accumulate_input, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
+from .model.features import (BLANK_ALBEDO, accumulate_input, relative_std, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
                              to_radiance)
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
@@ -222,7 +222,8 @@ def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
 
 def keep_acc(acc: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """The accumulated input (N, 3, H, W) as kept between frames: (N, H, W, 4) pixel-interleaved
-    ``[RGB, 0]`` (as the history state, one load a tap) in the history's ``dtype`` (float16
+    ``[RGB, 0]``, or ``[RGB, rms]`` of an (N, 4, H, W) accumulated input with its moments
+    (``NetworkConfig.input_std``) (as the history state, one load a tap) in the history's ``dtype`` (float16
     saturating at :data:`HALF_MAX`), non-finite values 0 (the finite-history rule of
     :func:`drop_non_finite`: the next frame's history is rejected there, and the accumulation
     restarts from that frame's input exactly). The fused ``prepare`` writes the same."""
@@ -231,7 +232,7 @@ def keep_acc(acc: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     acc = acc.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
     if dtype == torch.float16:
         acc = acc.clamp_max(HALF_MAX)
-    kept.permute(0, 3, 1, 2)[:, 0:3].copy_(acc)
+    kept.permute(0, 3, 1, 2)[:, 0:acc.shape[1]].copy_(acc)
     return kept
 
 
@@ -339,10 +340,11 @@ class TorchBackend(Backend):
             history = torch.zeros_like(f["color"])
             valid = torch.zeros_like(f["depth"])
         elif cfg.accumulate_input and prev_acc is not None:   # one pass: [radiance, acc, depth, normal]
-            acc_prev = prev_acc.permute(0, 3, 1, 2)[:, 0:3]     # (N, 3, H, W) view of (N, H, W, 4)
+            k = 4 if cfg.input_std else 3                        # [RGB(, rms)]
+            acc_prev = prev_acc.permute(0, 3, 1, 2)[:, 0:k]     # (N, k, H, W) view of (N, H, W, 4)
             packed = torch.cat((state[:, 0:3], acc_prev, state[:, 3:7]), dim=1).float()
             warped, valid = reproject(packed, f["motion"], f["depth"], f["normal"], prev_depth_scale=prev_scale)
-            history, warped_acc = warped[:, 0:3], warped[:, 3:6]
+            history, warped_acc = warped[:, 0:3], warped[:, 3:3 + k]
         else:
             history, valid = reproject(state[:, :7].float(), f["motion"], f["depth"], f["normal"],
                                        prev_depth_scale=prev_scale)
@@ -350,13 +352,15 @@ class TorchBackend(Backend):
         if cfg.history_length:
             length = reproject_history_length(None if state is None else state[:, 7:8], f["motion"], valid,
                                               HISTORY_LENGTH_MAX)
-        acc = None
+        acc = relstd = None
         if cfg.accumulate_input:
-            acc = accumulate_input(f["color"], warped_acc, length, cfg.accumulate_alpha_min)
+            acc = accumulate_input(f["color"], warped_acc, length, cfg.accumulate_alpha_min, cfg.input_std)
+            relstd = relative_std(acc) if cfg.input_std else None
         scale = frame_depth_scale(f["depth"])
         per_scale = cfg.demodulate_per_scale
-        lin, d = linear_features(f["color"] if acc is None else acc, f["albedo"], f["normal"], f["depth"], history, valid,
-                                 scale, eps=cfg.demod_eps, demodulate=not per_scale, length=length)
+        lin, d = linear_features(f["color"] if acc is None else acc[:, 0:3], f["albedo"], f["normal"], f["depth"],
+                                 history, valid, scale, eps=cfg.demod_eps, demodulate=not per_scale, length=length,
+                                 relstd=relstd)
         lin_pyr = build_pyramid(lin, self.model.n_scales)
         d_pyr = build_pyramid(d, self.model.n_scales) if per_scale else None
 
@@ -442,7 +446,7 @@ class FusedBackend(Backend):
                                     DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True,
                                     HISTORY_LENGTH_MAX if cfg.history_length else 0,
                                     cfg.demodulate_per_scale, prev_acc, acc,
-                                    cfg.accumulate_alpha_min if cfg.accumulate_input else 0.0)
+                                    cfg.accumulate_alpha_min if cfg.accumulate_input else 0.0, cfg.input_std)
         # level i: (1, h, w, C) -> a channels-last (1, C, h, w) view; outs[n]: this frame's n (1, 1, H, W)
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
         return FrameFeatures(pyr, Demodulation(f["albedo"], f["depth"], cfg.demod_eps), scale,

@@ -117,6 +117,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mean (linear) matches the coarser result's, the coarsest scale's its noisy input's "
                              "(K odd; 0: off, the default of new networks); with --init it overrides the "
                              "weights' setting (no new weights; docs/method.md)")
+    parser.add_argument("--input-std", action=argparse.BooleanOptionalAction, default=None,
+                        help="with --accumulate-input: every scale also reads accum.relstd, the relative standard "
+                             "deviation of the samples the accumulated input averages (SVGF's moments; "
+                             "docs/method.md); with --init weights without it, the input is added with zero "
+                             "weights (training starts from what they computed)")
     parser.add_argument("--band-gain", action=argparse.BooleanOptionalAction, default=None,
                         help="kernel prediction: every scale with a coarser one also predicts the gain b in "
                              "[0, 1] of its filtered result's detail band (compositor.b), so a flat, noisy "
@@ -188,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,
         blank_albedo=args.unmodulated_blank_albedo, accumulate_input=args.accumulate_input,
         energy_window=args.energy_window, energy_window_coarsest=args.energy_window_coarsest,
-        band_gain=args.band_gain, thin_input=args.thin_input, thin_keep_min=args.thin_keep_min, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
+        band_gain=args.band_gain, input_std=args.input_std, thin_input=args.thin_input, thin_keep_min=args.thin_keep_min, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,
                         floor_exclude_centre=args.loss_floor_exclude_centre,

@@ -17,7 +17,8 @@
 // are (x0, y0, x1, y1), half-open, in the pixels of their layer.
 // Feature channel order is fovden.model.channels.FEATURE_CHANNELS:
 //   illum.RGB (0-2), normal.XY (3-4), depth.Z (5), history.RGB (6-8), history.valid (9), and with
-//   NetworkConfig.history_length history.length (10) = 1 / n, n the frames since disocclusion.
+//   NetworkConfig.history_length history.length (10) = 1 / n, n the frames since disocclusion, and
+//   with NetworkConfig.input_std accum.relstd (11), features.relative_std of the accumulated moments.
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -41,6 +42,10 @@ namespace {
 constexpr int kFeat = 10;   // len(FEATURE_CHANNELS) without the history length
 constexpr int kRow = 13;    // planar pyramid rows: the 10 features + the demodulation factor RGB,
 constexpr int kLenRow = 13; // + the history length feature (1 / n) with it: 14 rows
+constexpr int kStdRow = 14; // + accum.relstd with NetworkConfig.input_std: 15 rows
+// features.relative_std's constants and features.LUMINANCE (Rec. 709), as fovden.model.features has them
+constexpr float kRelStdEps = 1e-3f, kRelStdMax = 4.f;
+constexpr float kLumR = 0.2126f, kLumG = 0.7152f, kLumB = 0.0722f;
 constexpr int kState = 8;   // history state, pixel-interleaved: radiance RGB, depth, normal XYZ, n (0
                             // without the history length)
 
@@ -66,8 +71,9 @@ struct FrameInputs {
   bool per_scale = true;         // NetworkConfig.demodulate_per_scale: rows keep radiance and d,
                                  // store_row divides at each level; false: divided here, d = 1
   float n_max = 0.f;             // history length clamp; 0 = no history length (10 features)
-  int nrow = kRow;               // planar rows per level: kRow, or kRow + 1 with the history length
-  int nfeat = kFeat;             // features written per pixel: kFeat, or kFeat + 1
+  int nrow = kRow;               // planar rows per level: kRow, kRow + 1 with the history length,
+                                 // kRow + 2 with accum.relstd too
+  int nfeat = kFeat;             // features written per pixel: kFeat, kFeat + 1 or kFeat + 2
   float* length_out = nullptr;   // (H, W) this frame's n, with the history length
   // NetworkConfig.accumulate_input (features.accumulate_input; needs the history length):
   float alpha_min = 0.f;         // > 0: accumulate, blend weight max(alpha_min, 1 / n)
@@ -75,6 +81,8 @@ struct FrameInputs {
                                    // dtype; null: none (the accumulation starts from this frame)
   void* acc_out = nullptr;       // (H, W, 4) this frame's, as kept (finite, float16 saturating)
   bool acc_half = false;         // acc_out (and prev_acc) float16
+  bool moments = false;          // NetworkConfig.input_std: the acc's 4th channel is the luminance rms
+                                 // (features.accumulate_input's moments), row kStdRow relative_std
   std::vector<float> base_x, base_y;   // grid_sample coordinates of pixel centres (warp._base_grid)
   float step_x = 0.f, step_y = 0.f;    // 2 / W, 2 / H
 };
@@ -371,6 +379,24 @@ inline __m128 acc_taps(const T* prev, const RowWork& r, int x, int64_t down) {
   return _mm_fmadd_ps(_mm_set1_ps(r.wy[x]), _mm_sub_ps(bottom, top), top);
 }
 
+// features.luminance and features.relative_std, in its order of operations (r*kR + g*kG) + b*kB,
+// rms^2 recomputed from the rounded rms, max(L, 0) + eps, the bound last.
+inline float luma(float r, float g, float b) { return (r * kLumR + g * kLumG) + b * kLumB; }
+inline __m128 luma4(const __m128 c[3]) {
+  return _mm_add_ps(_mm_add_ps(_mm_mul_ps(c[0], _mm_set1_ps(kLumR)), _mm_mul_ps(c[1], _mm_set1_ps(kLumG))),
+                    _mm_mul_ps(c[2], _mm_set1_ps(kLumB)));
+}
+inline float relstd(float rms, float mean) {
+  const float var = vmax(rms * rms - mean * mean, 0.f);
+  return vmin(std::sqrt(var) / (vmax(mean, 0.f) + kRelStdEps), kRelStdMax);
+}
+inline __m128 relstd4(__m128 rms, __m128 mean) {
+  const __m128 zero = _mm_setzero_ps();
+  const __m128 var = _mm_max_ps(_mm_sub_ps(_mm_mul_ps(rms, rms), _mm_mul_ps(mean, mean)), zero);
+  const __m128 q = _mm_div_ps(_mm_sqrt_ps(var), _mm_add_ps(_mm_max_ps(mean, zero), _mm_set1_ps(kRelStdEps)));
+  return _mm_min_ps(q, _mm_set1_ps(kRelStdMax));
+}
+
 template <typename T>
 void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const f[]) {
   const int W = in.W;
@@ -397,17 +423,24 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
     const __m128 low = _mm_cmplt_ps(alpha, halfv);
     const __m128 coeff = _mm_blendv_ps(_mm_sub_ps(alpha, one), alpha, low);
     const __m128 escaped = _mm_cmple_ps(_mm_loadu_ps(dep + x), zero);
-    __m128 kept[4];
+    __m128 kept[4], v[3], e[3];
     for (int c = 0; c < 3; ++c) {
-      const __m128 e = _mm_loadu_ps(col[c] + x);
-      const __m128 v = _mm_fmadd_ps(coeff, _mm_sub_ps(e, h[c]), _mm_blendv_ps(e, h[c], low));
+      e[c] = _mm_loadu_ps(col[c] + x);
+      v[c] = _mm_fmadd_ps(coeff, _mm_sub_ps(e[c], h[c]), _mm_blendv_ps(e[c], h[c], low));
       const __m128 d = _mm_blendv_ps(_mm_add_ps(_mm_loadu_ps(alb[c] + x), eps), esc, escaped);
-      _mm_storeu_ps(f[c] + x, in.per_scale ? v : _mm_div_ps(v, d));
-      const __m128 finite = _mm_cmpeq_ps(_mm_sub_ps(v, v), zero);   // false for inf and NaN
-      const __m128 k = _mm_and_ps(finite, v);
+      _mm_storeu_ps(f[c] + x, in.per_scale ? v[c] : _mm_div_ps(v[c], d));
+      const __m128 finite = _mm_cmpeq_ps(_mm_sub_ps(v[c], v[c]), zero);   // false for inf and NaN
+      const __m128 k = _mm_and_ps(finite, v[c]);
       kept[c] = half ? _mm_min_ps(k, sat) : k;
     }
     kept[3] = zero;
+    if (in.moments) {   // rms = sqrt(lerp(h_rms^2, l^2, alpha)); relstd = sqrt(max(rms^2 - L^2, 0)) / (L + eps)
+      const __m128 l = luma4(e), s0 = _mm_mul_ps(h[3], h[3]), s1 = _mm_mul_ps(l, l);
+      const __m128 rms = _mm_sqrt_ps(_mm_fmadd_ps(coeff, _mm_sub_ps(s1, s0), _mm_blendv_ps(s1, s0, low)));
+      _mm_storeu_ps(f[kStdRow] + x, relstd4(rms, luma4(v)));
+      const __m128 k = _mm_and_ps(_mm_cmpeq_ps(_mm_sub_ps(rms, rms), zero), rms);
+      kept[3] = half ? _mm_min_ps(k, sat) : k;
+    }
     _MM_TRANSPOSE4_PS(kept[0], kept[1], kept[2], kept[3]);
     for (int k = 0; k < 4; ++k) store4(out + static_cast<int64_t>(x + k) * 4, kept[k]);
   }
@@ -418,13 +451,22 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
     const bool low = alpha < 0.5f;
     const bool escaped = dep[x] <= 0.f;
     alignas(16) float kept[4] = {0.f, 0.f, 0.f, 0.f};
+    float vs[3];
     for (int c = 0; c < 3; ++c) {
       const float s0 = h[c], e = col[c][x];
       const float v = std::fma(low ? alpha : alpha - 1.f, e - s0, low ? s0 : e);
+      vs[c] = v;
       const float dc = escaped ? in.escaped_factor : alb[c][x] + in.eps;
       f[c][x] = in.per_scale ? v : v / dc;
       const float k = std::isfinite(v) ? v : 0.f;
       kept[c] = half ? vmin(k, 65504.f) : k;
+    }
+    if (in.moments) {   // the SIMD loop's moments, one pixel
+      const float l = luma(col[0][x], col[1][x], col[2][x]), s0 = h[3] * h[3], s1 = l * l;
+      const float rms = std::sqrt(std::fma(low ? alpha : alpha - 1.f, s1 - s0, low ? s0 : s1));
+      f[kStdRow][x] = relstd(rms, luma(vs[0], vs[1], vs[2]));
+      const float k = std::isfinite(rms) ? rms : 0.f;
+      kept[3] = half ? vmin(k, 65504.f) : k;
     }
     store4(out + static_cast<int64_t>(x) * 4, _mm_load_ps(kept));
   }
@@ -453,7 +495,7 @@ void feature_row_impl(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const float *alb0 = in.albedo[0] + row, *alb1 = in.albedo[1] + row, *alb2 = in.albedo[2] + row;
   const float *n0 = in.normal[0] + row, *n1 = in.normal[1] + row, *n2 = in.normal[2] + row;
   const float* dep = in.depth + row;
-  float* f[kRow + 1];
+  float* f[kRow + 2];
   for (int c = 0; c < in.nrow; ++c) f[c] = dst + static_cast<int64_t>(c) * W;
   constexpr bool per_scale = PerScale;
   #pragma omp simd
@@ -515,7 +557,8 @@ struct LevelOut {
   int x0 = 0, y0 = 0, x1 = 0, y1 = 0;   // empty when x1 <= x0
   float* data = nullptr;                // (y1 - y0, x1 - x0, nfeat), contiguous
   bool compress = true;
-  int nfeat = kFeat;                    // 10, or 11 with the history length (row kLenRow)
+  int nfeat = kFeat;                    // 10, 11 with the history length (row kLenRow), 12 with
+                                        // accum.relstd (row kStdRow)
 };
 
 // Per-thread row buffers: two child rows per level above 1, planar.
@@ -536,8 +579,9 @@ inline void store_row(const LevelOut& L, int y, const float* src, float* tmp) {
   const int64_t npx = L.x1 - L.x0;
   const int nf = L.nfeat;
   float* dst = L.data + static_cast<int64_t>(y - L.y0) * npx * nf;
-  const float* ch[kFeat + 1];
+  const float* ch[kFeat + 2];
   if (nf > kFeat) ch[kFeat] = src + static_cast<int64_t>(kLenRow) * L.W + L.x0;
+  if (nf > kFeat + 1) ch[kFeat + 1] = src + static_cast<int64_t>(kStdRow) * L.W + L.x0;
   for (int c = 0; c < kFeat; ++c) {
     const float* s = src + static_cast<int64_t>(c) * L.W + L.x0;
     const bool illum_channel = c < 3 || (c >= 6 && c < 9);
@@ -565,6 +609,7 @@ inline void store_row(const LevelOut& L, int y, const float* src, float* tmp) {
       o[8] = ch[8][p + k];
       o[9] = ch[9][p + k];
       if (nf > kFeat) o[10] = ch[10][p + k];
+      if (nf > kFeat + 1) o[11] = ch[11][p + k];
     }
   }
 #endif
@@ -652,14 +697,16 @@ bool check_acc(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
 // needs n_max > 0): the illumination features are made of acc = lerp(warp(prev_acc), color,
 // max(alpha_min, 1 / n)) instead of color, prev_acc (1, H, W, 4) read at the history's taps (None,
 // or no prev: acc = color), and acc is written to acc_out (1, H, W, 4), float32 or float16, kept as
-// fovden.infer.keep_acc keeps it.
+// fovden.infer.keep_acc keeps it. moments (NetworkConfig.input_std): the acc's 4th channel is the
+// rms of the samples' luminance (features.accumulate_input with moments), and every level gets a
+// 12th feature, accum.relstd (features.relative_std at full resolution, averaged to the level).
 std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, torch::Tensor normal,
                                    torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
                                    double prev_depth_scale,
                                    double depth_scale, double eps, double depth_tol, double normal_cos,
                                    std::vector<std::vector<int64_t>> boxes, bool compress, int64_t n_max,
                                    bool per_scale, c10::optional<torch::Tensor> prev_acc,
-                                   c10::optional<torch::Tensor> acc_out, double alpha_min) {
+                                   c10::optional<torch::Tensor> acc_out, double alpha_min, bool moments) {
   const int64_t H = color.size(2), W = color.size(3);
   check_plane(color, "color", 3, H, W);
   check_plane(albedo, "albedo", 3, H, W);
@@ -693,8 +740,10 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   in.per_scale = per_scale;
   TORCH_CHECK(n_max >= 0 && n_max <= 2048, "n_max must be 0 (no history length) .. 2048, got ", n_max);
   in.n_max = static_cast<float>(n_max);
-  in.nrow = n_max > 0 ? kRow + 1 : kRow;
-  in.nfeat = n_max > 0 ? kFeat + 1 : kFeat;
+  TORCH_CHECK(!moments || alpha_min > 0.0, "moments (accum.relstd) need the accumulated input (alpha_min > 0)");
+  in.moments = moments;
+  in.nrow = moments ? kRow + 2 : n_max > 0 ? kRow + 1 : kRow;
+  in.nfeat = moments ? kFeat + 2 : n_max > 0 ? kFeat + 1 : kFeat;
   torch::Tensor length_plane = n_max > 0 ? torch::empty({1, 1, H, W}, color.options())
                                          : torch::empty({1, 1, 0, 0}, color.options());
   if (n_max > 0) in.length_out = length_plane.data_ptr<float>();
@@ -1677,7 +1726,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("motion"), py::arg("prev"), py::arg("prev_depth_scale"), py::arg("depth_scale"), py::arg("eps"),
         py::arg("depth_tol"), py::arg("normal_cos"), py::arg("boxes"), py::arg("compress"), py::arg("n_max"),
         py::arg("per_scale"), py::arg("prev_acc") = py::none(), py::arg("acc_out") = py::none(),
-        py::arg("alpha_min") = 0.0, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
+        py::arg("alpha_min") = 0.0, py::arg("moments") = false, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false,

@@ -21,6 +21,10 @@ history.valid      warp  1 where reprojection is valid (:func:`fovden.warp.valid
 history.length     warp  1 / n, n = frames since the pixel was disoccluded (SVGF's history length,
                          :func:`fovden.warp.reproject_history_length`); averaged like
                          history.valid. Only with ``NetworkConfig.history_length`` (see below)
+accum.relstd       warp  relative standard deviation of the luminance samples the accumulated
+                         input averages, sqrt(max(E[l^2] - E[l]^2, 0)) / (E[l] + eps), with
+                         SVGF's moments (:func:`fovden.model.features.relative_std`); linear,
+                         averaged to each scale. Only with ``NetworkConfig.input_std``
 coarse.R/G/B       net   upsampled denoised log-illumination of scale i+1 (scales 1..N-1 only)
 =================  ====  ===================================================================
 
@@ -60,6 +64,8 @@ FEATURE_CHANNELS: tuple[str, ...] = (
 )
 #: The per-scale features of networks without the history length (checkpoints before it).
 FEATURE_CHANNELS_NO_LENGTH: tuple[str, ...] = FEATURE_CHANNELS[:-1]
+#: The per-scale features of a network with ``NetworkConfig.input_std``: one more, last.
+FEATURE_CHANNELS_STD: tuple[str, ...] = FEATURE_CHANNELS + ("accum.relstd",)
 #: Clamp of the history length n (SVGF's Falcor pass uses 32).
 HISTORY_LENGTH_MAX = 32
 #: Channels appended at scales that have a coarser scale.
@@ -109,8 +115,14 @@ def output_channels(prediction: str, kernel_size: int = 5, history_kernel_size: 
 INPUT_CHANNELS: tuple[str, ...] = FEATURE_CHANNELS + COARSE_CHANNELS
 
 
-def feature_channels(history_length: bool = True) -> tuple[str, ...]:
-    """The per-scale features of a network with or without the history length channel."""
+def feature_channels(history_length: bool = True, input_std: bool = False) -> tuple[str, ...]:
+    """The per-scale features of a network with or without the history length channel, and with
+    or without the relative standard deviation of the accumulated input (``input_std``, which
+    needs the history length)."""
+    if input_std:
+        if not history_length:
+            raise ValueError("accum.relstd (input_std) needs the history length channel")
+        return FEATURE_CHANNELS_STD
     return FEATURE_CHANNELS if history_length else FEATURE_CHANNELS_NO_LENGTH
 
 
@@ -126,6 +138,7 @@ DEPTH = _slice(FEATURE_CHANNELS, "depth.")
 HISTORY = slice(_slice(FEATURE_CHANNELS, "history.R").start, _slice(FEATURE_CHANNELS, "history.B").stop)
 VALID = _slice(FEATURE_CHANNELS, "history.valid")
 LENGTH = _slice(FEATURE_CHANNELS, "history.length")   # absent without NetworkConfig.history_length
+RELSTD = _slice(FEATURE_CHANNELS_STD, "accum.relstd")   # only with NetworkConfig.input_std
 #: Channels that are log-compressed after downsampling (linear illumination-like values).
 LOG_CHANNELS = (ILLUM, HISTORY)
 OUT_RGB = _slice(OUTPUT_CHANNELS, "out.")
@@ -133,7 +146,7 @@ OUT_A = _slice(OUTPUT_CHANNELS, "compositor.a")
 OUT_ALPHA = _slice(OUTPUT_CHANNELS, "temporal.alpha")
 
 
-def input_channels(has_coarse: bool, history_length: bool = True) -> tuple[str, ...]:
+def input_channels(has_coarse: bool, history_length: bool = True, input_std: bool = False) -> tuple[str, ...]:
     """The input channel names of one scale's UNet."""
-    feats = feature_channels(history_length)
+    feats = feature_channels(history_length, input_std)
     return feats + COARSE_CHANNELS if has_coarse else feats

@@ -78,8 +78,23 @@ def encode_history_length(n: torch.Tensor) -> torch.Tensor:
     return torch.reciprocal(n)
 
 
+#: Rec. 709 luminance weights (the luminance SVGF's moments are of, Schied et al. 2017, Sec. 4.2).
+LUMINANCE = (0.2126, 0.7152, 0.0722)
+#: Added to the mean luminance before dividing in :func:`relative_std` (radiance units).
+RELSTD_EPS = 1e-3
+#: Bound of :func:`relative_std`: with blend weights >= alpha_min it cannot exceed
+#: sqrt(1 / alpha_min - 1) (2 at 0.2) except by warp interpolation and float16 rounding.
+RELSTD_MAX = 4.0
+
+
+def luminance(rgb: torch.Tensor) -> torch.Tensor:
+    """(N, 3, H, W) -> (N, 1, H, W) Rec. 709 luminance (:data:`LUMINANCE`)."""
+    r, g, b = LUMINANCE
+    return rgb[:, 0:1] * r + rgb[:, 1:2] * g + rgb[:, 2:3] * b
+
+
 def accumulate_input(color: torch.Tensor, warped: torch.Tensor | None, length: torch.Tensor,
-                     alpha_min: float) -> torch.Tensor:
+                     alpha_min: float, moments: bool = False) -> torch.Tensor:
     """SVGF's temporal accumulation of the noisy input (Schied et al. 2017, Sec. 4.1).
 
     ``acc_t = warped + max(alpha_min, 1 / n) * (color - warped)``, ``n`` the history length
@@ -92,20 +107,48 @@ def accumulate_input(color: torch.Tensor, warped: torch.Tensor | None, length: t
     their network the same kind of accumulated input). Radiance, not demodulated: the history
     (``history.R/G/B``) is kept the same way, and both are demodulated by the current albedo.
 
+    With ``moments`` (``NetworkConfig.input_std``) a 4th channel accumulates the second moment of
+    the luminance ``l`` of the samples with the same weights, SVGF's moments: it is kept as the
+    root mean square ``sqrt(lerp(warped_rms^2, l^2, alpha))``, which stays below the brightest
+    sample (so a float16 history does not saturate where ``l^2`` would, ``l`` > 256).
+
     Args:
         color: (N, 3, H, W) this frame's noisy radiance.
         warped: (N, 3, H, W) the previous frame's accumulated input warped to this frame
-            (:func:`fovden.warp.reproject`), or None on a first frame.
+            (:func:`fovden.warp.reproject`), (N, 4, H, W) with ``moments``, or None on a first frame.
         length: (N, 1, H, W) this frame's history length ``n >= 1``.
         alpha_min: the smallest blend weight (SVGF: 0.2).
 
     Returns:
-        (N, 3, H, W) the accumulated input (a new tensor).
+        (N, 3, H, W) the accumulated input, (N, 4, H, W) ``[RGB, rms]`` with ``moments`` (a new tensor).
     """
     if warped is None:
-        return color.clone()
+        return torch.cat((color, luminance(color).abs()), dim=1) if moments else color.clone()
     alpha = torch.reciprocal(length).clamp_min_(alpha_min)
-    return torch.lerp(warped, color, alpha)
+    rgb = torch.lerp(warped[:, 0:3], color, alpha)
+    if not moments:
+        return rgb
+    m2 = torch.lerp(warped[:, 3:4].square(), luminance(color).square(), alpha)
+    return torch.cat((rgb, m2.sqrt()), dim=1)
+
+
+def relative_std(acc: torch.Tensor) -> torch.Tensor:
+    """The ``accum.relstd`` feature of a ``[RGB, rms]`` accumulated input (:func:`accumulate_input`
+    with ``moments``): ``sqrt(max(rms^2 - l^2, 0)) / (l + RELSTD_EPS)``, ``l`` the luminance of the
+    accumulated RGB, clamped to :data:`RELSTD_MAX`.
+
+    SVGF's per-pixel variance from temporally accumulated moments (Schied et al. 2017, Sec. 4.2;
+    KPCN, Bako et al. 2017, feeds its network the sample variance too), divided by the mean so that
+    it does not depend on exposure: the spread of the samples the pixel's accumulated input is a
+    weighted mean of, 0 on a first frame or disocclusion (one sample; the network also sees 1 / n).
+
+    Args / returns: (N, 4, H, W) -> (N, 1, H, W) (a new tensor, outside the autograd graph: the
+    accumulated input is made of the noisy samples alone, and sqrt has no derivative at 0).
+    """
+    acc = acc.detach()
+    mean = luminance(acc[:, 0:3])
+    var = (acc[:, 3:4].square() - mean.square()).clamp_min_(0.0)
+    return var.sqrt_().div_(mean.clamp_min(0.0) + RELSTD_EPS).clamp_max_(RELSTD_MAX)
 
 
 def linear_features(
@@ -119,6 +162,7 @@ def linear_features(
     eps: float = DEMOD_EPS,
     demodulate: bool = True,
     length: torch.Tensor | None = None,
+    relstd: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Stack the full-resolution features in :data:`~fovden.model.channels.FEATURE_CHANNELS` order.
 
@@ -135,9 +179,11 @@ def linear_features(
         length: (N, 1, H, W) history length ``n`` (:func:`fovden.warp.reproject_history_length`)
             of a network with ``history_length``: appended as ``history.length`` =
             :func:`encode_history_length`; None: the 10 channels of a network without it.
+        relstd: (N, 1, H, W) :func:`relative_std` of a network with ``input_std`` (which also has
+            ``length``): appended as ``accum.relstd``.
 
     Returns:
-        ``(features, d)``: (N, 10 or 11, H, W) **linear** features (not yet log-compressed), and
+        ``(features, d)``: (N, 10, 11 or 12, H, W) **linear** features (not yet log-compressed), and
         the (N, 3, H, W) demodulation factor.
     """
     d = demodulation_factor(albedo, depth, eps)
@@ -147,10 +193,12 @@ def linear_features(
         parts = (illum, normal[:, 0:2], depth / depth_scale, hist, valid)
         if length is not None:
             parts += (encode_history_length(length),)
+        if relstd is not None:
+            parts += (relstd,)
         return torch.cat(parts, dim=1), d
     # inference: fill one buffer slice by slice, without temporaries or a concatenation
     n, _, h, w = color.shape
-    feats = color.new_empty(n, len(ch.feature_channels(length is not None)), h, w)
+    feats = color.new_empty(n, len(ch.feature_channels(length is not None, relstd is not None)), h, w)
     if demodulate:
         torch.div(color, d, out=feats[:, ch.ILLUM])
         torch.div(history, d, out=feats[:, ch.HISTORY])
@@ -162,6 +210,8 @@ def linear_features(
     feats[:, ch.VALID] = valid
     if length is not None:
         torch.reciprocal(length, out=feats[:, ch.LENGTH])   # encode_history_length
+    if relstd is not None:
+        feats[:, ch.RELSTD] = relstd
     return feats, d
 
 

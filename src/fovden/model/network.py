@@ -97,6 +97,10 @@ class NetworkConfig:
                                            # features.accumulate_input; needs history_length);
                                            # False: this frame's noisy input alone (the weights before it)
     accumulate_alpha_min: float = 0.2      # its blend weight max(alpha_min, 1 / n) (Schied et al. 2017: 0.2)
+    input_std: bool = False                # the accum.relstd feature: the relative standard deviation of
+                                           # the samples the accumulated input averages (SVGF's moments,
+                                           # features.relative_std; needs accumulate_input); False: the
+                                           # features before it (the weights before kernel-real-v10)
     energy_window: int = 0                 # > 0 (odd): every scale's result gets the energy_window^2
                                            # local mean of the coarser result (the coarsest: of its noisy
                                            # input), filtering.renormalise_energy; 0: off (the weights before it)
@@ -119,6 +123,9 @@ class NetworkConfig:
                 raise CheckpointError(f"{name} must be odd and >= 1, got {k}")
         if self.accumulate_input and not self.history_length:
             raise CheckpointError("accumulate_input needs history_length (its blend weight is max(alpha_min, 1 / n))")
+        if self.input_std and not self.accumulate_input:
+            raise CheckpointError("input_std (the accum.relstd feature) needs accumulate_input: it is the spread of "
+                                  "the samples the accumulated input averages")
         if not 0.0 < self.accumulate_alpha_min <= 1.0:
             raise CheckpointError(f"accumulate_alpha_min must be in (0, 1], got {self.accumulate_alpha_min}")
         if self.energy_window and (self.energy_window < 3 or self.energy_window % 2 == 0):
@@ -130,7 +137,7 @@ class NetworkConfig:
         if self.energy_ratio_max < 1.0:
             raise CheckpointError(f"energy_ratio_max must be >= 1, got {self.energy_ratio_max}")
         if self.feature_channels is None:
-            self.feature_channels = ch.feature_channels(self.history_length)
+            self.feature_channels = ch.feature_channels(self.history_length, self.input_std)
         if self.band_gain and self.prediction != "kernel":
             raise CheckpointError("band_gain (the detail band gain) needs kernel prediction")
         if self.output_channels is None:
@@ -205,14 +212,15 @@ class MultiScaleDenoiser(nn.Module):
         self.config = config or NetworkConfig()
         c = self.config
         outputs = ch.output_channels(c.prediction, c.kernel_size, c.history_kernel_size, c.band_gain)
-        inputs = ch.input_channels(True, c.history_length)
-        if tuple(c.feature_channels) != ch.feature_channels(c.history_length) \
+        inputs = ch.input_channels(True, c.history_length, c.input_std)
+        if tuple(c.feature_channels) != ch.feature_channels(c.history_length, c.input_std) \
                 or tuple(c.coarse_channels) != ch.COARSE_CHANNELS or tuple(c.output_channels) != outputs:
             raise CheckpointError("the checkpoint's channel layout differs from this fovden's "
                                   f"(expected inputs {inputs} with history_length={c.history_length}, "
+                                  f"input_std={c.input_std}, "
                                   f"outputs {outputs[:3]}... ({len(outputs)}) for {c.prediction} prediction)")
         self.unets = nn.ModuleList(
-            UNet(len(ch.input_channels(i < c.n_scales, c.history_length)), len(outputs), c.widths_of(i),
+            UNet(len(ch.input_channels(i < c.n_scales, c.history_length, c.input_std)), len(outputs), c.widths_of(i),
                  c.convs_of(i))
             for i in range(1, c.n_scales + 1)
         )
@@ -449,6 +457,27 @@ def with_band_gain(model: MultiScaleDenoiser) -> MultiScaleDenoiser:
     return new.train(model.training)
 
 
+def _with_input_column(model: MultiScaleDenoiser, config: NetworkConfig, index: int) -> MultiScaleDenoiser:
+    """A network of ``config`` with ``model``'s weights and one more, zero, input column at
+    ``index`` of each scale's first convolution (the channels behind it move up by one)."""
+    new = MultiScaleDenoiser(config).to(next(model.parameters()).device)
+    old_state, state = model.state_dict(), new.state_dict()
+    for key, value in state.items():
+        src = old_state[key]
+        if src.shape == value.shape:
+            state[key] = src.clone()
+            continue
+        # unets.<i>.enc.0.0.weight: (out, in, 3, 3), in = features (+ coarse)
+        if not (key.endswith("enc.0.0.weight") and src.shape[1] + 1 == value.shape[1]):
+            raise CheckpointError(f"{key}: cannot map {tuple(src.shape)} to {tuple(value.shape)}")
+        w = torch.zeros_like(value)
+        w[:, :index] = src[:, :index]                     # the features before the new one
+        w[:, index + 1:] = src[:, index:]                 # the rest (coarse.R/G/B), one column later
+        state[key] = w
+    new.load_state_dict(state)
+    return new.train(model.training)
+
+
 def with_history_length(model: MultiScaleDenoiser) -> MultiScaleDenoiser:
     """A copy of a network without the ``history.length`` feature that has it, computing the same.
 
@@ -462,23 +491,22 @@ def with_history_length(model: MultiScaleDenoiser) -> MultiScaleDenoiser:
     if c.history_length:
         raise CheckpointError("the network already has the history length feature")
     config = dataclasses.replace(c, history_length=True, feature_channels=None)
-    new = MultiScaleDenoiser(config).to(next(model.parameters()).device)
-    old_state, state = model.state_dict(), new.state_dict()
-    n_old = len(ch.FEATURE_CHANNELS_NO_LENGTH)          # the new channel's index
-    for key, value in state.items():
-        src = old_state[key]
-        if src.shape == value.shape:
-            state[key] = src.clone()
-            continue
-        # unets.<i>.enc.0.0.weight: (out, in, 3, 3), in = features (+ coarse)
-        if not (key.endswith("enc.0.0.weight") and src.shape[1] + 1 == value.shape[1]):
-            raise CheckpointError(f"{key}: cannot map {tuple(src.shape)} to {tuple(value.shape)}")
-        w = torch.zeros_like(value)
-        w[:, :n_old] = src[:, :n_old]                     # the 10 features
-        w[:, n_old + 1:] = src[:, n_old:]                 # coarse.R/G/B, one column later
-        state[key] = w
-    new.load_state_dict(state)
-    return new.train(model.training)
+    return _with_input_column(model, config, len(ch.FEATURE_CHANNELS_NO_LENGTH))
+
+
+def with_input_std(model: MultiScaleDenoiser) -> MultiScaleDenoiser:
+    """A copy of a network with the accumulated input but without ``accum.relstd`` that reads it,
+    computing the same: as :func:`with_history_length`, a zero input column at the new channel's
+    position (after ``history.length``). The warm start of ``fovden train --init W --input-std``.
+    """
+    c = model.config
+    if c.input_std:
+        raise CheckpointError("the network already reads accum.relstd (input_std)")
+    if not c.accumulate_input:
+        raise CheckpointError("accum.relstd (--input-std) needs a network that filters the accumulated input "
+                              "(--accumulate-input)")
+    config = dataclasses.replace(c, input_std=True, feature_channels=None)
+    return _with_input_column(model, config, len(ch.FEATURE_CHANNELS))
 
 
 # ----------------------------------------------------------------------------- checkpoints

@@ -40,7 +40,7 @@ import torch.nn as nn
 
 from ..errors import CheckpointError, FovdenError
 from ..model.network import (MultiScaleDenoiser, NetworkConfig, load_checkpoint, read_checkpoint, save_checkpoint,
-                             with_band_gain, with_history_length)
+                             with_band_gain, with_history_length, with_input_std)
 from ..report_format import format_number
 from .data import SequenceClips, find_sequences
 from .losses import LossConfig, clip_loss
@@ -101,6 +101,8 @@ class TrainConfig:
     energy_window: int | None = None   # NetworkConfig.energy_window (0: off), also over --init's weights
                                        # (no new weights); None = the network's own
     energy_window_coarsest: int | None = None   # NetworkConfig.energy_window_coarsest, likewise
+    input_std: bool | None = None      # NetworkConfig.input_std; True over --init weights without it adds
+                                       # the accum.relstd input with zero weights (network.with_input_std)
     band_gain: bool | None = None      # NetworkConfig.band_gain; True over --init weights without it adds
                                        # the output with zero weights (network.with_band_gain: b = 0.953
                                        # to start from); None = the network's own
@@ -572,6 +574,20 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
         if config.accumulate_input and not config.network.history_length:
             raise CheckpointError("--accumulate-input needs the history length channel (--history-length)")
         config.network = dataclasses.replace(config.network, accumulate_input=config.accumulate_input)
+    if config.input_std is not None and config.input_std != config.network.input_std:
+        if resuming:
+            raise CheckpointError(f"{ckpt}: was trained {'without' if config.input_std else 'with'} "
+                                  "--input-std; it cannot resume with the other setting")
+        if config.input_std and not config.network.accumulate_input:
+            raise CheckpointError("--input-std needs the accumulated input (--accumulate-input)")
+        if init_weights is not None:
+            if not config.input_std:
+                raise CheckpointError(f"{config.init}: these weights read accum.relstd; "
+                                      "--no-input-std cannot drop it from them")
+            plain = MultiScaleDenoiser(config.network)
+            plain.load_state_dict(init_weights)
+            init_weights = with_input_std(plain).state_dict()   # zero new weights: the same outputs
+        config.network = dataclasses.replace(config.network, input_std=config.input_std, feature_channels=None)
     if config.band_gain is not None and config.band_gain != config.network.band_gain:
         if resuming:
             raise CheckpointError(f"{ckpt}: was trained {'without' if config.band_gain else 'with'} "

@@ -8,7 +8,9 @@ For frame t (Milef & Kalantari 2021, Sec. 2; channel layout in :mod:`fovden.mode
     n_t       = valid_t ? min(nearest_warp(n_{t-1}) + 1, 32) : 1    # history length, 1 on the first
                                                                     # frame (reproject_history_length)
     acc_t     = lerp(backward_warp(acc_{t-1}), color_t, max(0.2, 1 / n_t))   # with accumulate_input
-                                                                    # (features.accumulate_input), else color_t
+                                                                    # (features.accumulate_input), else color_t;
+                                                                    # with input_std also the luminance rms,
+                                                                    # and relstd_t = relative_std(acc_t)
     feats, d  = linear_features(acc_t, albedo_t, normal_t, depth_t,
                                 history_t, valid_t, depth_scale_t,
                                 n_t if the network has history_length)  # scale of the WHOLE frame
@@ -31,7 +33,8 @@ from typing import Mapping, Sequence
 import torch
 
 from ..model.channels import HISTORY_LENGTH_MAX
-from ..model.features import accumulate_input, feature_pyramid, frame_depth_scale, linear_features, to_radiance, unmodulated_albedo
+from ..model.features import (accumulate_input, feature_pyramid, frame_depth_scale, linear_features, relative_std,
+                              to_radiance, unmodulated_albedo)
 from ..model.network import ScaleOutput
 from ..pyramid import downsample_to_layer
 from ..warp import reproject, reproject_history_length
@@ -103,7 +106,7 @@ class RecurrentState:
             the history was rejected; :func:`fovden.warp.reproject_history_length`), carried to
             the next frame whether or not the network reads it; None counts as 1 everywhere.
         acc: (N, 3, H, W) this frame's accumulated noisy input (:func:`fovden.model.features.accumulate_input`)
-            of a network with ``accumulate_input``, else None.
+            of a network with ``accumulate_input``, (N, 4, H, W) ``[RGB, rms]`` with ``input_std``, else None.
     """
 
     radiance: torch.Tensor
@@ -127,7 +130,8 @@ def warped_history(frame: FrameInputs, prev: RecurrentState | None
     state has one) warped by this frame's motion.
 
     Returns (N, 3, H, W) linear radiance, an (N, 1, H, W) {0, 1} mask and the (N, 3, H, W) warped
-    accumulated input or None; zeros and None when ``prev`` is None (the first frame of a sequence).
+    accumulated input (N, 4, H, W with its moments) or None; zeros and None when ``prev`` is None (the first
+    frame of a sequence).
     """
     if prev is None:
         return torch.zeros_like(frame.color), torch.zeros_like(frame.depth), None
@@ -135,7 +139,7 @@ def warped_history(frame: FrameInputs, prev: RecurrentState | None
     quantity = (prev.radiance,) if prev.acc is None else (prev.radiance, prev.acc)
     packed = torch.cat(quantity + (prev.depth, prev.normal), dim=1)
     warped, valid = reproject(packed, frame.motion, frame.depth, frame.normal)
-    return warped[:, 0:3], valid, (None if prev.acc is None else warped[:, 3:6])
+    return warped[:, 0:3], valid, (None if prev.acc is None else warped[:, 3:3 + prev.acc.shape[1]])
 
 
 def history_length(frame: FrameInputs, prev: RecurrentState | None, valid: torch.Tensor) -> torch.Tensor:
@@ -149,14 +153,15 @@ def history_length(frame: FrameInputs, prev: RecurrentState | None, valid: torch
 
 
 def scale_features(model, frame: FrameInputs, history: torch.Tensor, valid: torch.Tensor,
-                   length: torch.Tensor | None = None, color: torch.Tensor | None = None
-                   ) -> tuple[list[torch.Tensor], torch.Tensor]:
+                   length: torch.Tensor | None = None, color: torch.Tensor | None = None,
+                   relstd: torch.Tensor | None = None) -> tuple[list[torch.Tensor], torch.Tensor]:
     """Every scale's compressed features for ``frame``, demodulated as ``model``'s config says.
 
     ``length``: the (N, 1, H, W) history length (:func:`history_length`, e.g. a
     :class:`RecurrentState`'s ``length``); required when the network has ``history_length``,
     ignored otherwise. ``color``: the (N, 3, H, W) radiance the illumination features are made
     of, the accumulated input of a network with ``accumulate_input``; None: ``frame.color``.
+    ``relstd``: the (N, 1, H, W) ``accum.relstd`` feature, required with ``input_std``.
 
     Returns ``(pyramid, d)``: ``[scale1, ..., scaleN]`` (N, C, h_i, w_i) and the (N, 3, H, W)
     demodulation factor.
@@ -165,10 +170,13 @@ def scale_features(model, frame: FrameInputs, history: torch.Tensor, valid: torc
     per_scale = config.demodulate_per_scale
     if config.history_length and length is None:
         raise ValueError("this network reads the history length: pass scale_features(..., length=state.length)")
+    if config.input_std and relstd is None:
+        raise ValueError("this network reads accum.relstd: pass scale_features(..., relstd=relative_std(acc))")
     albedo = unmodulated_albedo(frame.albedo, frame.depth) if config.unmodulated_blank_albedo else frame.albedo
     feats, d = linear_features(frame.color if color is None else color, albedo, frame.normal, frame.depth, history, valid,
                                frame.depth_scale, eps=config.demod_eps, demodulate=not per_scale,
-                               length=length if config.history_length else None)
+                               length=length if config.history_length else None,
+                               relstd=relstd if config.input_std else None)
     return feature_pyramid(feats, config.n_scales, d if per_scale else None), d
 
 
@@ -188,10 +196,13 @@ def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None, d
     """
     history, valid, warped_acc = warped_history(frame, prev_state)
     length = history_length(frame, prev_state, valid)
-    acc = None
-    if model.config.accumulate_input:                             # SVGF's accumulation of the input
-        acc = accumulate_input(frame.color, warped_acc, length, model.config.accumulate_alpha_min)
-    pyramid, d = scale_features(model, frame, history, valid, length, color=acc)
+    acc = relstd = None
+    config = model.config
+    if config.accumulate_input:                             # SVGF's accumulation of the input (and moments)
+        acc = accumulate_input(frame.color, warped_acc, length, config.accumulate_alpha_min, config.input_std)
+        relstd = relative_std(acc) if config.input_std else None
+    pyramid, d = scale_features(model, frame, history, valid, length, color=None if acc is None else acc[:, 0:3],
+                                relstd=relstd)
     outs = model(pyramid, detach_coarse=detach_coarse)           # coarse-to-fine, [layer1..layerN]
     radiance = to_radiance(outs[0].result.float(), d)               # re-modulate by the albedo
     return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d, length, acc)

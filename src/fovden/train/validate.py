@@ -234,6 +234,8 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
             acc += (f", energy renormalisation over {net['energy_window']}x{net['energy_window']} windows "
                     f"({kc}x{kc} at the coarsest scale; ratio within 1/{net.get('energy_ratio_max')}.."
                     f"{net.get('energy_ratio_max')})")
+        if net.get("input_std"):
+            acc += ", reading accum.relstd (the accumulated input's relative standard deviation)"
         if net.get("band_gain"):
             acc += ", the detail band gain b (compositor.b) at scales 1..N-1"
         lines.append(f"- network: widths {net.get('widths')}, {net.get('convs_per_level')} convs/level, "
