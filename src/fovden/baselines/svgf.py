@@ -70,7 +70,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import FovdenError
-from ..model.features import demodulation_factor, unmodulated_albedo
+from ..model.features import demodulation_factor, luminance, unmodulated_albedo  # noqa: F401 (luminance re-exported)
 from ..warp import backward_warp, reproject
 
 __all__ = ["SVGFDenoiser", "SVGFConfig", "luminance", "depth_gradient", "gradient_projections",
@@ -78,8 +78,6 @@ __all__ = ["SVGFDenoiser", "SVGFConfig", "luminance", "depth_gradient", "gradien
 
 #: 1-D B3-spline kernel of the a-trous filter (Sec. 4.3); the 5x5 kernel is its outer product.
 B3_SPLINE = (1.0 / 16.0, 1.0 / 4.0, 3.0 / 8.0, 1.0 / 4.0, 1.0 / 16.0)
-#: Rec. 709 luminance weights.
-LUMA = (0.2126, 0.7152, 0.0722)
 #: History length clamp (Falcor's SVGF pass uses 32).
 N_MAX = 32.0
 #: Pixels per band of the CPU spatial passes (64 rows of a 1920-wide frame: a band's
@@ -120,12 +118,6 @@ class SVGFConfig:
 
 
 # ------------------------------------------------------------------------------ buffers
-
-def luminance(x: torch.Tensor) -> torch.Tensor:
-    """(N, 3, H, W) linear RGB -> (N, 1, H, W) Rec. 709 luminance."""
-    r, g, b = x.unbind(1)
-    return (LUMA[0] * r + LUMA[1] * g + LUMA[2] * b).unsqueeze(1)
-
 
 def depth_gradient(depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Screen-space gradient of depth, ``(dz/dx, dz/dy)``, each (N, 1, H, W), per pixel.
