@@ -15,7 +15,8 @@ from fovden.cli import main as cli_main
 from fovden.errors import FovdenError, SequenceError
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model import channels as ch
-from fovden.train.data import Augmentation, SequenceClips, find_sequences, thin_samples
+from fovden.train.data import (Augmentation, SequenceClips, find_sequences, permute_colour_channels, scale_exposure,
+                               thin_samples)
 from fovden.train.losses import (LossConfig, box_mean, denominator_scale, leave_one_out_mean, lowpass_l2,
                                  reference_floor, relative_l2, temporal_l2)
 from fovden.train.synthetic import write_synthetic_sequence
@@ -134,6 +135,79 @@ def test_thin_input_flag_reaches_the_run_and_its_record(tmp_path, capsys):
     assert cli_main(base + ["--out", str(tmp_path / "bad"), "--thin-keep-min", "0"]) != 0
     err = capsys.readouterr().err
     assert "--thin-keep-min" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_exposure_scales_colour_and_reference_by_one_factor_and_nothing_else(tmp_path):
+    write_synthetic_sequence(tmp_path / "s", 32, 32, frames=4, seed=3)
+    plain = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=False)[0]
+    scaled = scale_exposure(plain, 4.0)
+    assert torch.allclose(scaled["color"], plain["color"] * 4) and torch.allclose(scaled["reference"], plain["reference"] * 4)
+    for k in ("albedo", "normal", "depth", "motion", "depth_scale"):
+        assert torch.equal(scaled[k], plain[k]), k
+    with pytest.raises(ValueError, match="exposure factor"):
+        scale_exposure(plain, 0.0)
+    # in the data set: training clips only, one factor per clip within 2^[-E, E], the same for colour
+    # and reference (the ratio of a flip-free pixel pair is the factor), validation clips untouched
+    ds = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=True, exposure_stops=2.0)
+    torch.manual_seed(4)
+    factors = []
+    for _ in range(12):
+        clip = ds[0]
+        f_c = clip["color"].sum() / plain["color"].sum()       # flips / turns keep the sums
+        f_r = clip["reference"].sum() / plain["reference"].sum()
+        assert f_c.item() == pytest.approx(f_r.item(), rel=1e-4)
+        assert clip["albedo"].sum().item() == pytest.approx(plain["albedo"].sum().item(), rel=1e-5)
+        factors.append(f_c.item())
+    assert 0.25 * 0.999 <= min(factors) and max(factors) <= 4.0 * 1.001
+    assert max(factors) / min(factors) > 2.0                  # it does vary from clip to clip
+    val = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=False, exposure_stops=2.0)
+    assert torch.equal(val[0]["color"], plain["color"])
+    with pytest.raises(ValueError, match="stops"):
+        SequenceClips([tmp_path / "s"], frames=3, crop=0, exposure_stops=-1.0)
+
+
+def test_colour_permutation_moves_the_channels_of_colour_albedo_and_reference_together(tmp_path):
+    write_synthetic_sequence(tmp_path / "s", 32, 32, frames=4, seed=5)
+    plain = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=False)[0]
+    out = permute_colour_channels(plain, [2, 0, 1])
+    for k in ("color", "albedo", "reference"):
+        assert torch.equal(out[k][:, 0], plain[k][:, 2]) and torch.equal(out[k][:, 1], plain[k][:, 0])
+        assert torch.equal(out[k][:, 2], plain[k][:, 1])
+    for k in ("normal", "depth", "motion"):
+        assert torch.equal(out[k], plain[k]), k
+    with pytest.raises(ValueError, match="permutation"):
+        permute_colour_channels(plain, [0, 0, 1])
+    # in the data set: the three layers share the draw (their per-channel sums move together)
+    ds = SequenceClips([tmp_path / "s"], frames=3, crop=0, random=True, permute_colour=True)
+    torch.manual_seed(6)
+    orders = set()
+    for _ in range(20):
+        clip = ds[0]
+        order = []
+        for k in ("color", "albedo", "reference"):
+            sums, ref = clip[k].sum(dim=(0, 2, 3)), plain[k].sum(dim=(0, 2, 3))
+            order.append(tuple(int(torch.argmin((ref - v).abs())) for v in sums))
+        assert order[0] == order[1] == order[2]
+        orders.add(order[0])
+    assert len(orders) >= 3
+
+
+def test_augment_flags_reach_the_run_and_its_record(tmp_path, capsys):
+    from fovden.train.validate import augment_text
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=4, seed=0)
+    base = ["train", "--data", str(tmp_path / "data"), "--steps", "1", "--batch-size", "1", "--crop", "32",
+            "--frames", "3", "--lr", "1e-9", "--warmup", "1", "--threads", "1", "--val-every", "0",
+            "--no-progress"]
+    assert cli_main(base + ["--out", str(tmp_path / "on"), "--augment-exposure", "3", "--augment-color"]) == 0
+    cfg = torch.load(tmp_path / "on" / "checkpoint.pt", weights_only=False)["meta"]["train_config"]
+    assert cfg["augment_exposure"] == 3.0 and cfg["augment_colour"] is True
+    assert "2^U(-3, 3)" in augment_text(cfg) and "permuted" in augment_text(cfg)
+    assert augment_text({}) == "" and augment_text({"augment_exposure": 0.0, "augment_colour": False}) == ""
+    capsys.readouterr()
+    assert cli_main(base + ["--out", str(tmp_path / "bad"), "--augment-exposure", "-2"]) != 0
+    err = capsys.readouterr().err
+    assert "--augment-exposure" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 # ----------------------------------------------------------------------------- data errors

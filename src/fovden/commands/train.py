@@ -137,6 +137,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "teaching the sparse samples of dimly lit scenes (default 0: off)")
     parser.add_argument("--thin-keep-min", type=float, default=d.thin_keep_min, metavar="P",
                         help=f"smallest keep probability of a thinned clip (default {d.thin_keep_min})")
+    parser.add_argument("--augment-exposure", type=float, default=d.augment_exposure, metavar="E",
+                        help="exposure augmentation: each training clip's noisy colour and reference are scaled "
+                             "by one factor 2**U(-E, E) (radiance has no absolute unit; a new scene can be far "
+                             "brighter or darker than the training scenes; default 0: off)")
+    parser.add_argument("--augment-colour", "--augment-color", dest="augment_colour",
+                        action=argparse.BooleanOptionalAction, default=d.augment_colour,
+                        help="colour augmentation: the R, G, B channels of each training clip's colour, albedo and "
+                             "reference are permuted together by a random permutation (default: off)")
     parser.add_argument("--stop-patience", type=int, default=d.stop_patience, metavar="K",
                         help="stop when K validations in a row brought no gain (needs --val, the selection "
                              "set, and --val-every); the best weights are kept as RUN/best.pt (default 0: "
@@ -193,7 +201,8 @@ def run(args: argparse.Namespace) -> int:
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,
         blank_albedo=args.unmodulated_blank_albedo, accumulate_input=args.accumulate_input,
         energy_window=args.energy_window, energy_window_coarsest=args.energy_window_coarsest,
-        band_gain=args.band_gain, input_std=args.input_std, thin_input=args.thin_input, thin_keep_min=args.thin_keep_min, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
+        band_gain=args.band_gain, input_std=args.input_std, thin_input=args.thin_input, thin_keep_min=args.thin_keep_min,
+        augment_exposure=args.augment_exposure, augment_colour=args.augment_colour, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,
                         floor_exclude_centre=args.loss_floor_exclude_centre,

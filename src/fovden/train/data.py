@@ -21,6 +21,17 @@ unbiased and the Noise2Noise argument (Lehtinen et al. 2018) holds; the clip the
 render at ``p`` samples per pixel of which most pixels received none and a few received a sample
 ``1/p`` times brighter, which is what 1 spp looks like in scenes lit by small or distant
 emitters (docs/method.md, "Sample thinning"). The reference and the G-buffer are not touched.
+
+Exposure and colour augmentation (``SequenceClips(exposure_stops=E, permute_colour=True)``,
+``fovden train --augment-exposure E --augment-colour``; docs/method.md): radiance has no absolute
+unit, and a scene never seen in training can be 100x brighter or darker than any that was, with
+another colour of light. With ``E > 0`` a training clip's noisy colour **and** its reference are
+multiplied by one factor ``2**u``, ``u ~ U(-E, E)`` per clip (a render of the same scene with
+every emitter scaled: the Noise2Noise pair stays a pair); with ``permute_colour`` the R, G, B
+channels of colour, albedo and reference are permuted together by one random permutation per
+clip (the scene with its spectra permuted, what Intel Open Image Denoise's training does to its
+colour inputs). Both are the same for every frame of the clip; the G-buffer's normal, depth and
+motion are not touched.
 """
 
 from __future__ import annotations
@@ -41,6 +52,10 @@ from ..sequence import SEQUENCE_JSON, Sequence, open_sequence
 SEARCH_DEPTH = 3
 #: Layers a training clip reads, in the order of the clip dict.
 CLIP_LAYERS = ("color", "albedo", "normal", "depth", "motion", "reference")
+#: Layers that carry radiance (scaled by the exposure augmentation).
+RADIANCE_LAYERS = ("color", "reference")
+#: Layers whose channels are R, G, B (permuted together by the colour augmentation).
+COLOUR_LAYERS = ("color", "albedo", "reference")
 
 
 # ----------------------------------------------------------------------------- finding data
@@ -179,6 +194,22 @@ class _FrameCache:
         return item
 
 
+def scale_exposure(clip: dict[str, torch.Tensor], factor: float) -> dict[str, torch.Tensor]:
+    """``clip`` with its radiance layers (``color``, ``reference``) multiplied by ``factor`` (> 0)."""
+    if not factor > 0.0:
+        raise ValueError(f"exposure factor must be > 0, got {factor}")
+    return {k: (v * factor if k in RADIANCE_LAYERS else v) for k, v in clip.items()}
+
+
+def permute_colour_channels(clip: dict[str, torch.Tensor], order: Iterable[int]) -> dict[str, torch.Tensor]:
+    """``clip`` with the RGB channels of ``color``, ``albedo`` and ``reference`` (dim -3 of each
+    (T, 3, h, w) buffer) reordered by ``order``, a permutation of (0, 1, 2)."""
+    order = list(order)
+    if sorted(order) != [0, 1, 2]:
+        raise ValueError(f"colour order must be a permutation of (0, 1, 2), got {order}")
+    return {k: (v[..., order, :, :] if k in COLOUR_LAYERS else v) for k, v in clip.items()}
+
+
 def thin_samples(color: torch.Tensor, keep: float, generator: torch.Generator | None = None) -> torch.Tensor:
     """Russian-roulette thinning of per-pixel samples: ``color * B / keep``, ``B ~ Bernoulli(keep)``.
 
@@ -214,16 +245,24 @@ class SequenceClips(torch.utils.data.Dataset):
         thin: ``(q, p_min)``: with probability ``q`` a clip's colour is thinned by
             :func:`thin_samples` with a keep probability drawn from U(p_min, 1) (training only;
             ``random=False`` never thins). None or q = 0: off.
+        exposure_stops: ``E >= 0``: colour and reference scaled by ``2**U(-E, E)`` per clip
+            (:func:`scale_exposure`; training only). 0: off.
+        permute_colour: the RGB channels of colour, albedo and reference permuted by one random
+            permutation per clip (:func:`permute_colour_channels`; training only).
     """
 
     def __init__(self, paths: Iterable[str | os.PathLike], frames: int, crop: int, random: bool = True,
                  max_clips: int | None = None, cache_frames: int = 0,
-                 thin: tuple[float, float] | None = None):
+                 thin: tuple[float, float] | None = None, exposure_stops: float = 0.0,
+                 permute_colour: bool = False):
         if frames < 1:
             raise ValueError(f"clip length must be >= 1, got {frames}")
         if thin is not None and not (0.0 <= thin[0] <= 1.0 and 0.0 < thin[1] <= 1.0):
             raise ValueError(f"thin = (probability in [0, 1], smallest keep probability in (0, 1]), got {thin}")
         self.thin = thin if thin is not None and thin[0] > 0 else None
+        if not 0.0 <= exposure_stops <= 20.0:
+            raise ValueError(f"exposure augmentation range must be in [0, 20] stops, got {exposure_stops}")
+        self.exposure_stops, self.permute_colour = float(exposure_stops), bool(permute_colour)
         self.sequences = open_training_sequences(list(paths), frames, crop)
         self.frames, self.crop, self.random = frames, crop, random
         step = 1 if random else frames
@@ -263,4 +302,9 @@ class SequenceClips(torch.utils.data.Dataset):
             if self.thin is not None and float(torch.rand(())) < self.thin[0]:
                 keep = self.thin[1] + (1.0 - self.thin[1]) * float(torch.rand(()))
                 clip["color"] = thin_samples(clip["color"], keep)
+            if self.exposure_stops > 0:
+                u = (2.0 * float(torch.rand(())) - 1.0) * self.exposure_stops
+                clip = scale_exposure(clip, 2.0 ** u)
+            if self.permute_colour:
+                clip = permute_colour_channels(clip, torch.randperm(3).tolist())
         return clip

@@ -108,6 +108,8 @@ class TrainConfig:
                                        # to start from); None = the network's own
     thin_input: float = 0.0            # probability that a training clip's colour is thinned (data.thin_samples)
     thin_keep_min: float = 0.25        # the thinned clip's keep probability ~ U(thin_keep_min, 1)
+    augment_exposure: float = 0.0      # stops: colour and reference of a training clip scaled by 2**U(-E, E)
+    augment_colour: bool = False       # RGB of colour, albedo, reference permuted per training clip
     stop_patience: int = 0             # stop after this many validations without a gain (0: run to --steps)
     stop_min_delta: float = 0.005      # a "gain" lowers the best validation loss by this fraction
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -156,6 +158,9 @@ class TrainConfig:
             raise FovdenError(f"--thin-input takes a probability in [0, 1] (got {self.thin_input}) and "
                               f"--thin-keep-min one in (0, 1] (got {self.thin_keep_min}): e.g. "
                               "--thin-input 0.5 --thin-keep-min 0.25")
+        if not 0.0 <= self.augment_exposure <= 20.0:
+            raise FovdenError(f"--augment-exposure takes a range in stops in [0, 20] (got {self.augment_exposure}): "
+                              "e.g. --augment-exposure 3 scales each clip's radiance by 1/8 .. 8")
         if self.amp not in AMP_MODES:
             raise FovdenError(f"--amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
 
@@ -677,7 +682,8 @@ def _train(config: TrainConfig, ctx: DistContext, resume: bool, progress: bool) 
     torch.manual_seed(config.seed * 7919 + ctx.rank)
     train_set = SequenceClips(find_sequences(config.data), config.frames, config.crop, random=True,
                               cache_frames=config.cache_frames,
-                              thin=(config.thin_input, config.thin_keep_min))
+                              thin=(config.thin_input, config.thin_keep_min),
+                              exposure_stops=config.augment_exposure, permute_colour=config.augment_colour)
     run = _build_run(config, ctx, resume)
     if run.step > 0:
         saved_meta = read_checkpoint(run.out / CHECKPOINT_NAME).get("meta", {})

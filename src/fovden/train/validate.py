@@ -222,7 +222,7 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
         net = cfg.get("network", {})
         crop = "whole frames" if cfg.get("crop") == 0 else f"crop {cfg.get('crop')} px"
         lines.append(f"- clips: batch {cfg.get('batch_size')} x T={cfg.get('frames')} frames, "
-                     f"{crop}, random flips/rotations{thin_text(cfg)}; Adam lr {cfg.get('lr')} with "
+                     f"{crop}, random flips/rotations{thin_text(cfg)}{augment_text(cfg)}; Adam lr {cfg.get('lr')} with "
                      f"{cfg.get('warmup_steps')} warm-up steps + cosine to {cfg.get('min_lr_ratio')}x; "
                      f"grad clip {cfg.get('grad_clip')}")
         demod = "per-scale" if net.get("demodulate_per_scale") else "legacy (before per-scale)"
@@ -289,6 +289,18 @@ def thin_text(cfg: dict[str, Any]) -> str:
         return ""
     return (f", {q:g} of the clips' colour thinned (Russian roulette, keep probability "
             f"U({cfg.get('thin_keep_min')}, 1), `--thin-input`)")
+
+
+def augment_text(cfg: dict[str, Any]) -> str:
+    """The clips line's note on the exposure / colour augmentation (``--augment-exposure``,
+    ``--augment-colour``), empty when both were off."""
+    parts = []
+    e = float(cfg.get("augment_exposure", 0.0) or 0.0)
+    if e > 0:
+        parts.append(f"radiance scaled by 2^U(-{e:g}, {e:g}) per clip (`--augment-exposure`)")
+    if cfg.get("augment_colour"):
+        parts.append("RGB channels permuted per clip (`--augment-colour`)")
+    return "".join(f", {p}" for p in parts)
 
 
 def loss_text(meta: dict[str, Any]) -> str:
