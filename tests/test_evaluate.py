@@ -164,3 +164,45 @@ def test_eval_cli_no_svgf_skips_the_baseline(make_sequence, random_weights, tmp_
     r = data["sequences"][0]
     assert "svgf" not in r["metrics"] and "svgf" not in r["light"] and "oidn" in r["light"]
     assert data["config"]["svgf"] is False and data["mean"]["light"]["oidn"]["scenes"] == 1
+
+
+class RecordingDenoiser(PerfectDenoiser):
+    """A perfect denoiser (the unscaled reference from disk) that keeps the colour it was given."""
+
+    def __init__(self, seq_path):
+        super().__init__(seq_path)
+        self.colors = []
+
+    def __call__(self, frame, gaze=None):
+        self.colors.append(frame["color"].clone())
+        return super().__call__(frame, gaze)
+
+
+def test_exposure_scales_colour_and_reference_before_every_method(make_sequence):
+    seq = make_sequence(width=48, height=32, frames=2)
+    runs = {}
+    for s in (1.0, 4.0):
+        den = RecordingDenoiser(seq)
+        runs[s] = (den, evaluate_sequence(seq, full=den, foveated=PerfectDenoiser(seq), oidn=None,
+                                          config=EvalConfig(fvvdp=False, exposure=s), progress=False,
+                                          log=lambda *a: None))
+    (d1, r1), (d4, r4) = runs[1.0], runs[4.0]
+    assert r1["exposure"] == 1.0 and r4["exposure"] == 4.0
+    for c1, c4 in zip(d1.colors, d4.colors):            # the denoiser saw 4x the colour
+        torch.testing.assert_close(c4, 4.0 * c1)
+    # the reference was scaled too: the unscaled "perfect" output now has a quarter of its light,
+    # while the noisy input (scaled with it) keeps its energy ratio
+    assert r1["light"]["full"]["energy_ratio"] == pytest.approx(1.0)
+    assert r4["light"]["full"]["energy_ratio"] == pytest.approx(0.25, rel=1e-4)
+    assert r4["light"]["noisy"]["energy_ratio"] == pytest.approx(r1["light"]["noisy"]["energy_ratio"], rel=1e-4)
+    with pytest.raises(ValueError, match="exposure"):
+        EvalConfig(exposure=0.0)
+
+
+def test_eval_cli_rejects_a_bad_exposure(make_sequence, random_weights, capsys):
+    seq = make_sequence(width=48, height=32, frames=2)
+    with pytest.raises(SystemExit) as e:
+        main(["eval", str(seq), "--weights", str(random_weights), "--no-fvvdp", "--exposure", "-2"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--exposure" in err and "finite number > 0" in err and "Traceback" not in err

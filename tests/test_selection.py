@@ -77,3 +77,19 @@ def test_rank_weights_script(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "rank_weights.py"), "a"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "NAME=EVAL.json" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_each_exposure_is_a_sequence_of_its_own(tmp_path):
+    # the same scene measured at --exposure 1 (no field: older files), 0.125 and 8: three keys, and
+    # the mean JOD is over all three (a candidate that only holds up at x1 can lose)
+    def at(s, exposure):
+        return dict(s, exposure=exposure)
+    a = gather("a", [_write(tmp_path, "a1", _seq("d", 384, 216, 5.4, 0.3)),
+                     _write(tmp_path, "a8", at(_seq("d", 384, 216, 5.0, 0.3), 8.0)),
+                     _write(tmp_path, "a18", at(_seq("d", 384, 216, 5.0, 0.3), 0.125))])
+    b = gather("b", [_write(tmp_path, "b1", at(_seq("d", 384, 216, 5.3, 0.3), 1.0)),
+                     _write(tmp_path, "b8", at(_seq("d", 384, 216, 5.3, 0.3), 8.0)),
+                     _write(tmp_path, "b18", at(_seq("d", 384, 216, 5.1, 0.3), 0.125))])
+    assert set(a.sequences) == set(b.sequences) == {"d 384x216", "d 384x216 x8", "d 384x216 x0.125"}
+    assert [c.name for c in rank([a, b])] == ["b", "a"]
+    assert "JOD d 384x216 x8" in table(rank([a, b]))

@@ -66,6 +66,7 @@ from .infer import DenoiseResult
 from .report_format import finite_mean as _mean, format_number as _fmt
 from .sequence import REQUIRED_LAYERS, open_sequence
 from .tonemap import to_srgb8, tonemap
+from .train.data import scale_exposure
 from .warp import validity_mask
 
 XY = tuple[float, float]
@@ -107,6 +108,10 @@ class EvalConfig:
             monitor: our radiance has no absolute unit, so the frames are shown tone-mapped).
         gazes: extra gazes the foveated output is evaluated at (names of :data:`GAZE_NAMES`,
             see :func:`gaze_path`); empty: only the primary gaze.
+        exposure: every frame's ``color`` and ``reference`` are multiplied by this factor (> 0)
+            as they are read, before any method sees them: the same scene with every emitter
+            that much brighter (radiance has no absolute unit, so a scene fovden has never seen
+            may be far brighter or darker than its training scenes). 1: the files as they are.
     """
 
     frames: int | None = None
@@ -116,9 +121,13 @@ class EvalConfig:
     strip_frame: int | None = None
     photometry: str = metrics.DEFAULT_PHOTOMETRY
     gazes: tuple[str, ...] = ()
+    exposure: float = 1.0
 
     def __post_init__(self) -> None:
         self.gazes = parse_gazes(self.gazes)
+        self.exposure = float(self.exposure)
+        if not (math.isfinite(self.exposure) and self.exposure > 0.0):
+            raise ValueError(f"exposure must be a finite number > 0, got {self.exposure}")
 
 
 # ------------------------------------------------------------------------------------ gazes
@@ -308,7 +317,7 @@ def evaluate_sequence(seq_path: str | Path, *, full: FrameDenoiser, foveated: Fr
     Returns:
         A dict (non-finite numbers still as floats; :func:`to_json` makes it strict JSON) with
         ``path``, ``scene`` (the folder name), ``scene_kind`` (``sequence.json``'s scene),
-        ``width, height, frames, fps, gaze, gaze_moving``, ``per_layer`` (layer -> test1, test2,
+        ``width, height, frames, fps, exposure, gaze, gaze_moving``, ``per_layer`` (layer -> test1, test2,
         ratio), ``target_misses``, ``metrics`` (method -> metric -> value), ``light`` (method ->
         :func:`fovden.metrics.light_bounds`' peak / energy figures and pass flags), ``fvvdp``
         (display used), ``median_ms``, ``strip_frame`` and ``strip`` (method -> (1, 3, H, W) frame),
@@ -334,7 +343,8 @@ def evaluate_sequence(seq_path: str | Path, *, full: FrameDenoiser, foveated: Fr
     strip_at = config.strip_frame if config.strip_frame is not None else n // 2
     if not 0 <= strip_at < n:
         raise SequenceError(f"{seq.path}: comparison frame {strip_at} is not among the {n} evaluated frames")
-    log(f"fovden eval: {seq.path} ({seq.width}x{seq.height}, {n} frames); gaze: {gaze.description}")
+    log(f"fovden eval: {seq.path} ({seq.width}x{seq.height}, {n} frames); gaze: {gaze.description}"
+        + (f"; exposure x{config.exposure:g}" if config.exposure != 1.0 else ""))
     primary = [(float(x), float(y)) for x, y in gaze.per_frame[:n]]
     centre = (seq.width / 2.0, seq.height / 2.0)
     # extra gazes: name -> per-frame path and the denoiser that runs it (None: the primary run's)
@@ -374,6 +384,8 @@ def evaluate_sequence(seq_path: str | Path, *, full: FrameDenoiser, foveated: Fr
         svgf.reset()
     for t in tqdm(range(n), desc=f"eval {seq.path.name}", unit="frame", disable=not progress):
         frame = seq.read_frame(t)
+        if config.exposure != 1.0:
+            frame.layers = scale_exposure(frame.layers, config.exposure)
         inputs = {k: frame.layers[k] for k in REQUIRED_LAYERS}
         ref = frame.reference.float()
         res_full = full(inputs, gaze=gaze.per_frame[t])
@@ -422,7 +434,7 @@ def evaluate_sequence(seq_path: str | Path, *, full: FrameDenoiser, foveated: Fr
     per_layer = _mean_per_layer(per_layer_frames)
     result = {
         "path": str(seq.path), "scene": seq.path.name, "scene_kind": seq.info.scene, "width": seq.width,
-        "height": seq.height, "frames": n, "fps": seq.info.fps, "gaze": gaze.description,
+        "height": seq.height, "frames": n, "fps": seq.info.fps, "exposure": config.exposure, "gaze": gaze.description,
         "gaze_moving": _is_moving(gaze.per_frame[:n]), "gaze_center": all(g == centre for g in primary),
         "per_layer": per_layer,
         "target_misses": check_layer_target(per_layer), "metrics": {},
@@ -1083,7 +1095,9 @@ def write_report(results: dict, out_dir: str | Path) -> dict[str, Path]:
     lines += ["", "![Fig. 3](fig3_layers.png)", ""]
     for k, r in enumerate(results["sequences"]):
         lines += [f"### {r['scene']}", "", f"`{r['path']}`, {r['width']}x{r['height']}, {r['frames']} frames, "
-                  f"gaze: {r['gaze']}" + (" (moving)" if r["gaze_moving"] else " (static)"), ""]
+                  f"gaze: {r['gaze']}" + (" (moving)" if r["gaze_moving"] else " (static)")
+                  + (f"; colour and reference scaled by {r['exposure']:g} (--exposure)"
+                     if r.get("exposure", 1.0) != 1.0 else ""), ""]
         lines += _layer_table(r["per_layer"]) + [""]
         lines += _metric_table(r["metrics"]) + [""]
         if r.get("light"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from . import common
@@ -25,6 +26,11 @@ def add_arguments(p) -> None:
     common.add_halo(p)
     common.add_history(p)
     p.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate the first N frames only")
+    p.add_argument("--exposure", type=_exposure, default=1.0, metavar="S",
+                   help="multiply every frame's colour and reference by S (> 0) as they are read, before any "
+                   "method sees them: the scene with every emitter S times brighter, to measure how the "
+                   "denoisers cope with scenes brighter or darker than their training data (default 1; "
+                   "recorded as each sequence's 'exposure' in the JSON)")
     p.add_argument("--no-fvvdp", action="store_true", help="skip FovVideoVDP (the slowest metric)")
     p.add_argument("--no-svgf", action="store_true", help="skip the SVGF baseline (Schied et al. 2017)")
     p.add_argument("--gazes", type=_gazes, default=(), metavar="LIST",
@@ -45,6 +51,16 @@ def _gazes(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def _exposure(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"'{text}' is not a finite number > 0 (e.g. 0.125 or 8)")
+    return value
+
+
 def run(args) -> int:
     from ..evaluate import EvalConfig, evaluate, to_json, write_gaze_csvs, write_report
     from ..foveation import N_LAYERS
@@ -56,7 +72,8 @@ def run(args) -> int:
     sizes = [(i.width, i.height) for i in (read_sequence_json(s) for s in args.seq_dirs)]
     layout = common.log_display(display, args.display, sizes, N_LAYERS, log=(lambda *a: None) if quiet else print)
     gaze = (lambda w, h: args.gaze.resolve(w, h)) if args.gaze is not None else None
-    config = EvalConfig(frames=args.frames, fvvdp=not args.no_fvvdp, svgf=not args.no_svgf, gazes=args.gazes)
+    config = EvalConfig(frames=args.frames, fvvdp=not args.no_fvvdp, svgf=not args.no_svgf, gazes=args.gazes,
+                        exposure=args.exposure)
     results = evaluate(args.seq_dirs, weights=args.weights, device=device, gaze_xy=gaze,
                        gaze_file=args.gaze_file, display=display, band=args.band, halo=args.halo,
                        half_history=not args.fp32_history, config=config, progress=not quiet,

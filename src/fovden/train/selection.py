@@ -13,8 +13,9 @@ BENCHMARKS.md ("Issue 12") after kernel-real-v7 won at 384x216 and lost at the d
    (kernel-real-v7's 7.16 against v6's 1.76 at 1920x1080), and so is one whose sequence energy
    ratio leaves the bound where the others' stays inside.
 
-A sequence is keyed by (scene, width x height), so one scene at two sizes counts twice; every
-candidate must have been measured on the same keys.
+A sequence is keyed by (scene, width x height, exposure), so one scene at two sizes, or measured
+at ``fovden eval --exposure 0.125`` and ``--exposure 8`` as well (the key gains `` x0.125``), counts
+once per key; every candidate must have been measured on the same keys.
 """
 
 from __future__ import annotations
@@ -79,6 +80,14 @@ def _get(d: dict, *path: str, where: str) -> float:
     return value
 
 
+def sequence_key(s: dict) -> str:
+    """``"scene WxH"`` of one ``fovden eval --json`` sequence entry, ``"scene WxH x8"`` when it was
+    measured at ``--exposure 8`` (files without an ``exposure`` field were measured at 1)."""
+    key = f"{s.get('scene', Path(str(s.get('path', '?'))).name)} {s.get('width')}x{s.get('height')}"
+    exposure = float(s.get("exposure", 1.0) or 1.0)
+    return key if exposure == 1.0 else f"{key} x{exposure:g}"
+
+
 def read_eval(path: str | Path) -> list[SequenceFigures]:
     """The full-output figures of every sequence in one ``fovden eval --json`` file."""
     path = Path(path)
@@ -93,7 +102,7 @@ def read_eval(path: str | Path) -> list[SequenceFigures]:
     for s in seqs:
         where = f"{path} ({s.get('scene', '?')})"
         out.append(SequenceFigures(
-            key=f"{s.get('scene', Path(str(s.get('path', '?'))).name)} {s.get('width')}x{s.get('height')}",
+            key=sequence_key(s),
             jod=_get(s, "metrics", "full", "fvvdp_jod", where=where),
             relmse=_get(s, "metrics", "full", "relmse", where=where),
             peak=_get(s, "light", "full", "peak_ratio", where=where),
