@@ -125,9 +125,18 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         self.gazes = parse_gazes(self.gazes)
-        self.exposure = float(self.exposure)
-        if not (math.isfinite(self.exposure) and self.exposure > 0.0):
-            raise ValueError(f"exposure must be a finite number > 0, got {self.exposure}")
+        self.exposure = parse_exposure(self.exposure)
+
+
+def parse_exposure(value: str | float) -> float:
+    """``value`` as an exposure factor: a finite number > 0 (``ValueError`` otherwise)."""
+    try:
+        factor = float(value)
+    except (TypeError, ValueError):
+        factor = math.nan
+    if not (math.isfinite(factor) and factor > 0.0):
+        raise ValueError(f"exposure '{value}' is not a finite number > 0 (e.g. 0.125 or 8)")
+    return factor
 
 
 # ------------------------------------------------------------------------------------ gazes

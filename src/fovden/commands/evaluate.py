@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 from . import common
@@ -52,13 +51,12 @@ def _gazes(text: str) -> tuple[str, ...]:
 
 
 def _exposure(text: str) -> float:
+    from ..evaluate import parse_exposure
+
     try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"'{text}' is not a finite number > 0 (e.g. 0.125 or 8)")
-    return value
+        return parse_exposure(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def run(args) -> int:
