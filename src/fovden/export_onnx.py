@@ -41,6 +41,7 @@ from . import __version__
 from .errors import FovdenError
 from .model import channels as ch
 from .model.features import BLANK_ALBEDO, LUMINANCE, RELSTD_EPS, RELSTD_MAX
+from .model.filtering import DOMAIN_KERNEL_EPS
 from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
 
@@ -404,6 +405,8 @@ def _constants(c) -> dict[str, Any]:
             out.update(luminance=list(LUMINANCE), relstd_eps=RELSTD_EPS, relstd_max=RELSTD_MAX)
     if c.prediction == "kernel":
         out.update(kernel_size=c.kernel_size, history_kernel_size=c.history_kernel_size, masked_kernel_eps=1e-6)
+        if c.domain_mask:
+            out.update(domain_mask=True, domain_kernel_eps=DOMAIN_KERNEL_EPS, blank_albedo=BLANK_ALBEDO)
     return out
 
 
@@ -574,14 +577,32 @@ def _combine_steps(c) -> dict[str, Any]:
             "coarse_up": "up(result_(i+1)), the UNet's coarse.R/G/B input",
         }
     k, kh = c.kernel_size, c.history_kernel_size
-    return {
-        "domain": "linear demodulated illumination; result_i back in log1p",
-        "steps": [
-            "L_in = max(expm1(features[illum.RGB]), 0)",
+    if c.domain_mask:   # filtering.apply_domain_kernel, MultiScaleDenoiser._domain_terms
+        spatial = [
+            "D_i = surface domain at scale i: [escaped, blank] = [depth <= 0, depth > 0 and max(albedo) < "
+            f"{BLANK_ALBEDO:g}] of the frame's OWN albedo (before the blank-albedo rule), 2x2-averaged like the features",
+            "s(p, q) = 1 - 0.5 * (|de| + |db| + |de + db|),  (de, db) = D_i(p) - D_i(q)",
+            f"w = softmax(raw[kernel.*])                         ({k * k} taps)",
+            f"F = sum_j w_j s(p_j, p) L_in(p_j) / max(sum_j w_j s(p_j, p), 1e-12),  p_j = (x + dx_j, y + dy_j) "
+            f"clamped ({k}x{k}, replicate borders; Bako et al. 2017, within the pixel's surface domain)",
+            "a = sigmoid(raw[compositor.a]) * s(up(D_(i+1)), D_i)   (scales 1..N-1; up = bilinear 2x, as coarse_up)",
+        ]
+        history = (f"H = sum_j wh_j s(p_j, p) v(p_j) L_hist(p_j) / max(sum_j wh_j s(p_j, p) v(p_j), 1e-6),  p_j = "
+                   f"(x + dx_j, y + dy_j) clamped ({kh}x{kh}; Hasselgren et al. 2020)")
+    else:
+        spatial = [
             f"w = softmax(raw[kernel.*])                         ({k * k} taps)",
             f"F = sum_j w_j * L_in(x + dx_j, y + dy_j)           ({k}x{k}, coordinates clamped to the scale: "
             "replicate borders; Bako et al. 2017)",
             "a = sigmoid(raw[compositor.a])                      (scales 1..N-1)",
+        ]
+        history = (f"H = sum_j wh_j * v(p_j) * L_hist(p_j) / max(sum_j wh_j * v(p_j), 1e-6),  p_j = (x + dx_j, y + dy_j) "
+                   f"clamped ({kh}x{kh}; Hasselgren et al. 2020)")
+    return {
+        "domain": "linear demodulated illumination; result_i back in log1p",
+        "steps": [
+            "L_in = max(expm1(features[illum.RGB]), 0)",
+            *spatial,
             *([f"b = sigmoid({BAND_GAIN_SCALE:g} * raw[compositor.b] + {BAND_GAIN_OFFSET:g})             "
                "(scales 1..N-1: the detail band gain)",
                "C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0) - (1 - b) * (F - low_pass(F)), 0)"
@@ -591,8 +612,7 @@ def _combine_steps(c) -> dict[str, Any]:
             "v = features[history.valid]",
             "L_hist = max(expm1(features[history.RGB]), 0)",
             f"wh = softmax(raw[hkernel.*])                       ({kh * kh} taps)",
-            f"H = sum_j wh_j * v(p_j) * L_hist(p_j) / max(sum_j wh_j * v(p_j), 1e-6),  p_j = (x + dx_j, y + dy_j) "
-            f"clamped ({kh}x{kh}; Hasselgren et al. 2020)",
+            history,
             "alpha = sigmoid(raw[temporal.alpha]) * v",
             "result_i = log1p(C + alpha * (H - C))",
         ],

@@ -46,7 +46,7 @@ from .boxes import Box, box_area, expand_box  # noqa: F401 (box_area re-exported
 from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout, parse_display
 from . import kernels
 from .model.channels import HISTORY_LENGTH_MAX
-from .model.features import (BLANK_ALBEDO, accumulate_input, relative_std, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
+from .model.features import (BLANK_ALBEDO, accumulate_input, domain_pyramid, surface_domain, relative_std, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
                              to_radiance)
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
@@ -196,6 +196,10 @@ class FrameFeatures:
         acc: this frame's accumulated noisy input (:func:`fovden.model.features.accumulate_input`)
             of a network with ``accumulate_input``, as kept for the next frame (:func:`keep_acc`,
             (N, H, W, 4); :attr:`FoveatedDenoiser.accumulated_input`); else None.
+        domains: ``[scale1, ..., scaleN]`` whole-layer (N, 2, h_i, w_i) surface domains
+            (:func:`fovden.model.features.domain_pyramid`) of a network with ``domain_mask``, set by
+            :meth:`FoveatedDenoiser.__call__` for both backends; None: none to respect (the network
+            has no mask, or every pixel of the frame is an ordinary surface).
     """
 
     per_scale: dict[int, torch.Tensor | None]
@@ -203,6 +207,7 @@ class FrameFeatures:
     depth_scale: float
     length: torch.Tensor | None
     acc: torch.Tensor | None = None
+    domains: list[torch.Tensor] | None = None
 
 
 def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
@@ -293,13 +298,16 @@ class Backend:
         the full run."""
         raise NotImplementedError
 
-    def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None) -> torch.Tensor:
+    def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None,
+                  domain: torch.Tensor | None = None, coarse_domain: torch.Tensor | None = None) -> torch.Tensor:
         """Stage 2: the UNet and combine of one scale over a computed box.
 
         Args:
             features: (N, C, h, w) the scale's features over the box (:attr:`FrameFeatures.per_scale`).
             coarse: (N, 3, ceil(h/2), ceil(w/2)) the next coarser result under the box, or None
                 at the coarsest scale.
+            domain, coarse_domain: the scale's surface domain over the box and the coarser
+                scale's under ``coarse`` (:meth:`fovden.model.MultiScaleDenoiser.run_scale`), or None.
 
         Returns:
             (N, 3, h, w) float32 denoised log-illumination.
@@ -307,9 +315,10 @@ class Backend:
         x = self._prep(features)
         if self.autocast is not None:   # float16 UNets; their combine stays PyTorch ops
             with torch.autocast(self.autocast, dtype=torch.float16):
-                out = self.model.run_scale(scale, x, coarse)
+                out = self.model.run_scale(scale, x, coarse, domain=domain, coarse_domain=coarse_domain)
             return out.result.float()
-        return self.model.run_scale(scale, x, coarse, fused=self.fused_combine, unets=self.unets).result
+        return self.model.run_scale(scale, x, coarse, fused=self.fused_combine, unets=self.unets, domain=domain,
+                                    coarse_domain=coarse_domain).result
 
     def finish(self, layers: dict[int, LayerResult], layout: FoveationLayout | None, f: dict[str, torch.Tensor],
                feats: FrameFeatures, state_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
@@ -643,6 +652,8 @@ class FoveatedDenoiser:
         prev = self._history(f)
         feats = backend.features(f, prev, self._state_scale, regions, None if prev is None else self._acc,
                                  self.history_dtype)
+        if "domain" in f and bool(f["domain"].any()):   # a frame of ordinary surfaces only: nothing to mask
+            feats.domains = domain_pyramid(f["domain"], self.model.n_scales)
         timings = {"prepare": self._clock() - t0}
         layers = self._run_layers(backend, feats, regions, (w, h), timings)
         t = self._clock()
@@ -703,6 +714,9 @@ class FoveatedDenoiser:
         for name, t in out.items():
             if t.shape[-2:] != shape:
                 raise FovdenError(f"frame buffer '{name}' is {tuple(t.shape[-2:])}, color is {tuple(shape)}")
+        cfg = self.model.config
+        if cfg.domain_mask and cfg.prediction == "kernel":   # from the frame's own albedo, before the rule below
+            out["domain"] = surface_domain(out["albedo"], out["depth"])
         if self.model.config.unmodulated_blank_albedo:   # both paths read this albedo (features, d)
             out["albedo"] = self._backend(out).unmodulated_albedo(out["albedo"], out["depth"])
         return out
@@ -764,13 +778,16 @@ class FoveatedDenoiser:
                 coarse_full, coarse_box = None, None
                 continue
             t = self._clock()
-            coarse = None
+            coarse = coarse_domain = None
+            domain = None if feats.domains is None else crop(feats.domains[i - 1], computed)
             if i < n:
                 if coarse_full is None:
                     raise RuntimeError(f"layer {i} needs layer {i + 1}, which was not computed")
                 size_c = layer_size(size[0], size[1], i + 1)
                 coarse = crop(coarse_full, sub_box(coarser_box(computed, size_c), coarse_box))
-            res = backend.run_scale(i, feats.per_scale[i], coarse)       # (1, 3, h_c, w_c) over `computed`
+                if feats.domains is not None:
+                    coarse_domain = crop(feats.domains[i], coarser_box(computed, size_c))
+            res = backend.run_scale(i, feats.per_scale[i], coarse, domain, coarse_domain)   # (1, 3, h_c, w_c) over `computed`
             timings[f"layer{i}"] = self._clock() - t
             log_exact = crop(res, sub_box(exact, computed))
             layers[i] = LayerResult(i, log_exact, None, exact, computed, layer_size(size[0], size[1], i), feats.demod)

@@ -1336,17 +1336,20 @@ template <class V> inline V sigmoid_v(V x) { return V::all(1.f) / (V::all(1.f) +
 constexpr int kTile = 64;   // pixels per logit tile: (36, 64) floats, 9 KB, stays in L1
 
 struct CombineSetup {
-  View raw, feat, coarse;
+  View raw, feat, coarse, dom, again;
   bool has_coarse = false;
   bool band = false;   // NetworkConfig.band_gain: logit C - 1 is compositor.b
+  bool has_domain = false;   // NetworkConfig.domain_mask: taps weighted by filtering.domain_similarity
+  bool has_again = false;    // the compositor weight a times a_gain (with the domain, at scales with a coarser one)
+  int ip = 3, hp = 4;        // planes of the illumination / history rings: + the 2 domain planes with it
   int h = 0, w = 0, hc = 0, wc = 0;
   int k = 5, kh = 3, r = 2, rh = 1, K2 = 25, KH2 = 9, n2 = 34, C = 36;
   Taps rows, cols;   // low_pass's bilinear taps (scale 2) of every frame row / column
 };
 
 // Per-thread row buffers. Rings keyed by row index (tag = the row a slot holds): the linear
-// illumination (3 planes, replicate-padded by r), the masked history (hist * valid RGB and valid,
-// padded by rh), the per-row results of pass 1 (f RGB, h RGB, alpha, a, and sigmoid of
+// illumination (3 planes, replicate-padded by r; then the domain's 2 with has_domain), the masked
+// history (hist * valid RGB and valid, padded by rh; then the domain's 2 with has_domain), the per-row results of pass 1 (f RGB, h RGB, alpha, a, and sigmoid of
 // compositor.b with the band gain; kStagePlanes) and the column-upsampled
 // rows of down(f) (3 planes).
 constexpr int kStagePlanes = 9;
@@ -1354,24 +1357,33 @@ constexpr int kStagePlanes = 9;
 struct CombineWork {
   explicit CombineWork(const CombineSetup& S)
       : wp(S.w + 2 * S.r), wq(S.w + 2 * S.rh), ni(2 * S.r + 2), nh(2 * S.rh + 2),
-        illum(static_cast<size_t>(ni) * 3 * wp), hist(static_cast<size_t>(nh) * 4 * wq),
+        illum(static_cast<size_t>(ni) * S.ip * wp), hist(static_cast<size_t>(nh) * S.hp * wq),
         itag(ni, -1), htag(nh, -1), stage(4 * kStagePlanes * static_cast<size_t>(S.w)), up(2 * 3 * static_cast<size_t>(S.w)),
         down(3 * static_cast<size_t>(S.wc) + 8), coarse(3 * static_cast<size_t>(S.w)),
-        L(static_cast<size_t>(S.C) * kTile) {}
+        L(static_cast<size_t>(S.C) * kTile), ag(S.has_again ? static_cast<size_t>(S.w) : 0) {}
   int wp, wq, ni, nh;
   std::vector<float> illum, hist;
   std::vector<int> itag, htag;
-  std::vector<float> stage, up, down, coarse, L;
+  std::vector<float> stage, up, down, coarse, L, ag;
   float* stage_row(const CombineSetup& S, int y) {
     return stage.data() + static_cast<size_t>(y & 3) * kStagePlanes * S.w;
   }
   float* up_row(const CombineSetup& S, int ci) { return up.data() + static_cast<size_t>(ci & 1) * 3 * S.w; }
 };
 
-// max(expm1(illum), 0) of row yy, replicate-padded: 3 planes of wp at the returned pointer.
+// Planes [c0, c0 + nc) of a ring row of width wpad, replicate-padded by r on both sides.
+inline void pad_planes(float* d, int c0, int nc, int64_t wpad, int r, int w) {
+  for (int c = c0; c < c0 + nc; ++c) {
+    float* q = d + c * wpad;
+    for (int x = 0; x < r; ++x) { q[x] = q[r]; q[r + w + x] = q[r + w - 1]; }
+  }
+}
+
+// max(expm1(illum), 0) of row yy, replicate-padded: 3 planes of wp at the returned pointer (then
+// the domain's 2 planes with has_domain).
 const float* illum_row(const CombineSetup& S, CombineWork& W, int yy) {
   const int slot = yy % W.ni;
-  float* d = W.illum.data() + static_cast<size_t>(slot) * 3 * W.wp;
+  float* d = W.illum.data() + static_cast<size_t>(slot) * S.ip * W.wp;
   if (W.itag[slot] == yy) return d;
   W.itag[slot] = yy;
   gather_row(S.feat, yy, 0, S.w, 0, 3, d + S.r, W.wp);
@@ -1379,7 +1391,11 @@ const float* illum_row(const CombineSetup& S, CombineWork& W, int yy) {
     float* q = d + c * W.wp;
     #pragma omp simd
     for (int x = S.r; x < S.r + S.w; ++x) q[x] = vmax(expm1_(q[x]), 0.f);
-    for (int x = 0; x < S.r; ++x) { q[x] = q[S.r]; q[S.r + S.w + x] = q[S.r + S.w - 1]; }
+  }
+  pad_planes(d, 0, 3, W.wp, S.r, S.w);
+  if (S.has_domain) {
+    gather_row(S.dom, yy, 0, S.w, 0, 2, d + 3 * W.wp + S.r, W.wp);
+    pad_planes(d, 3, 2, W.wp, S.r, S.w);
   }
   return d;
 }
@@ -1387,7 +1403,7 @@ const float* illum_row(const CombineSetup& S, CombineWork& W, int yy) {
 // max(expm1(history), 0) * valid (RGB) and valid of row yy, replicate-padded: 4 planes of wq.
 const float* hist_row(const CombineSetup& S, CombineWork& W, int yy) {
   const int slot = yy % W.nh;
-  float* d = W.hist.data() + static_cast<size_t>(slot) * 4 * W.wq;
+  float* d = W.hist.data() + static_cast<size_t>(slot) * S.hp * W.wq;
   if (W.htag[slot] == yy) return d;
   W.htag[slot] = yy;
   gather_row(S.feat, yy, 0, S.w, 6, 4, d + S.rh, W.wq);
@@ -1397,11 +1413,20 @@ const float* hist_row(const CombineSetup& S, CombineWork& W, int yy) {
     #pragma omp simd
     for (int x = S.rh; x < S.rh + S.w; ++x) q[x] = vmax(expm1_(q[x]), 0.f) * v[x];
   }
-  for (int c = 0; c < 4; ++c) {
-    float* q = d + c * W.wq;
-    for (int x = 0; x < S.rh; ++x) { q[x] = q[S.rh]; q[S.rh + S.w + x] = q[S.rh + S.w - 1]; }
+  pad_planes(d, 0, 4, W.wq, S.rh, S.w);
+  if (S.has_domain) {
+    gather_row(S.dom, yy, 0, S.w, 0, 2, d + 4 * W.wq + S.rh, W.wq);
+    pad_planes(d, 4, 2, W.wq, S.rh, S.w);
   }
   return d;
+}
+
+// filtering.domain_similarity of a tap's domain (e, b) to the centre's (ce, cb):
+// 1 - 0.5 (|de| + |db| + |de + db|), the operations in the reference's order.
+template <class V> inline V vabs(V x) { return vmax(x, V::all(0.f) - x); }
+template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
+  const V de = e - ce, db = b - cb;
+  return V::all(1.f) - V::all(0.5f) * ((vabs(de) + vabs(db)) + vabs(de + db));
 }
 
 // Pass 1 of pixel(s) x (tile column i): f = K * illum (filtering.apply_kernel), h = the masked
@@ -1413,39 +1438,78 @@ const float* hist_row(const CombineSetup& S, CombineWork& W, int yy) {
 // order.
 template <class V>
 inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, const float* const* irow, int64_t wp,
-                         const float* const* hrow, int64_t wq, float* out, int64_t ws) {
+                         const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag) {
   V m = V::load(L + i);
   for (int j = 1; j < S.K2; ++j) m = vmax(m, V::load(L + j * kTile + i));
   V s = V::all(0.f), a0 = s, a1 = s, a2 = s;
-  for (int dy = 0; dy < S.k; ++dy) {
-    const float* p = irow[dy] + x;   // padded column x + dx - r + r
-    const float* l = L + dy * S.k * kTile + i;
-    for (int dx = 0; dx < S.k; ++dx) {
-      const V e = exp_neg_v(V::load(l + dx * kTile) - m);
-      s = s + e;
-      a0 = fma_(e, V::load(p + dx), a0);
-      a1 = fma_(e, V::load(p + wp + dx), a1);
-      a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
+  if (!S.has_domain) {
+    for (int dy = 0; dy < S.k; ++dy) {
+      const float* p = irow[dy] + x;   // padded column x + dx - r + r
+      const float* l = L + dy * S.k * kTile + i;
+      for (int dx = 0; dx < S.k; ++dx) {
+        const V e = exp_neg_v(V::load(l + dx * kTile) - m);
+        s = s + e;
+        a0 = fma_(e, V::load(p + dx), a0);
+        a1 = fma_(e, V::load(p + wp + dx), a1);
+        a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
+      }
     }
+    const V inv = V::all(1.f) / s;
+    (a0 * inv).store(out + x);
+    (a1 * inv).store(out + ws + x);
+    (a2 * inv).store(out + 2 * ws + x);
+  } else {   // filtering.apply_domain_kernel: sum(e s x) / max(sum(e s), eps sum(e))
+    const V ce = V::load(irow[S.r] + 3 * wp + S.r + x), cb = V::load(irow[S.r] + 4 * wp + S.r + x);
+    V sd = s;
+    for (int dy = 0; dy < S.k; ++dy) {
+      const float* p = irow[dy] + x;
+      const float* l = L + dy * S.k * kTile + i;
+      for (int dx = 0; dx < S.k; ++dx) {
+        const V e0 = exp_neg_v(V::load(l + dx * kTile) - m);
+        s = s + e0;
+        const V e = e0 * domain_sim(V::load(p + 3 * wp + dx), V::load(p + 4 * wp + dx), ce, cb);
+        sd = sd + e;
+        a0 = fma_(e, V::load(p + dx), a0);
+        a1 = fma_(e, V::load(p + wp + dx), a1);
+        a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
+      }
+    }
+    const V inv = V::all(1.f) / vmax(sd, V::all(1e-12f) * s);
+    (a0 * inv).store(out + x);
+    (a1 * inv).store(out + ws + x);
+    (a2 * inv).store(out + 2 * ws + x);
   }
-  const V inv = V::all(1.f) / s;
-  (a0 * inv).store(out + x);
-  (a1 * inv).store(out + ws + x);
-  (a2 * inv).store(out + 2 * ws + x);
   const float* Lh = L + S.K2 * kTile + i;
   V mh = V::load(Lh);
   for (int j = 1; j < S.KH2; ++j) mh = vmax(mh, V::load(Lh + j * kTile));
   V sh = V::all(0.f), n0 = sh, n1 = sh, n2 = sh, den = sh;
-  for (int dy = 0; dy < S.kh; ++dy) {
-    const float* p = hrow[dy] + x;
-    const float* l = Lh + dy * S.kh * kTile;
-    for (int dx = 0; dx < S.kh; ++dx) {
-      const V e = exp_neg_v(V::load(l + dx * kTile) - mh);
-      sh = sh + e;
-      n0 = fma_(e, V::load(p + dx), n0);
-      n1 = fma_(e, V::load(p + wq + dx), n1);
-      n2 = fma_(e, V::load(p + 2 * wq + dx), n2);
-      den = fma_(e, V::load(p + 3 * wq + dx), den);
+  if (!S.has_domain) {
+    for (int dy = 0; dy < S.kh; ++dy) {
+      const float* p = hrow[dy] + x;
+      const float* l = Lh + dy * S.kh * kTile;
+      for (int dx = 0; dx < S.kh; ++dx) {
+        const V e = exp_neg_v(V::load(l + dx * kTile) - mh);
+        sh = sh + e;
+        n0 = fma_(e, V::load(p + dx), n0);
+        n1 = fma_(e, V::load(p + wq + dx), n1);
+        n2 = fma_(e, V::load(p + 2 * wq + dx), n2);
+        den = fma_(e, V::load(p + 3 * wq + dx), den);
+      }
+    }
+  } else {   // the same with e s: the valid mask counts once (in den and in hist * valid)
+    const V ce = V::load(hrow[S.rh] + 4 * wq + S.rh + x), cb = V::load(hrow[S.rh] + 5 * wq + S.rh + x);
+    for (int dy = 0; dy < S.kh; ++dy) {
+      const float* p = hrow[dy] + x;
+      const float* l = Lh + dy * S.kh * kTile;
+      for (int dx = 0; dx < S.kh; ++dx) {
+        const V e0 = exp_neg_v(V::load(l + dx * kTile) - mh);
+        sh = sh + e0;
+        const V e = e0 * domain_sim(V::load(p + 4 * wq + dx), V::load(p + 5 * wq + dx), ce, cb);
+        n0 = fma_(e, V::load(p + dx), n0);
+        n1 = fma_(e, V::load(p + wq + dx), n1);
+        n2 = fma_(e, V::load(p + 2 * wq + dx), n2);
+        den = fma_(e, V::load(p + 3 * wq + dx), den);
+      }
     }
   }
   const V d = vmax(den, V::all(1e-6f) * sh);
@@ -1454,7 +1518,8 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   (n2 / d).store(out + 5 * ws + x);
   const V valid = V::load(hrow[S.rh] + 3 * wq + S.rh + x);
   (sigmoid_v(V::load(L + (S.n2 + 1) * kTile + i)) * valid).store(out + 6 * ws + x);
-  sigmoid_v(V::load(L + S.n2 * kTile + i)).store(out + 7 * ws + x);
+  if (S.has_again) (sigmoid_v(V::load(L + S.n2 * kTile + i)) * V::load(ag + x)).store(out + 7 * ws + x);
+  else sigmoid_v(V::load(L + S.n2 * kTile + i)).store(out + 7 * ws + x);
   // network.band_gain_of: b = sigmoid(BAND_GAIN_SCALE logit + BAND_GAIN_OFFSET), 4 and 3
   if (S.band) sigmoid_v(fma_(V::load(L + (S.n2 + 2) * kTile + i), V::all(4.f), V::all(3.f))).store(out + 8 * ws + x);
 }
@@ -1468,6 +1533,11 @@ void combine_stage(const CombineSetup& S, CombineWork& W, int y) {
   for (int dy = 0; dy < S.kh; ++dy) hrow[dy] = hist_row(S, W, vmin(S.h - 1, vmax(y + dy - S.rh, 0)));
   float* out = W.stage_row(S, y);
   float* L = W.L.data();
+  const float* ag = nullptr;
+  if (S.has_again) {
+    gather_row(S.again, y, 0, S.w, 0, 1, W.ag.data(), S.w);
+    ag = W.ag.data();
+  }
   for (int x0 = 0; x0 < S.w; x0 += kTile) {
     const int n = vmin(kTile, S.w - x0);
     gather_row(S.raw, y, x0, n, 0, S.C, L, kTile);
@@ -1480,12 +1550,12 @@ void combine_stage(const CombineSetup& S, CombineWork& W, int y) {
 #endif
     int i = 0;
 #if defined(__AVX512F__)
-    for (; i + 16 <= n; i += 16) stage_pixels<Lane16>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w);
+    for (; i + 16 <= n; i += 16) stage_pixels<Lane16>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
 #endif
 #if defined(__AVX2__) && defined(__FMA__)
-    for (; i + 8 <= n; i += 8) stage_pixels<Lane8>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w);
+    for (; i + 8 <= n; i += 8) stage_pixels<Lane8>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
 #endif
-    for (; i < n; ++i) stage_pixels<Lane1>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w);
+    for (; i < n; ++i) stage_pixels<Lane1>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
   }
 }
 
@@ -1570,10 +1640,14 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
 // raw: (1, k^2 + kh^2 + 2 [+ 1], h, w) UNet output (kernel logits, history kernel logits, a, alpha
 // [, b with band_gain]);
 // features: (1, C >= 10, h, w) (channels 0-2 and 6-9 are read); coarse_up: (1, 3, h, w) upsampled coarser result, or None / empty at the
-// coarsest scale. Any strides (NCHW and channels-last are read fastest); float32. Returns the
-// (1, 3, h, w) NCHW log-illumination log1p(result).
+// coarsest scale; domain: (1, 2, h, w) surface domain (features.surface_domain at this scale) of a
+// network with domain_mask, or None: both kernels' taps weighted by filtering.domain_similarity
+// (apply_domain_kernel); a_gain: (1, 1, h, w) factor of the compositor weight a, or None. Any
+// strides (NCHW and channels-last are read fastest); float32. Returns the (1, 3, h, w) NCHW
+// log-illumination log1p(result).
 torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::optional<torch::Tensor> coarse_up,
-                             int64_t k, int64_t kh, bool band_gain) {
+                             int64_t k, int64_t kh, bool band_gain, c10::optional<torch::Tensor> domain,
+                             c10::optional<torch::Tensor> a_gain) {
   TORCH_CHECK(k >= 1 && k % 2 == 1 && k <= 31 && kh >= 1 && kh % 2 == 1 && kh <= 31,
               "kernel sizes must be odd, 1 .. 31; got ", k, " and ", kh);
   TORCH_CHECK(features.dim() == 4, "features must be (1, C >= 10, h, w), got ", features.sizes());
@@ -1587,6 +1661,14 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
   S.raw = make_view(raw, "raw", S.C, h, w, false);
   S.has_coarse = coarse_up.has_value() && coarse_up->defined() && coarse_up->numel() > 0;
   if (S.has_coarse) S.coarse = make_view(*coarse_up, "coarse_up", 3, h, w, false);
+  S.has_domain = domain.has_value() && domain->defined();
+  if (S.has_domain) {
+    S.dom = make_view(*domain, "domain", 2, h, w, false);
+    S.ip = 5; S.hp = 6;
+  }
+  S.has_again = a_gain.has_value() && a_gain->defined();
+  TORCH_CHECK(!S.has_again || S.has_coarse, "kernel_combine: a_gain needs coarse_up (the compositor)");
+  if (S.has_again) S.again = make_view(*a_gain, "a_gain", 1, h, w, false);
   auto out = torch::empty({1, 3, h, w}, features.options().memory_format(at::MemoryFormat::Contiguous));
   if (h == 0 || w == 0) return out;
   TORCH_CHECK(h <= INT32_MAX / 2 && w <= INT32_MAX / 2, "kernel_combine: frame too large for 32-bit rows / columns");
@@ -1729,7 +1811,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("alpha_min") = 0.0, py::arg("moments") = false, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
-        py::arg("k"), py::arg("kh"), py::arg("band_gain") = false,
+        py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
+        py::arg("a_gain") = py::none(),
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
   m.def("unmodulated_albedo", &unmodulated_albedo, "features.unmodulated_albedo (the blank-albedo rule), one pass");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");

@@ -39,6 +39,30 @@ def unmodulated_albedo(albedo: torch.Tensor, depth: torch.Tensor) -> torch.Tenso
     return albedo.masked_fill(blank, 1.0)
 
 
+def surface_domain(albedo: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """The (N, 2, H, W) surface domain of every pixel: ``[escaped, blank]`` as 0 / 1 floats.
+
+    ``escaped``: the ray left the scene (depth 0: sky, environment); ``blank``: a hit whose albedo
+    is blank (< :data:`BLANK_ALBEDO` in every channel: emitters, black BSDFs); neither: an ordinary
+    surface. The three hold different quantities in the buffer a kernel filters (radiance of the
+    environment, radiance not demodulated, illumination = radiance / albedo), and their borders
+    are real discontinuities, so the kernels of a network with ``NetworkConfig.domain_mask`` never
+    mix them (:func:`fovden.model.filtering.apply_domain_kernel`). Read from the frame's **own**
+    albedo, before :func:`unmodulated_albedo` sets blank albedo to 1.
+
+    Args: (N, 3, H, W) albedo, (N, 1, H, W) depth.
+    """
+    escaped = depth <= 0
+    blank = (albedo.amax(dim=1, keepdim=True) < BLANK_ALBEDO) & ~escaped
+    return torch.cat((escaped, blank), dim=1).to(albedo.dtype)
+
+
+def domain_pyramid(domain: torch.Tensor, n_scales: int) -> list[torch.Tensor]:
+    """``[scale1, ..., scaleN]`` of a :func:`surface_domain`: 2x2 means, so scale i holds each
+    class's fraction of the 2^(i-1) x 2^(i-1) pixels under it (as the features are averaged)."""
+    return build_pyramid(domain, n_scales)
+
+
 def demodulation_factor(albedo: torch.Tensor, depth: torch.Tensor, eps: float = DEMOD_EPS) -> torch.Tensor:
     """Per-pixel demodulation factor d = albedo + eps, with albedo := 1 where the ray escaped.
 

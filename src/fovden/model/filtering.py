@@ -17,6 +17,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+#: :func:`apply_domain_kernel`'s floor of the renormalising sum (only an underflowed sum reaches it).
+DOMAIN_KERNEL_EPS = 1e-12
+#: :func:`apply_masked_kernel`'s floor of the valid weight mass (below it the filtered history is 0).
+MASKED_KERNEL_EPS = 1e-6
+
 
 def _taps(x: torch.Tensor, k: int):
     """Yield ``(index, shifted x)`` for the k*k offsets of a window, row-major, replicate-padded."""
@@ -52,7 +57,7 @@ def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def apply_masked_kernel(x: torch.Tensor, logits: torch.Tensor, mask: torch.Tensor, k: int,
-                        eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+                        eps: float = MASKED_KERNEL_EPS) -> tuple[torch.Tensor, torch.Tensor]:
     """A per-pixel convex filter over the taps where ``mask`` is positive (e.g. valid history).
 
     Weights are ``softmax(logits)_j * mask(p + offset_j)``, renormalised; taps outside the mask
@@ -77,6 +82,59 @@ def apply_masked_kernel(x: torch.Tensor, logits: torch.Tensor, mask: torch.Tenso
         num.addcmul_(wj, tap[:, :c])
         den.addcmul_(wj, tap[:, c:])
     return num / den.clamp_min(eps), den
+
+
+def domain_similarity(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """How much two pixels' surface classes agree: 1 - the total-variation distance of their mixes.
+
+    A pixel's *surface domain* (:func:`fovden.model.features.surface_domain`) is the fraction of
+    it that is escaped rays (sky, environment), hits with a blank albedo (emitters, black BSDFs:
+    filtered as radiance, not demodulated) and ordinary surfaces (filtered as illumination):
+    channels ``[escaped, blank]``, the third class ``1 - escaped - blank`` implied. At scale 1
+    every pixel is one class and the similarity is 1 or 0; at coarser scales (2x2 means) it is
+    ``sum_c min(p_c, q_c)``, the mass the two mixes share.
+
+    Args: p, q: (N, 2, h, w) domains (broadcastable). Returns (N, 1, h, w) in [0, 1].
+    """
+    de, db = p[:, 0:1] - q[:, 0:1], p[:, 1:2] - q[:, 1:2]
+    return 1.0 - 0.5 * (de.abs() + db.abs() + (de + db).abs())
+
+
+def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Tensor, k: int,
+                        mask: torch.Tensor | None = None, eps: float = DOMAIN_KERNEL_EPS) -> torch.Tensor:
+    """A per-pixel convex filter whose taps stay within the centre pixel's surface domain.
+
+    Weights are ``softmax(logits)_j * s_j [* mask(p + offset_j)]``, renormalised (with a mask
+    and ``s = 1`` everywhere, :func:`apply_masked_kernel`'s result), with ``s_j =``
+    :func:`domain_similarity` ``(domain(p + offset_j), domain(p))``: a pixel of the sky, of an
+    emitter or of a black BSDF (radiance) is never averaged with a lit surface's
+    *illumination* (radiance / albedo) or with each other, which a kernel over one buffer
+    otherwise does, as SVGF's a-trous filter stops at the sky (issue 12: on the selection set's
+    dining room, 91 % of the kernel network's relMSE came from the 1.2 % of pixels on the black
+    slats of a window blind, lit by the sky behind them). The centre tap always has ``s = 1``;
+    ``eps`` only keeps a sum that underflowed (every same-domain weight ~0) finite.
+
+    Args:
+        x: (N, C, h, w) values; logits: (N, k*k, h, w); domain: (N, 2, h, w) at the same scale
+            and crop; mask: (N, 1, h, w) in [0, 1] (valid history) or None.
+
+    Returns:
+        (N, C, h, w); every output lies between the smallest and largest same-domain input.
+    """
+    if logits.shape[1] != k * k:
+        raise ValueError(f"kernel logits have {logits.shape[1]} channels, expected {k * k}")
+    wts = torch.softmax(logits, dim=1)
+    c, nd = x.shape[1], domain.shape[1]
+    parts = (x, domain) if mask is None else (x, domain, mask)   # the mask weighs a tap once, as in
+    num = torch.zeros_like(x)                                      # apply_masked_kernel
+    den = torch.zeros_like(domain[:, 0:1])
+    for j, tap in _taps(torch.cat(parts, dim=1), k):
+        wj = wts[:, j:j + 1] * domain_similarity(tap[:, c:c + nd], domain)
+        if mask is not None:
+            wj = wj * tap[:, c + nd:c + nd + 1]
+        num.addcmul_(wj, tap[:, :c])
+        den.add_(wj)
+    return num / den.clamp_min(eps)
 
 
 def _window_reduce(x: torch.Tensor, k: int, op) -> torch.Tensor:

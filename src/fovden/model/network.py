@@ -48,9 +48,10 @@ import torch.nn.functional as F
 
 from .. import kernels
 from ..errors import CheckpointError
-from ..pyramid import low_pass, upsample2x
+from ..pyramid import downsample2x, low_pass, upsample2x
 from . import channels as ch
-from .filtering import apply_kernel, apply_masked_kernel, renormalise_energy
+from .filtering import (MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel, domain_similarity,
+                        renormalise_energy)
 from .unet import UNet
 
 #: Format of checkpoint files; bump when the layout of the network changes incompatibly.
@@ -107,6 +108,10 @@ class NetworkConfig:
     energy_ratio_max: float = 2.0          # bound of that correction, [1 / max, max] at each scale
     energy_window_coarsest: int = 0        # the coarsest scale's window (its target is the noisy input);
                                            # 0: energy_window
+    domain_mask: bool = True               # kernel prediction: kernel taps, history taps and the compositor's
+                                           # coarse term stay within the pixel's surface domain (sky / blank
+                                           # albedo / surface; filtering.apply_domain_kernel); False: the
+                                           # weights before it (checkpoints without the field)
     band_gain: bool = False                # kernel prediction: each scale with a coarser one also predicts
                                            # the gain b of its filtered result's detail band (compositor.b;
                                            # _combine_kernel); False: the weights before it
@@ -179,6 +184,7 @@ class NetworkConfig:
         kwargs.setdefault("prediction", "direct")          # written before kernel prediction
         kwargs.setdefault("unmodulated_blank_albedo", False)   # written before the field existed
         kwargs.setdefault("history_length", False)         # written before the history length feature
+        kwargs.setdefault("domain_mask", False)            # written before the surface-domain mask
         return cls(**kwargs)
 
 
@@ -256,7 +262,8 @@ class MultiScaleDenoiser(nn.Module):
         return int(math.ceil(r / self.alignment) * self.alignment)
 
     def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None,
-                  fused: bool = False, unets=None) -> ScaleOutput:
+                  fused: bool = False, unets=None, domain: torch.Tensor | None = None,
+                  coarse_domain: torch.Tensor | None = None) -> ScaleOutput:
         """Denoise one scale on the whole layer or on a crop of it.
 
         Args:
@@ -273,6 +280,12 @@ class MultiScaleDenoiser(nn.Module):
                 of the :class:`ScaleOutput` are None. Training never sets it.
             unets: inference only: what runs the UNet, ``unets(scale, x) -> raw`` on the padded
                 input (:mod:`fovden.runtimes`, e.g. ONNX Runtime); None: ``self.unets[scale - 1]``.
+            domain: (N, 2, h, w) the surface domain of this scale over the same region
+                (:func:`fovden.model.features.surface_domain` averaged to the scale), read with
+                ``config.domain_mask``; None: one domain everywhere (nothing is masked).
+            coarse_domain: (N, 2, ceil(h/2), ceil(w/2)) the next coarser scale's domain under
+                ``coarse`` (the same crop), for the compositor's gain; None with ``domain``: the
+                2x2 means of ``domain`` (exact where the region starts on even pixels).
 
         Returns:
             :class:`ScaleOutput` at (h, w). Sizes that are not multiples of the UNet's
@@ -294,14 +307,15 @@ class MultiScaleDenoiser(nn.Module):
         raw = self.unets[scale - 1](x) if unets is None else unets(scale, x)
         raw = raw[..., :h, :w]                                    # (N, C_out, h, w)
         if self.config.prediction == "kernel":
+            domain, a_gain = self._domain_terms(domain, coarse_domain, has_coarse, (h, w))
             module = self._fused_combine(raw, features, coarse_up) if fused else None
             if module is not None:
                 c = self.config
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
-                                               c.band_gain)
+                                               c.band_gain, domain, a_gain)
                 out = ScaleOutput(result, None, None, None, None)
             else:
-                out = self._combine_kernel(raw, features, coarse_up)
+                out = self._combine_kernel(raw, features, coarse_up, domain, a_gain)
         else:
             out = self._combine_direct(raw, features, coarse_up)
         return self._renormalise(out, features, coarse, (h, w))
@@ -336,6 +350,26 @@ class MultiScaleDenoiser(nn.Module):
         result = torch.log1p(renormalise_energy(x, t, k, self.config.energy_ratio_max, like))
         return ScaleOutput(result, out.intermediate, out.composited, out.a, out.alpha)
 
+    def _domain_terms(self, domain: torch.Tensor | None, coarse_domain: torch.Tensor | None, has_coarse: bool,
+                      size: tuple[int, int]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(domain, a_gain)`` for :meth:`_combine_kernel`: the scale's (N, 2, h, w) surface domain
+        (contiguous float32) and the (N, 1, h, w) compositor gain ``s(up(domain_{i+1}), domain_i)``
+        (:func:`~fovden.model.filtering.domain_similarity`), or ``(None, None)`` where the network has
+        no ``domain_mask`` or no domain was given. The gain keeps the upsampled coarser result,
+        which averages 2^i x 2^i pixels of every class, out of a pixel whose class it barely holds
+        (a slat of a blind one pixel wide, against the sky)."""
+        if not self.config.domain_mask or domain is None:
+            return None, None
+        domain = domain.float().contiguous()
+        if domain.shape[-2:] != size or domain.shape[1] != 2:
+            raise ValueError(f"domain is {tuple(domain.shape)}, expected (N, 2, {size[0]}, {size[1]})")
+        if not has_coarse:
+            return domain, None
+        if coarse_domain is None:
+            coarse_domain = downsample2x(domain)
+        a_gain = domain_similarity(upsample2x(coarse_domain.float(), size=size), domain).contiguous()
+        return domain, a_gain
+
     @staticmethod
     def _fused_combine(*tensors: torch.Tensor | None):
         """The fused kernels' module if ``kernel_combine`` applies to these tensors, else None."""
@@ -362,15 +396,25 @@ class MultiScaleDenoiser(nn.Module):
         result = composited + alpha * (history - composited)      # Hasselgren et al. 2020
         return ScaleOutput(result, f, composited, a, alpha)
 
-    def _combine_kernel(self, raw: torch.Tensor, features: torch.Tensor, coarse_up: torch.Tensor | None
-                        ) -> ScaleOutput:
-        """Kernel prediction: convex kernels and blends in the linear domain (module docstring)."""
+    def _combine_kernel(self, raw: torch.Tensor, features: torch.Tensor, coarse_up: torch.Tensor | None,
+                        domain: torch.Tensor | None = None, a_gain: torch.Tensor | None = None) -> ScaleOutput:
+        """Kernel prediction: convex kernels and blends in the linear domain (module docstring).
+
+        ``domain`` (N, 2, h, w) and ``a_gain`` (N, 1, h, w, or None at the coarsest scale), from
+        :meth:`_domain_terms`: both kernels' taps are weighted by their domain similarity to the
+        centre pixel (:func:`~fovden.model.filtering.apply_domain_kernel`) and the compositor
+        weight ``a`` by ``a_gain``; None: the plain kernels (one domain everywhere)."""
         k, kh = self.config.kernel_size, self.config.history_kernel_size
         n1, n2 = k * k, k * k + kh * kh
         illum = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)          # (N, 3, h, w) linear
-        f_lin = apply_kernel(illum, raw[:, :n1], k)                         # Bako et al. 2017
+        if domain is None:
+            f_lin = apply_kernel(illum, raw[:, :n1], k)                     # Bako et al. 2017
+        else:
+            f_lin = apply_domain_kernel(illum, raw[:, :n1], domain, k)
         if coarse_up is not None:
             a = torch.sigmoid(raw[:, n2:n2 + 1])
+            if a_gain is not None:
+                a = a * a_gain
             coarse_lin = torch.expm1(coarse_up).clamp_min(0.0)
             lp = low_pass(f_lin)
             c_lin = f_lin - a * lp + a * coarse_lin                         # Vogels et al. 2018
@@ -382,12 +426,16 @@ class MultiScaleDenoiser(nn.Module):
             c_lin = f_lin
         valid = features[:, ch.VALID]
         hist_lin = torch.expm1(features[:, ch.HISTORY]).clamp_min(0.0)
-        h_lin, _ = apply_masked_kernel(hist_lin, raw[:, n1:n2], valid, kh)  # Hasselgren et al. 2020
+        if domain is None:
+            h_lin, _ = apply_masked_kernel(hist_lin, raw[:, n1:n2], valid, kh)  # Hasselgren et al. 2020
+        else:
+            h_lin = apply_domain_kernel(hist_lin, raw[:, n1:n2], domain, kh, mask=valid, eps=MASKED_KERNEL_EPS)
         alpha = torch.sigmoid(raw[:, n2 + 1:n2 + 2]) * valid
         result_lin = c_lin + alpha * (h_lin - c_lin)
         return ScaleOutput(torch.log1p(result_lin), torch.log1p(f_lin), torch.log1p(c_lin), a, alpha)
 
-    def forward(self, pyramid: list[torch.Tensor], detach_coarse: bool = False) -> list[ScaleOutput]:
+    def forward(self, pyramid: list[torch.Tensor], detach_coarse: bool = False,
+                domains: list[torch.Tensor] | None = None) -> list[ScaleOutput]:
         """Run every scale at its full size (training, ``--full``).
 
         Args:
@@ -396,6 +444,9 @@ class MultiScaleDenoiser(nn.Module):
             detach_coarse: feed each finer scale its coarser result cut from the autograd
                 graph, so a scale's UNet learns only from its own output's loss (training:
                 ``fovden train --detach-coarse``). The values are the same either way.
+            domains: ``[scale1, ..., scaleN]`` (N, 2, h_i, w_i) surface domains
+                (:func:`fovden.model.features.domain_pyramid`), read with ``config.domain_mask``;
+                None: one domain everywhere.
 
         Returns:
             ``[out_scale1, ..., out_scaleN]`` (index 0 = finest).
@@ -403,7 +454,9 @@ class MultiScaleDenoiser(nn.Module):
         outs: list[ScaleOutput | None] = [None] * self.n_scales
         coarse = None
         for scale in range(self.n_scales, 0, -1):
-            out = self.run_scale(scale, pyramid[scale - 1], coarse)
+            dom = None if domains is None else domains[scale - 1]
+            cdom = None if domains is None or scale == self.n_scales else domains[scale]
+            out = self.run_scale(scale, pyramid[scale - 1], coarse, domain=dom, coarse_domain=cdom)
             outs[scale - 1] = out
             coarse = out.result.detach() if detach_coarse else out.result
         return outs  # type: ignore[return-value]

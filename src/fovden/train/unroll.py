@@ -33,7 +33,7 @@ from typing import Mapping, Sequence
 import torch
 
 from ..model.channels import HISTORY_LENGTH_MAX
-from ..model.features import (accumulate_input, feature_pyramid, frame_depth_scale, linear_features, relative_std,
+from ..model.features import (accumulate_input, domain_pyramid, feature_pyramid, surface_domain, frame_depth_scale, linear_features, relative_std,
                               to_radiance, unmodulated_albedo)
 from ..model.network import ScaleOutput
 from ..pyramid import downsample_to_layer
@@ -203,7 +203,10 @@ def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None, d
         relstd = relative_std(acc) if config.input_std else None
     pyramid, d = scale_features(model, frame, history, valid, length, color=None if acc is None else acc[:, 0:3],
                                 relstd=relstd)
-    outs = model(pyramid, detach_coarse=detach_coarse)           # coarse-to-fine, [layer1..layerN]
+    domains = None
+    if config.domain_mask and config.prediction == "kernel":   # the kernels stay within a surface domain
+        domains = domain_pyramid(surface_domain(frame.albedo, frame.depth), config.n_scales)
+    outs = model(pyramid, detach_coarse=detach_coarse, domains=domains)   # coarse-to-fine, [layer1..layerN]
     radiance = to_radiance(outs[0].result.float(), d)               # re-modulate by the albedo
     return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d, length, acc)
 
