@@ -104,3 +104,23 @@ def test_cli_times_svgf_without_oidn(tmp_path):
     data = json.loads(out.read_text())
     assert set(data["modes"]) == {"full", "foveated-centre", "foveated-corner", "svgf"}
     assert data["modes"]["svgf"]["frames"] == 2 and data["modes"]["svgf"]["median_ms"] > 0
+
+
+def test_sky_rows_are_escaped_rays_and_the_fraction_is_checked():
+    """--sky: the top rows of every benchmark frame are misses (depth, albedo, normal 0), so a
+    network with the surface-domain mask runs it (a frame of surfaces only skips it)."""
+    import torch
+
+    from fovden.bench import SKY_RADIANCE, BenchConfig, bench_frame
+    from fovden.errors import FovdenError
+    from fovden.model.features import surface_domain
+
+    cfg = BenchConfig(width=64, height=40, sky=0.25)
+    f = bench_frame(cfg, 0, torch.device("cpu"))
+    d = surface_domain(f["albedo"], f["depth"])
+    assert bool(d[0, 0, :10].all()) and not bool(d[0, 0, 10:].any())
+    assert torch.all(f["color"][..., :10, :] == SKY_RADIANCE)
+    plain = bench_frame(BenchConfig(width=64, height=40), 0, torch.device("cpu"))
+    assert not bool(surface_domain(plain["albedo"], plain["depth"]).any())
+    with pytest.raises(FovdenError, match="--sky"):
+        BenchConfig(sky=1.5)

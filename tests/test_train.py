@@ -810,3 +810,32 @@ def test_input_std_warm_start_from_weights_without_it_and_guards(tmp_path):
                       input_std=False, network=NetworkConfig()), progress=False)
     with pytest.raises(FovdenError, match="accumulate"):
         train(_config(tmp_path, out=str(tmp_path / "d"), steps=1, input_std=True), progress=False)
+
+
+def test_domain_mask_over_init_weights_without_it_keeps_them_and_guards_resume(tmp_path):
+    """--init W --domain-mask: W's weights unchanged (the mask has none), the option on in the run's
+    checkpoint, and training's unroll then reads the frame's surface domain; resuming with the other
+    setting is an error."""
+    from fovden.model import load_checkpoint
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    old_net = dataclasses.replace(TINY, domain_mask=False)
+    first = train(_config(tmp_path, steps=1, network=old_net), progress=False)
+    assert not first.model.config.domain_mask
+    ckpt = str(tmp_path / "run" / "checkpoint.pt")
+    _warm_start_one_step(tmp_path, ckpt, "--domain-mask")
+    warm, _ = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert warm.config.domain_mask
+    start = load_checkpoint(ckpt)[0].state_dict()
+    for k, v in warm.state_dict().items():
+        assert torch.allclose(v, start[k], atol=1e-6), k
+    frames = _frames(tmp_path, n=2)
+    for f in frames:                          # sky in one corner: a second surface domain
+        f.depth[..., :10, :10] = 0.0
+        f.albedo[..., :10, :10] = 0.0
+    with torch.no_grad():
+        a, b = unroll(first.model.eval(), frames), unroll(warm.eval(), frames)
+    assert not torch.allclose(a[-1].radiance, b[-1].radiance, atol=1e-4)   # the mask is applied
+    with pytest.raises(FovdenError, match="cannot resume"):
+        train(_config(tmp_path, out=str(tmp_path / "b"), steps=2, domain_mask=False, network=TINY),
+              resume=True, progress=False)

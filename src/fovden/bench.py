@@ -74,6 +74,9 @@ class BenchConfig:
         moving_gaze: also time a foveated mode whose gaze follows the ``moving`` path of
             ``fovden eval`` (:func:`fovden.evaluate.moving_gaze_path`, 30 fps), so the crop
             shapes change every frame (what re-planning costs each runtime).
+        sky: fraction of every frame's rows, from the top, made escaped rays (:func:`bench_frame`),
+            so that the surface-domain mask (``NetworkConfig.domain_mask``) is timed: the synthetic
+            scene has no sky, and a frame of ordinary surfaces only skips the mask.
     """
 
     width: int = 1920
@@ -92,6 +95,7 @@ class BenchConfig:
     display: Display = field(default_factory=Display)
     runtimes: tuple[str, ...] = ("torch",)
     moving_gaze: bool = False
+    sky: float = 0.0
 
     def __post_init__(self) -> None:
         from .runtimes import RUNTIMES
@@ -107,6 +111,25 @@ class BenchConfig:
             raise FovdenError(f"bench needs --frames >= 1 and --warmup >= 0 (got {self.frames}, {self.warmup})")
         if self.threads is not None and self.threads < 1:
             raise FovdenError(f"--threads must be >= 1 (got {self.threads})")
+        if not 0.0 <= self.sky <= 1.0:
+            raise FovdenError(f"--sky must be a fraction of the rows in [0, 1] (got {self.sky})")
+
+
+#: Radiance of :func:`bench_frame`'s sky (a bright overcast sky against the scene's ~1).
+SKY_RADIANCE = 4.0
+
+
+def bench_frame(cfg: BenchConfig, t: int, device: torch.device) -> dict[str, torch.Tensor]:
+    """Frame ``t`` of the benchmark's synthetic sequence (:func:`fovden.synthetic.synthetic_frame`,
+    scene "pan"), with the top ``cfg.sky`` of its rows escaped rays: depth, albedo and normal 0,
+    colour :data:`SKY_RADIANCE` (as the sequence format writes a miss)."""
+    frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, scene="pan", device=device)
+    rows = int(round(cfg.sky * cfg.height))
+    if rows:
+        for name in ("depth", "albedo", "normal"):
+            frame[name][..., :rows, :] = 0.0
+        frame["color"][..., :rows, :] = SKY_RADIANCE
+    return frame
 
 
 @dataclass
@@ -221,7 +244,7 @@ def _time_mode(step: Callable[[dict[str, torch.Tensor]], Any], cfg: BenchConfig,
     """
     times = []
     for t in range(cfg.warmup + cfg.frames):
-        frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, scene="pan", device=device)
+        frame = bench_frame(cfg, t, device)
         _sync(device)
         t0 = time.perf_counter()
         out = step(frame)
@@ -244,7 +267,7 @@ def _time_interleaved(steps: dict[str, Callable[[dict[str, torch.Tensor]], Any]]
     names = list(steps)
     times: dict[str, list[float]] = {n: [] for n in names}
     for t in range(cfg.warmup + cfg.frames):
-        frame = synthetic_frame(cfg.width, cfg.height, t, cfg.seed, scene="pan", device=device)
+        frame = bench_frame(cfg, t, device)
         k = t % len(names)
         for name in names[k:] + names[:k]:
             _sync(device)

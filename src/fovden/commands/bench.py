@@ -25,6 +25,10 @@ def add_arguments(p) -> None:
                    "fused CPU kernels (fovden.kernels) for warp, features, pyramid and compositing")
     p.add_argument("--moving-gaze", action="store_true", help="also time a foveated mode whose gaze follows "
                    "fovden eval's moving path, so the crop shapes change every frame")
+    p.add_argument("--sky", type=float, default=0.0, metavar="FRACTION",
+                   help="make the top FRACTION of every frame's rows escaped rays (sky), so that the "
+                        "surface-domain mask of the kernels is timed: the synthetic scene has none, and a "
+                        "frame without sky or blank-albedo pixels skips it (default: 0)")
     common.add_backend(p, several=True)
     common.add_halo(p)
     common.add_history(p)
@@ -42,7 +46,7 @@ def run(args) -> int:
                       svgf=not args.no_svgf,
                       fused=not args.no_fused, halo=args.halo,
                       half_history=not args.fp32_history, display=display,
-                      runtimes=args.backend, moving_gaze=args.moving_gaze)
+                      runtimes=args.backend, moving_gaze=args.moving_gaze, sky=args.sky)
     quiet = args.json == "-"
     layout = common.log_display(display, args.display, [(cfg.width, cfg.height)], N_LAYERS,
                                 log=(lambda *a: None) if quiet else print)

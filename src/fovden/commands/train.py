@@ -122,6 +122,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "deviation of the samples the accumulated input averages (SVGF's moments; "
                              "docs/method.md); with --init weights without it, the input is added with zero "
                              "weights (training starts from what they computed)")
+    parser.add_argument("--domain-mask", action=argparse.BooleanOptionalAction, default=None,
+                        help="kernel prediction: the kernels, the history kernel and the compositor's coarse term "
+                             "stay within each pixel's surface domain (sky / blank albedo / surface; "
+                             "docs/method.md); on for new networks; with --init it overrides the weights' "
+                             "setting (no new weights)")
     parser.add_argument("--band-gain", action=argparse.BooleanOptionalAction, default=None,
                         help="kernel prediction: every scale with a coarser one also predicts the gain b in "
                              "[0, 1] of its filtered result's detail band (compositor.b), so a flat, noisy "
@@ -201,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,
         blank_albedo=args.unmodulated_blank_albedo, accumulate_input=args.accumulate_input,
         energy_window=args.energy_window, energy_window_coarsest=args.energy_window_coarsest,
-        band_gain=args.band_gain, input_std=args.input_std, thin_input=args.thin_input, thin_keep_min=args.thin_keep_min,
+        band_gain=args.band_gain, domain_mask=args.domain_mask, input_std=args.input_std, thin_input=args.thin_input, thin_keep_min=args.thin_keep_min,
         augment_exposure=args.augment_exposure, augment_colour=args.augment_colour, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,

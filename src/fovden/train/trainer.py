@@ -103,6 +103,8 @@ class TrainConfig:
     energy_window_coarsest: int | None = None   # NetworkConfig.energy_window_coarsest, likewise
     input_std: bool | None = None      # NetworkConfig.input_std; True over --init weights without it adds
                                        # the accum.relstd input with zero weights (network.with_input_std)
+    domain_mask: bool | None = None    # NetworkConfig.domain_mask (no weights: it only masks the kernels);
+                                       # None: the --init / resumed weights' setting (new networks: on)
     band_gain: bool | None = None      # NetworkConfig.band_gain; True over --init weights without it adds
                                        # the output with zero weights (network.with_band_gain: b = 0.953
                                        # to start from); None = the network's own
@@ -593,6 +595,11 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
             plain.load_state_dict(init_weights)
             init_weights = with_input_std(plain).state_dict()   # zero new weights: the same outputs
         config.network = dataclasses.replace(config.network, input_std=config.input_std, feature_channels=None)
+    if config.domain_mask is not None and config.domain_mask != config.network.domain_mask:
+        if resuming:
+            raise CheckpointError(f"{ckpt}: was trained {'without' if config.domain_mask else 'with'} "
+                                  "--domain-mask; it cannot resume with the other setting")
+        config.network = dataclasses.replace(config.network, domain_mask=config.domain_mask)
     if config.band_gain is not None and config.band_gain != config.network.band_gain:
         if resuming:
             raise CheckpointError(f"{ckpt}: was trained {'without' if config.band_gain else 'with'} "

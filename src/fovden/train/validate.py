@@ -238,6 +238,8 @@ def run_summary(run_dir: str | Path | None, payload_meta: dict[str, Any]) -> str
             acc += ", reading accum.relstd (the accumulated input's relative standard deviation)"
         if net.get("band_gain"):
             acc += ", the detail band gain b (compositor.b) at scales 1..N-1"
+        if net.get("domain_mask"):
+            acc += ", kernels masked to each pixel's surface domain (sky / blank albedo / surface)"
         lines.append(f"- network: widths {net.get('widths')}, {net.get('convs_per_level')} convs/level, "
                      f"{net.get('n_scales')} scales, {demod} demodulation, {length} the history length "
                      f"feature{acc}; loss {cfg.get('loss')}")
