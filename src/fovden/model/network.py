@@ -29,7 +29,10 @@ illumination and of a kh x kh kernel over its warped history, and everything is 
 
 so every value a scale outputs is a convex combination of its noisy input, history and the
 coarser result, except where the compositor's ``- a * up(down(F))`` term subtracts (the
-measured bounds of ``fovden eval`` are what counts). ``result`` stays in the log domain, which
+measured bounds of ``fovden eval`` are what counts). With ``NetworkConfig.domain_mask`` both
+kernels only weigh taps of the centre pixel's surface domain (sky / blank albedo / surface,
+``filtering.apply_domain_kernel``) and ``a`` is scaled by the share of the pixel's domain in the
+coarser scale (:meth:`MultiScaleDenoiser._domain_terms`; docs/method.md). ``result`` stays in the log domain, which
 is what the finer scale's UNet and the foveated compositor read.
 """
 
