@@ -652,8 +652,11 @@ class FoveatedDenoiser:
         prev = self._history(f)
         feats = backend.features(f, prev, self._state_scale, regions, None if prev is None else self._acc,
                                  self.history_dtype)
-        if "domain" in f and bool(f["domain"].any()):   # a frame of ordinary surfaces only: nothing to mask
-            feats.domains = domain_pyramid(f["domain"], self.model.n_scales)
+        if "domain" in f:
+            domains = domain_pyramid(f["domain"], self.model.n_scales)
+            # a frame of ordinary surfaces only has nothing to mask (its 2x2 means are > 0 at the
+            # coarsest scale wherever any pixel under them is not; checked there, 1/64 of the pixels)
+            feats.domains = domains if bool(domains[-1].any()) else None
         timings = {"prepare": self._clock() - t0}
         layers = self._run_layers(backend, feats, regions, (w, h), timings)
         t = self._clock()

@@ -1436,80 +1436,52 @@ template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
 // rounding difference, as are the sums' FMAs), and the history's sum(w_j valid_j) >= 1e-6 clamp
 // becomes sum(e_j valid_j) >= 1e-6 sum(e_j), the same test. Taps in the reference's row-major
 // order.
-template <class V>
+template <class V, bool D>
 inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, const float* const* irow, int64_t wp,
                          const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag) {
   V m = V::load(L + i);
   for (int j = 1; j < S.K2; ++j) m = vmax(m, V::load(L + j * kTile + i));
-  V s = V::all(0.f), a0 = s, a1 = s, a2 = s;
-  if (!S.has_domain) {
-    for (int dy = 0; dy < S.k; ++dy) {
-      const float* p = irow[dy] + x;   // padded column x + dx - r + r
-      const float* l = L + dy * S.k * kTile + i;
-      for (int dx = 0; dx < S.k; ++dx) {
-        const V e = exp_neg_v(V::load(l + dx * kTile) - m);
-        s = s + e;
-        a0 = fma_(e, V::load(p + dx), a0);
-        a1 = fma_(e, V::load(p + wp + dx), a1);
-        a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
-      }
-    }
-    const V inv = V::all(1.f) / s;
-    (a0 * inv).store(out + x);
-    (a1 * inv).store(out + ws + x);
-    (a2 * inv).store(out + 2 * ws + x);
-  } else {   // filtering.apply_domain_kernel: sum(e s x) / max(sum(e s), eps sum(e))
-    const V ce = V::load(irow[S.r] + 3 * wp + S.r + x), cb = V::load(irow[S.r] + 4 * wp + S.r + x);
-    V sd = s;
-    for (int dy = 0; dy < S.k; ++dy) {
-      const float* p = irow[dy] + x;
-      const float* l = L + dy * S.k * kTile + i;
-      for (int dx = 0; dx < S.k; ++dx) {
-        const V e0 = exp_neg_v(V::load(l + dx * kTile) - m);
-        s = s + e0;
-        const V e = e0 * domain_sim(V::load(p + 3 * wp + dx), V::load(p + 4 * wp + dx), ce, cb);
-        sd = sd + e;
-        a0 = fma_(e, V::load(p + dx), a0);
-        a1 = fma_(e, V::load(p + wp + dx), a1);
-        a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
-      }
-    }
-    const V inv = V::all(1.f) / vmax(sd, V::all(1e-12f) * s);
-    (a0 * inv).store(out + x);
-    (a1 * inv).store(out + ws + x);
-    (a2 * inv).store(out + 2 * ws + x);
+  V s = V::all(0.f), sd = s, a0 = s, a1 = s, a2 = s, ce = s, cb = s;
+  if constexpr (D) {   // the centre pixel's domain (filtering.apply_domain_kernel)
+    ce = V::load(irow[S.r] + 3 * wp + S.r + x);
+    cb = V::load(irow[S.r] + 4 * wp + S.r + x);
   }
+  for (int dy = 0; dy < S.k; ++dy) {
+    const float* p = irow[dy] + x;   // padded column x + dx - r + r
+    const float* l = L + dy * S.k * kTile + i;
+    for (int dx = 0; dx < S.k; ++dx) {
+      V e = exp_neg_v(V::load(l + dx * kTile) - m);
+      s = s + e;
+      if constexpr (D) {
+        e = e * domain_sim(V::load(p + 3 * wp + dx), V::load(p + 4 * wp + dx), ce, cb);
+        sd = sd + e;
+      }
+      a0 = fma_(e, V::load(p + dx), a0);
+      a1 = fma_(e, V::load(p + wp + dx), a1);
+      a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
+    }
+  }
+  // with the domain: sum(e s x) / max(sum(e s), 1e-12 sum(e)), apply_domain_kernel's clamp
+  const V inv = D ? V::all(1.f) / vmax(sd, V::all(1e-12f) * s) : V::all(1.f) / s;
+  (a0 * inv).store(out + x);
+  (a1 * inv).store(out + ws + x);
+  (a2 * inv).store(out + 2 * ws + x);
   const float* Lh = L + S.K2 * kTile + i;
   V mh = V::load(Lh);
   for (int j = 1; j < S.KH2; ++j) mh = vmax(mh, V::load(Lh + j * kTile));
   V sh = V::all(0.f), n0 = sh, n1 = sh, n2 = sh, den = sh;
-  if (!S.has_domain) {
-    for (int dy = 0; dy < S.kh; ++dy) {
-      const float* p = hrow[dy] + x;
-      const float* l = Lh + dy * S.kh * kTile;
-      for (int dx = 0; dx < S.kh; ++dx) {
-        const V e = exp_neg_v(V::load(l + dx * kTile) - mh);
-        sh = sh + e;
-        n0 = fma_(e, V::load(p + dx), n0);
-        n1 = fma_(e, V::load(p + wq + dx), n1);
-        n2 = fma_(e, V::load(p + 2 * wq + dx), n2);
-        den = fma_(e, V::load(p + 3 * wq + dx), den);
-      }
-    }
-  } else {   // the same with e s: the valid mask counts once (in den and in hist * valid)
-    const V ce = V::load(hrow[S.rh] + 4 * wq + S.rh + x), cb = V::load(hrow[S.rh] + 5 * wq + S.rh + x);
-    for (int dy = 0; dy < S.kh; ++dy) {
-      const float* p = hrow[dy] + x;
-      const float* l = Lh + dy * S.kh * kTile;
-      for (int dx = 0; dx < S.kh; ++dx) {
-        const V e0 = exp_neg_v(V::load(l + dx * kTile) - mh);
-        sh = sh + e0;
-        const V e = e0 * domain_sim(V::load(p + 4 * wq + dx), V::load(p + 5 * wq + dx), ce, cb);
-        n0 = fma_(e, V::load(p + dx), n0);
-        n1 = fma_(e, V::load(p + wq + dx), n1);
-        n2 = fma_(e, V::load(p + 2 * wq + dx), n2);
-        den = fma_(e, V::load(p + 3 * wq + dx), den);
-      }
+  for (int dy = 0; dy < S.kh; ++dy) {
+    const float* p = hrow[dy] + x;
+    const float* l = Lh + dy * S.kh * kTile;
+    for (int dx = 0; dx < S.kh; ++dx) {
+      V e = exp_neg_v(V::load(l + dx * kTile) - mh);
+      sh = sh + e;
+      // with the domain e s: the valid mask still counts once (in den and in hist * valid)
+      if constexpr (D) e = e * domain_sim(V::load(p + 4 * wq + dx), V::load(p + 5 * wq + dx), ce, cb);
+      n0 = fma_(e, V::load(p + dx), n0);
+      n1 = fma_(e, V::load(p + wq + dx), n1);
+      n2 = fma_(e, V::load(p + 2 * wq + dx), n2);
+      den = fma_(e, V::load(p + 3 * wq + dx), den);
     }
   }
   const V d = vmax(den, V::all(1e-6f) * sh);
@@ -1518,10 +1490,23 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   (n2 / d).store(out + 5 * ws + x);
   const V valid = V::load(hrow[S.rh] + 3 * wq + S.rh + x);
   (sigmoid_v(V::load(L + (S.n2 + 1) * kTile + i)) * valid).store(out + 6 * ws + x);
-  if (S.has_again) (sigmoid_v(V::load(L + S.n2 * kTile + i)) * V::load(ag + x)).store(out + 7 * ws + x);
-  else sigmoid_v(V::load(L + S.n2 * kTile + i)).store(out + 7 * ws + x);
-  // network.band_gain_of: b = sigmoid(BAND_GAIN_SCALE logit + BAND_GAIN_OFFSET), 4 and 3
+  const V a = sigmoid_v(V::load(L + S.n2 * kTile + i));
+  (ag != nullptr ? a * V::load(ag + x) : a).store(out + 7 * ws + x);
   if (S.band) sigmoid_v(fma_(V::load(L + (S.n2 + 2) * kTile + i), V::all(4.f), V::all(3.f))).store(out + 8 * ws + x);
+}
+
+// Pass 1 of the n pixels of the tile at x0 (logits gathered in L): 16, 8, then 1 at a time.
+template <bool D>
+void stage_tile(const CombineSetup& S, const float* L, int n, int x0, const float* const* irow, const CombineWork& W,
+                const float* const* hrow, float* out, const float* ag) {
+  int i = 0;
+#if defined(__AVX512F__)
+  for (; i + 16 <= n; i += 16) stage_pixels<Lane16, D>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
+#endif
+#if defined(__AVX2__) && defined(__FMA__)
+  for (; i + 8 <= n; i += 8) stage_pixels<Lane8, D>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
+#endif
+  for (; i < n; ++i) stage_pixels<Lane1, D>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
 }
 
 // Pass 1 of row y into its stage slot, in tiles of kTile pixels whose logits are first gathered
@@ -1548,14 +1533,8 @@ void combine_stage(const CombineSetup& S, CombineWork& W, int y) {
       for (int64_t b = 0; b < bytes; b += 64) _mm_prefetch(q + b, _MM_HINT_T0);
     }
 #endif
-    int i = 0;
-#if defined(__AVX512F__)
-    for (; i + 16 <= n; i += 16) stage_pixels<Lane16>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
-#endif
-#if defined(__AVX2__) && defined(__FMA__)
-    for (; i + 8 <= n; i += 8) stage_pixels<Lane8>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
-#endif
-    for (; i < n; ++i) stage_pixels<Lane1>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
+    if (S.has_domain) stage_tile<true>(S, L, n, x0, irow, W, hrow, out, ag);
+    else stage_tile<false>(S, L, n, x0, irow, W, hrow, out, ag);
   }
 }
 
