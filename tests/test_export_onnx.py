@@ -173,8 +173,25 @@ def channel(names, name):
     return names.index(name)
 
 
-def scale_step(export, scale, features, coarse):
-    """One scale from the manifest: UNet input, padding, ONNX UNet, combine (numpy, float64)."""
+def similarity(p, q):
+    """The manifest's s(p, q) of two (1, 2, h, w) surface domains."""
+    de, db = p[:, 0:1] - q[:, 0:1], p[:, 1:2] - q[:, 1:2]
+    return 1.0 - 0.5 * (np.abs(de) + np.abs(db) + np.abs(de + db))
+
+
+def masked_kernel(x, wts, k, dom, mask, eps):
+    """sum_j w_j s(p_j, p) mask(p_j) x(p_j) / max(sum_j w_j s(p_j, p) mask(p_j), eps) (the manifest's F and H)."""
+    num, den = 0.0, 0.0
+    for j, (tx, td, tm) in enumerate(zip(taps(x, k), taps(dom, k), taps(mask, k))):
+        wj = wts[:, j:j + 1] * similarity(td, dom) * tm
+        num, den = num + wj * tx, den + wj
+    return num / np.maximum(den, eps)
+
+
+def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None):
+    """One scale from the manifest: UNet input, padding, ONNX UNet, combine (numpy, float64).
+    ``domain`` / ``coarse_domain``: the scale's and the coarser scale's surface domains (a network
+    with ``domain_mask``)."""
     m = export.manifest
     s = m["scales"][scale - 1]
     feats = [f["name"] for f in m["feature_channels"]]
@@ -204,7 +221,14 @@ def scale_step(export, scale, features, coarse):
     kern = softmax(raw[:, [i for i, n in enumerate(outs) if n.startswith("kernel.")]])
     hkern = softmax(raw[:, [i for i, n in enumerate(outs) if n.startswith("hkernel.")]])
     l_in = np.maximum(np.expm1(illum), 0.0)
-    F = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l_in, k)))
+    masked = m["constants"].get("domain_mask", False)
+    assert masked == (domain is not None)
+    if masked:
+        F = masked_kernel(l_in, kern, k, domain, np.ones_like(v), m["constants"]["domain_kernel_eps"])
+        if coarse_up is not None:
+            a = a * similarity(up(coarse_domain, (h, w)), domain)
+    else:
+        F = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l_in, k)))
     C = F
     if coarse_up is not None:
         b = 1.0
@@ -214,9 +238,12 @@ def scale_step(export, scale, features, coarse):
         lp = low_pass(F)
         C = np.maximum(F - a * lp + a * np.maximum(np.expm1(coarse_up), 0.0) - (1.0 - b) * (F - lp), 0.0)
     l_hist = np.maximum(np.expm1(hist), 0.0)
-    num = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(l_hist * v, kh)))
-    den = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(v, kh)))
-    H = num / np.maximum(den, m["constants"]["masked_kernel_eps"])
+    if masked:
+        H = masked_kernel(l_hist, hkern, kh, domain, v, m["constants"]["masked_kernel_eps"])
+    else:
+        num = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(l_hist * v, kh)))
+        den = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(v, kh)))
+        H = num / np.maximum(den, m["constants"]["masked_kernel_eps"])
     return renormalised(m, np.log1p(C + alpha * (H - C)), illum, coarse, (h, w))
 
 
@@ -247,14 +274,22 @@ def renormalised(m, result, illum, coarse, size):
 
 def test_one_scale_step_from_the_manifest_matches_run_scale(export):
     n = export.manifest["n_scales"]
+    vec = export.manifest["test_vectors"]
+    dom = {i: export.vector(f"scale{i}", "domain") if "domain" in vec[f"scale{i}"] else None for i in range(1, n + 1)}
+    assert (dom[1] is not None) == export.manifest["constants"].get("domain_mask", False)
+    if dom[1] is not None:                               # the vectors hold sky and blank albedo
+        assert dom[1][:, 0].max() == 1.0 and dom[1][:, 1].max() == 1.0
     for scale in range(1, n + 1):
         feats = export.vector(f"scale{scale}", "features")
         coarse = export.vector(f"scale{scale}", "coarse") if scale < n else None
+        cdom = dom.get(scale + 1)
+        torch_dom = [None if d is None else torch.from_numpy(d) for d in (dom[scale], cdom)]
         with torch.no_grad():
             want = export.model.run_scale(scale, torch.from_numpy(feats),
-                                          None if coarse is None else torch.from_numpy(coarse)).result.numpy()
+                                          None if coarse is None else torch.from_numpy(coarse),
+                                          domain=torch_dom[0], coarse_domain=torch_dom[1]).result.numpy()
         _close(want, export.vector(f"scale{scale}", "result"), rel=1e-6)   # the vectors are run_scale's
-        _close(scale_step(export, scale, feats, coarse), want)
+        _close(scale_step(export, scale, feats, coarse, dom[scale], cdom), want)
 
 
 def warp(p, motion, mode="bilinear"):
@@ -279,6 +314,13 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
     color, albedo, normal, depth, motion = (v[n] for n in ("color", "albedo", "normal", "depth", "motion"))
     _, _, hh, ww = color.shape
     hit = depth > 0
+    # the surface domain, from the frame's own albedo (manifest: combine steps, D_i)
+    domains = None
+    if k.get("domain_mask"):
+        dom = np.concatenate((~hit, hit & (albedo.max(axis=1, keepdims=True) < k["blank_albedo"])), axis=1)
+        domains = [dom.astype(np.float64)]
+        for _ in range(cfg["n_scales"] - 1):
+            domains.append(down(domains[-1]))
     # demodulation factor and depth scale (manifest definitions)
     if "blank_albedo" in k:
         albedo = np.where(hit & (albedo.max(axis=1, keepdims=True) < k["blank_albedo"]), 1.0, albedo)
@@ -348,7 +390,9 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
     # scales coarse to fine, then re-modulation
     coarse = None
     for i in range(cfg["n_scales"], 0, -1):
-        coarse = scale_step(export, i, pyramid[i - 1], coarse)
+        dom_i = None if domains is None else domains[i - 1]
+        dom_c = None if domains is None or i == cfg["n_scales"] else domains[i]
+        coarse = scale_step(export, i, pyramid[i - 1], coarse, dom_i, dom_c)
         _close(coarse, export.vector(f"scale{i}", "result"))
     radiance = np.maximum(np.expm1(coarse), 0.0) * d
     _close(radiance, v["radiance"])

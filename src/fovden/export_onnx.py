@@ -40,7 +40,7 @@ import torch
 from . import __version__
 from .errors import FovdenError
 from .model import channels as ch
-from .model.features import BLANK_ALBEDO, LUMINANCE, RELSTD_EPS, RELSTD_MAX
+from .model.features import BLANK_ALBEDO, LUMINANCE, RELSTD_EPS, RELSTD_MAX, domain_pyramid, surface_domain
 from .model.filtering import DOMAIN_KERNEL_EPS
 from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
@@ -203,14 +203,17 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
 
     Frame 0 is denoised first (no history), frame 1 with frame 0's output as history, on the
     training path (:func:`fovden.train.unroll.denoise_step`'s steps, float32 state), so part of
-    frame 1's history is valid and part disoccluded.
+    frame 1's history is valid and part disoccluded. Both frames get escaped rays along the top
+    and a bright blank-albedo patch (:func:`_with_sky_and_emitter`), so that the blank-albedo rule
+    and the surface-domain mask are in the vectors.
 
     Returns:
         ``(scales, frame)``. ``scales[i]`` holds, for scale i, float32 NCHW arrays:
         ``unet_input`` (1, C_in, H_pad, W_pad), exactly what the UNet was fed (padded),
         ``unet_output`` (1, C_out, H_pad, W_pad), its raw output, ``features`` (1, C, h, w),
         ``coarse`` (1, 3, ceil(h/2), ceil(w/2)) the coarser scale's result (not at the
-        coarsest scale) and ``result`` (1, 3, h, w), the scale's log-illumination result.
+        coarsest scale) and ``result`` (1, 3, h, w), the scale's log-illumination result; with
+        ``domain_mask`` also ``domain`` (1, 2, h, w), the scale's surface domain.
         ``frame`` holds :data:`FRAME_VECTORS` (``prev_length`` and ``length``, the history
         length n, only for a network with ``history_length``; ``prev_acc`` and ``acc``, the
         accumulated input, only with ``accumulate_input``): frame 1's buffers (``color`` ..
@@ -223,7 +226,7 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
 
     keys = ("color", "albedo", "normal", "depth", "motion")
     frames = [FrameInputs.from_full_frame(*(f[k] for k in keys))
-              for f in (synthetic_frame(width, height, t, seed, scene="square") for t in (0, 1))]
+              for f in (_with_sky_and_emitter(synthetic_frame(width, height, t, seed, scene="square")) for t in (0, 1))]
     captured: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def hook(scale):
@@ -242,6 +245,9 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
                     handle.remove()
             prev, state = state, new_state
     n_feat = len(model.config.feature_channels)
+    domains = None
+    if model.config.domain_mask and model.config.prediction == "kernel":
+        domains = domain_pyramid(surface_domain(frames[1].albedo, frames[1].depth), model.n_scales)
     scales = {}
     for i in range(1, model.n_scales + 1):
         unet_in, unet_out = captured[i]
@@ -251,6 +257,8 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
                  "result": outs[i - 1].result}
         if i < model.n_scales:
             entry["coarse"] = outs[i].result
+        if domains is not None:
+            entry["domain"] = domains[i - 1]
         scales[i] = {k: _f32(v) for k, v in entry.items()}
     frame = frames[1]
     values = {"color": frame.color, "albedo": frame.albedo, "normal": frame.normal, "depth": frame.depth,
@@ -261,6 +269,20 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
     names = [k for k in FRAME_VECTORS if (model.config.history_length or k not in ("prev_length", "length"))
              and (model.config.accumulate_input or k not in ACC_VECTORS)]
     return scales, {k: _f32(values[k]) for k in names}
+
+
+def _with_sky_and_emitter(frame: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The frame with its top sixth escaped rays (depth, albedo, normal 0; radiance 3) and a bright
+    patch of blank albedo (radiance 20) right of the centre: the test vectors' other two domains."""
+    _, _, h, w = frame["color"].shape
+    sky = max(1, h // 6)
+    for name in ("depth", "albedo", "normal"):
+        frame[name][..., :sky, :] = 0.0
+    frame["color"][..., :sky, :] = 3.0
+    y0, x0 = h // 2, (5 * w) // 8
+    frame["albedo"][..., y0:y0 + max(1, h // 8), x0:x0 + max(1, w // 8)] = 0.0
+    frame["color"][..., y0:y0 + max(1, h // 8), x0:x0 + max(1, w // 8)] = 20.0
+    return frame
 
 
 def _f32(x: torch.Tensor) -> np.ndarray:
