@@ -2,8 +2,8 @@
 manifest's formulas, written out here in numpy, rebuild a scale step and a whole frame.
 
 Two exports: a small randomly initialised kernel-predicting network (per-scale widths with
-alignments 4, 2, 2, 1, the history length, blank-albedo rule) and the shipped weights (direct
-prediction, 10 features). The numpy code below reads only the manifest, the ONNX files and the
+alignments 4, 2, 2, 1, the history length, blank-albedo rule, surface-domain mask) and the shipped
+weights (whatever they are: the formulas follow the manifest). The numpy code below reads only the manifest, the ONNX files and the
 test vectors, as an engine would; docs/onnx.md is its prose.
 """
 
