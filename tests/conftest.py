@@ -1,6 +1,8 @@
-"""Shared test fixtures: tiny synthetic sequences and a randomly initialised checkpoint."""
+"""Shared test fixtures: tiny synthetic sequences, a randomly initialised checkpoint, the fused kernels."""
 
 from __future__ import annotations
+
+import shutil
 
 import pytest
 import torch
@@ -43,3 +45,15 @@ def perfect_result(ref):
         whole = (0, 0, x.shape[-1], x.shape[-2])
         layers[i] = LayerResult(i, torch.log1p(x), x, whole, whole, (x.shape[-1], x.shape[-2]))
     return DenoiseResult(ref.clone(), layers, None, {"total": 1.0})
+
+
+@pytest.fixture(scope="session")
+def fused():
+    """The compiled fused CPU kernels (fovden.kernels); skips where there is no C++ compiler."""
+    from fovden import kernels
+
+    if shutil.which("c++") is None and shutil.which("g++") is None:
+        pytest.skip("no C++ compiler: inference uses the PyTorch path")
+    m = kernels.load()
+    assert m is not None, f"fused kernels failed to build: {kernels.status()}"
+    return m

@@ -1,11 +1,8 @@
 """The surface-domain mask (NetworkConfig.domain_mask): kernels never mix sky, blank albedo and surfaces."""
 
-import shutil
-
 import pytest
 import torch
 
-from fovden import kernels
 from fovden.infer import FoveatedDenoiser
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.features import domain_pyramid, surface_domain
@@ -126,15 +123,6 @@ def test_checkpoints_without_the_field_load_without_the_mask(tmp_path):
     torch.save(payload, path)
     old, _ = load_checkpoint(path)
     assert old.config.domain_mask is False
-
-
-@pytest.fixture(scope="module")
-def fused():
-    if shutil.which("c++") is None and shutil.which("g++") is None:
-        pytest.skip("no C++ compiler: inference uses the PyTorch path")
-    m = kernels.load()
-    assert m is not None, f"fused kernels failed to build: {kernels.status()}"
-    return m
 
 
 @pytest.mark.parametrize("size", [(37, 53), (2, 3), (9, 150)])

@@ -1,7 +1,5 @@
 """The fused CPU kernels (fovden.kernels) against the PyTorch reference path they replace."""
 
-import shutil
-
 import pytest
 import torch
 
@@ -13,15 +11,6 @@ from fovden.model.features import (BLANK_ALBEDO, compress, demodulate, frame_dep
                                    unmodulated_albedo)
 from fovden.pyramid import build_pyramid, upsample2x
 from fovden.warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject, reproject_history_length
-
-
-@pytest.fixture(scope="module")
-def fused():
-    if shutil.which("c++") is None and shutil.which("g++") is None:
-        pytest.skip("no C++ compiler: inference uses the PyTorch path")
-    m = kernels.load()
-    assert m is not None, f"fused kernels failed to build: {kernels.status()}"
-    return m
 
 
 def _frame(h, w, seed=0, shift=(0.0, 0.0)):

@@ -246,7 +246,7 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
             prev, state = state, new_state
     n_feat = len(model.config.feature_channels)
     domains = None
-    if model.config.domain_mask and model.config.prediction == "kernel":
+    if model.config.reads_domain:
         domains = domain_pyramid(surface_domain(frames[1].albedo, frames[1].depth), model.n_scales)
     scales = {}
     for i in range(1, model.n_scales + 1):

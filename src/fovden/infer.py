@@ -718,7 +718,7 @@ class FoveatedDenoiser:
             if t.shape[-2:] != shape:
                 raise FovdenError(f"frame buffer '{name}' is {tuple(t.shape[-2:])}, color is {tuple(shape)}")
         cfg = self.model.config
-        if cfg.domain_mask and cfg.prediction == "kernel":   # from the frame's own albedo, before the rule below
+        if cfg.reads_domain:   # from the frame's own albedo, before the rule below
             out["domain"] = surface_domain(out["albedo"], out["depth"])
         if self.model.config.unmodulated_blank_albedo:   # both paths read this albedo (features, d)
             out["albedo"] = self._backend(out).unmodulated_albedo(out["albedo"], out["depth"])

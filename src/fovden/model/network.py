@@ -161,6 +161,12 @@ class NetworkConfig:
             if len(self.scale_convs) != self.n_scales or min(self.scale_convs) < 1:
                 raise CheckpointError(f"scale_convs needs {self.n_scales} values >= 1, got {self.scale_convs}")
 
+    @property
+    def reads_domain(self) -> bool:
+        """Whether the frame's surface domain is read: ``domain_mask`` with kernel prediction (a direct
+        prediction has no kernels to mask)."""
+        return self.domain_mask and self.prediction == "kernel"
+
     def widths_of(self, scale: int) -> tuple[int, ...]:
         """UNet widths of ``scale`` (1 = finest)."""
         return tuple(self.scale_widths[scale - 1]) if self.scale_widths is not None else tuple(self.widths)
@@ -361,7 +367,7 @@ class MultiScaleDenoiser(nn.Module):
         no ``domain_mask`` or no domain was given. The gain keeps the upsampled coarser result,
         which averages 2^i x 2^i pixels of every class, out of a pixel whose class it barely holds
         (a slat of a blind one pixel wide, against the sky)."""
-        if not self.config.domain_mask or domain is None:
+        if not self.config.reads_domain or domain is None:
             return None, None
         domain = domain.float().contiguous()
         if domain.shape[-2:] != size or domain.shape[1] != 2:

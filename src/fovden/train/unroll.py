@@ -204,7 +204,7 @@ def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None, d
     pyramid, d = scale_features(model, frame, history, valid, length, color=None if acc is None else acc[:, 0:3],
                                 relstd=relstd)
     domains = None
-    if config.domain_mask and config.prediction == "kernel":   # the kernels stay within a surface domain
+    if config.reads_domain:   # the kernels stay within a surface domain
         domains = domain_pyramid(surface_domain(frame.albedo, frame.depth), config.n_scales)
     outs = model(pyramid, detach_coarse=detach_coarse, domains=domains)   # coarse-to-fine, [layer1..layerN]
     radiance = to_radiance(outs[0].result.float(), d)               # re-modulate by the albedo
