@@ -184,8 +184,10 @@ def test_inference_reads_the_domain_and_matches_training(model):
     fast = FoveatedDenoiser(model=model, full=True, half_history=False)
     with torch.no_grad():
         records = unroll(model, [FrameInputs.from_full_frame(**f) for f in frames])
+    albedo_before = [f["albedo"].clone() for f in frames]
     for t, (f, rec) in enumerate(zip(frames, records)):
         a, b = ref(f).radiance, fast(f).radiance
+        assert torch.equal(f["albedo"], albedo_before[t]), "the blank-albedo rule wrote into the caller's albedo"
         assert torch.allclose(a, rec.radiance, rtol=1e-4, atol=1e-5), f"frame {t}: inference differs from training"
         assert torch.allclose(b, a, rtol=1e-4, atol=1e-4), f"frame {t}: the fused path differs"
     plain = MultiScaleDenoiser(model.config.__class__(**{**model.config.to_dict(), "domain_mask": False,

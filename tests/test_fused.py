@@ -7,8 +7,8 @@ from fovden import kernels
 from fovden.infer import FoveatedDenoiser, crop
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.channels import HISTORY_LENGTH_MAX
-from fovden.model.features import (BLANK_ALBEDO, compress, demodulate, frame_depth_scale, linear_features,
-                                   unmodulated_albedo)
+from fovden.model.features import (BLANK_ALBEDO, compress, demodulate, domain_pyramid, frame_depth_scale,
+                                   linear_features, surface_domain, unmodulated_albedo)
 from fovden.pyramid import build_pyramid, upsample2x
 from fovden.warp import DEPTH_REL_TOL, NORMAL_COS_TOL, reproject, reproject_history_length
 
@@ -53,22 +53,62 @@ def test_depth_scale_equals_the_reference(fused):
     assert fused.depth_scale(torch.zeros(1, 1, 8, 8)) == 1.0   # nothing hit
 
 
-def test_unmodulated_albedo_equals_the_reference(fused):
-    """The blank-albedo rule in one pass: the same pixels set to 1, NaN channels kept, input untouched."""
-    torch.manual_seed(7)
-    albedo = torch.rand(1, 3, 37, 53)
-    albedo[..., :9, :] *= 1e-4                     # blank (every channel below 1e-3) ...
-    albedo[..., 9:12, :20] = 0.0
-    albedo[0, 1, 12:14, :] = 5e-4                  # one channel blank only: kept
-    albedo[0, 2, 0, 0] = float("nan")              # amax(NaN) < 1e-3 is False: kept
-    depth = torch.rand(1, 1, 37, 53) + 0.5
-    depth[..., 2:4, :] = 0.0                       # escaped rays keep their albedo
+def _blank_albedo(h, w, seed=7):
+    """An albedo with blank pixels (every channel below BLANK_ALBEDO) and one-channel-dark pixels that
+    are not blank."""
+    g = torch.Generator().manual_seed(seed)
+    albedo = torch.rand(1, 3, h, w, generator=g)
+    albedo[..., h // 4:h // 4 + 9, :] *= 1e-4                 # blank ...
+    albedo[..., h // 2:h // 2 + 3, :w // 2] = 0.0
+    albedo[0, 1, h - 5:h - 3, :] = 5e-4                       # one channel blank only: kept
+    return albedo
+
+
+@pytest.mark.parametrize("size", [(37, 53), (64, 96)])        # odd (replicated edges), even
+@pytest.mark.parametrize("rule,domain", [(True, True), (True, False), (False, True)],
+                         ids=["rule+domain", "rule", "domain"])
+def test_prepare_applies_the_blank_albedo_rule_and_averages_the_domain(fused, size, rule, domain):
+    """prepare's blank-albedo rule (d made of features.unmodulated_albedo's albedo) and the
+    surface domain of every level's box (features.domain_pyramid of features.surface_domain of the
+    frame's own albedo), in the same pass; the input albedo untouched."""
+    h, w = size
+    f = _frame(h, w, seed=4)
+    albedo = _blank_albedo(h, w)
+    f["depth"][..., h // 4:h // 4 + 2, :] = 0.0                # escaped rays keep their albedo
     before = albedo.clone()
-    ref = unmodulated_albedo(albedo, depth)
-    out = fused.unmodulated_albedo(albedo, depth, BLANK_ALBEDO)
-    assert torch.equal(out.isnan(), ref.isnan()) and torch.equal(out.nan_to_num(-1), ref.nan_to_num(-1))
-    assert int((ref == 1.0).all(dim=1).sum()) > 100              # the test exercises the rule
-    assert torch.equal(albedo.isnan(), before.isnan()) and torch.equal(albedo.nan_to_num(-1), before.nan_to_num(-1))
+    ruled = unmodulated_albedo(albedo, f["depth"]) if rule else albedo
+    scale = frame_depth_scale(f["depth"])
+    lin, d = linear_features(f["color"], ruled, f["normal"], f["depth"], torch.zeros_like(f["color"]),
+                             torch.zeros_like(f["depth"]), scale, demodulate=False, length=None)
+    pyr, d_pyr = build_pyramid(lin, 4), build_pyramid(d, 4)
+    dom = domain_pyramid(surface_domain(albedo, f["depth"]), 4)
+    sizes = [tuple(p.shape[-2:]) for p in pyr]
+    boxes = [[3, 5, w - 7, h - 2], [0, 0, 0, 0], [1, 0, sizes[2][1], sizes[2][0] - 1], [0, 0, sizes[3][1], sizes[3][0]]]
+    outs = fused.prepare(f["color"], albedo, f["normal"], f["depth"], f["motion"], None, 1.0, float(scale), 0.01,
+                         DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True, 0, True, None, None, 0.0, False,
+                         BLANK_ALBEDO, rule, domain)
+    assert torch.equal(albedo, before)
+    if rule:
+        assert int((ruled == 1.0).all(dim=1).sum()) > 100       # the test exercises the rule
+    assert len(outs) == (9 if domain else 5)
+    for k in (0, 2, 3):
+        box = tuple(boxes[k])
+        ref = compress(demodulate(crop(pyr[k], box), crop(d_pyr[k], box)))
+        got = outs[k].permute(0, 3, 1, 2)
+        assert torch.allclose(got, ref, rtol=1e-4, atol=1e-5), f"level {k + 1}: max diff {(got - ref).abs().max()}"
+        if domain:
+            assert torch.equal(outs[5 + k], crop(dom[k], box)), f"level {k + 1}: domain differs"
+    if domain:
+        assert outs[6].shape == (1, 2, 0, 0)                    # the empty box
+        assert float(outs[5][:, 1].sum()) > 50 and float(outs[5][:, 0].sum()) > 50   # both classes present
+
+
+def test_prepare_rejects_a_domain_without_the_blank_threshold(fused):
+    f = _frame(16, 16)
+    with pytest.raises(RuntimeError, match="blank_thresh"):
+        fused.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"], None, 1.0, 1.0, 0.01,
+                      DEPTH_REL_TOL, NORMAL_COS_TOL, [[0, 0, 16, 16]], True, 0, True, None, None, 0.0, False,
+                      0.0, False, True)
 
 
 @pytest.mark.parametrize("size", [(64, 96), (77, 101)])        # even, and odd (replicated edges)

@@ -78,14 +78,16 @@ class Demodulation:
 
     The PyTorch backend has ``d`` from its features already (:meth:`of`); the fused kernels never
     write it, so there it is computed only if a layer's own radiance is asked for
-    (:attr:`LayerResult.radiance`).
+    (:attr:`LayerResult.radiance`), from the frame's own albedo with the blank-albedo rule
+    (:func:`fovden.model.features.unmodulated_albedo`) applied first where ``blank_rule``.
     """
 
-    __slots__ = ("_albedo", "_depth", "_eps", "_value")
+    __slots__ = ("_albedo", "_depth", "_eps", "_value", "_blank_rule")
 
     def __init__(self, albedo: torch.Tensor | None, depth: torch.Tensor | None, eps: float,
-                 value: torch.Tensor | None = None):
+                 value: torch.Tensor | None = None, blank_rule: bool = False):
         self._albedo, self._depth, self._eps, self._value = albedo, depth, eps, value
+        self._blank_rule = blank_rule
 
     @classmethod
     def of(cls, value: torch.Tensor) -> "Demodulation":
@@ -96,7 +98,8 @@ class Demodulation:
     def tensor(self) -> torch.Tensor:
         """(N, 3, H, W) float32 ``d``; the frame's albedo and depth are dropped once it is computed."""
         if self._value is None:
-            self._value = demodulation_factor(self._albedo, self._depth, self._eps)
+            albedo = unmodulated_albedo(self._albedo, self._depth) if self._blank_rule else self._albedo
+            self._value = demodulation_factor(albedo, self._depth, self._eps)
             self._albedo = self._depth = None
         return self._value
 
@@ -196,9 +199,9 @@ class FrameFeatures:
         acc: this frame's accumulated noisy input (:func:`fovden.model.features.accumulate_input`)
             of a network with ``accumulate_input``, as kept for the next frame (:func:`keep_acc`,
             (N, H, W, 4); :attr:`FoveatedDenoiser.accumulated_input`); else None.
-        domains: ``[scale1, ..., scaleN]`` whole-layer (N, 2, h_i, w_i) surface domains
-            (:func:`fovden.model.features.domain_pyramid`) of a network with ``domain_mask``, set by
-            :meth:`FoveatedDenoiser.__call__` for both backends; None: none to respect (the network
+        domains: scale -> (N, 2, h, w) surface domain over the scale's computed box, as
+            ``per_scale`` (:func:`fovden.model.features.domain_pyramid` cropped; None where the
+            scale is skipped) of a network with ``domain_mask``; None: none to respect (the network
             has no mask, or every pixel of the frame is an ordinary surface).
     """
 
@@ -207,7 +210,16 @@ class FrameFeatures:
     depth_scale: float
     length: torch.Tensor | None
     acc: torch.Tensor | None = None
-    domains: list[torch.Tensor] | None = None
+    domains: dict[int, torch.Tensor | None] | None = None
+
+
+def any_domain(domains: dict[int, torch.Tensor | None] | None, regions) -> dict[int, torch.Tensor | None] | None:
+    """``domains`` (:attr:`FrameFeatures.domains`), or None where the frame holds ordinary surfaces
+    only and there is nothing to mask: checked at the coarsest scale, computed over the whole layer,
+    whose 2x2 means are > 0 wherever any pixel under them is escaped or blank (1/64 of the pixels)."""
+    if domains is None:
+        return None
+    return domains if bool(domains[max(regions)].any()) else None
 
 
 def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
@@ -281,11 +293,6 @@ class Backend:
         """Whether this backend can run the frame ``f`` (:meth:`FoveatedDenoiser._frame_to_device`'s)."""
         return True
 
-    def unmodulated_albedo(self, albedo: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-        """Before stage 1, with ``NetworkConfig.unmodulated_blank_albedo``: the frame's albedo with
-        the blank-albedo rule applied (:func:`fovden.model.features.unmodulated_albedo`; a new tensor)."""
-        return unmodulated_albedo(albedo, depth)
-
     def features(self, f: dict[str, torch.Tensor], prev: torch.Tensor | None, prev_scale: float,
                  regions: dict[int, tuple[Box | None, Box | None]], prev_acc: torch.Tensor | None = None,
                  state_dtype: torch.dtype = torch.float16) -> FrameFeatures:
@@ -295,7 +302,13 @@ class Backend:
         accumulated input as kept (N, H, W, 4) (:func:`keep_acc`) of a network
         with ``accumulate_input``, or None; ``state_dtype``: the dtype history is kept in. Features are
         of the whole frame, so a crop reads the full-resolution history and history length like
-        the full run."""
+        the full run.
+
+        ``f["albedo"]`` is the frame's own albedo. With ``NetworkConfig.unmodulated_blank_albedo`` the
+        blank-albedo rule (:func:`fovden.model.features.unmodulated_albedo`) is applied to what ``d``
+        is made of, here and in stage 3 (the PyTorch backend replaces ``f["albedo"]`` by the rule's, a
+        new tensor; the fused kernels apply it on the fly in both passes); the surface domain
+        (``domain_mask``; :attr:`FrameFeatures.domains`) is read from the frame's own albedo."""
         raise NotImplementedError
 
     def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None,
@@ -343,6 +356,13 @@ class TorchBackend(Backend):
 
     def features(self, f, prev, prev_scale, regions, prev_acc=None, state_dtype=torch.float16) -> FrameFeatures:
         cfg = self.model.config
+        domains = None
+        if cfg.reads_domain:   # from the frame's own albedo, before the rule below
+            pyr_d = domain_pyramid(surface_domain(f["albedo"], f["depth"]), self.model.n_scales)
+            domains = {i: None if computed is None else crop(pyr_d[i - 1], computed)
+                       for i, (_, computed) in regions.items()}
+        if cfg.unmodulated_blank_albedo:
+            f["albedo"] = unmodulated_albedo(f["albedo"], f["depth"])
         state = None if prev is None else prev.permute(0, 3, 1, 2)   # (N, 8, H, W) view of (N, H, W, 8)
         warped_acc = None
         if state is None:
@@ -379,7 +399,7 @@ class TorchBackend(Backend):
         pyr = {i: None if computed is None else level(i, computed) for i, (_, computed) in regions.items()}
         # a batch stores every depth / the first frame's scale
         return FrameFeatures(pyr, Demodulation.of(d), float(scale.flatten()[0]), length,
-                             None if acc is None else keep_acc(acc, state_dtype))
+                             None if acc is None else keep_acc(acc, state_dtype), any_domain(domains, regions))
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
@@ -438,9 +458,6 @@ class FusedBackend(Backend):
         c = f["color"]
         return c.shape[0] == 1 and c.device.type == "cpu" and c.dtype == torch.float32
 
-    def unmodulated_albedo(self, albedo, depth) -> torch.Tensor:
-        return self.kernels.unmodulated_albedo(albedo, depth, BLANK_ALBEDO)   # one pass (kernels v30)
-
     def features(self, f, prev, prev_scale, regions, prev_acc=None, state_dtype=torch.float16) -> FrameFeatures:
         cfg = self.model.config
         n = self.model.n_scales
@@ -450,16 +467,25 @@ class FusedBackend(Backend):
         if cfg.accumulate_input:   # written by prepare as kept (keep_acc)
             _, _, h, w = f["color"].shape
             acc = f["color"].new_empty(1, h, w, 4, dtype=state_dtype)
+        # the blank-albedo rule (on d, row by row) and the surface domain in the same pass (kernels v40),
+        # from the frame's own albedo, which stays as it is: composite_finish applies the rule again
+        rule = cfg.unmodulated_blank_albedo
+        blank = BLANK_ALBEDO if rule or cfg.reads_domain else 0.0
         outs = self.kernels.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
                                     prev, prev_scale, scale, cfg.demod_eps,
                                     DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True,
                                     HISTORY_LENGTH_MAX if cfg.history_length else 0,
                                     cfg.demodulate_per_scale, prev_acc, acc,
-                                    cfg.accumulate_alpha_min if cfg.accumulate_input else 0.0, cfg.input_std)
-        # level i: (1, h, w, C) -> a channels-last (1, C, h, w) view; outs[n]: this frame's n (1, 1, H, W)
+                                    cfg.accumulate_alpha_min if cfg.accumulate_input else 0.0, cfg.input_std,
+                                    blank, rule, cfg.reads_domain)
+        # level i: (1, h, w, C) -> a channels-last (1, C, h, w) view; outs[n]: this frame's n (1, 1, H, W);
+        # outs[n + i]: level i's domain (1, 2, h, w) with domain_mask
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
-        return FrameFeatures(pyr, Demodulation(f["albedo"], f["depth"], cfg.demod_eps), scale,
-                             outs[n] if cfg.history_length else None, acc)
+        domains = None
+        if cfg.reads_domain:
+            domains = {i: None if regions[i][1] is None else outs[n + i] for i in range(1, n + 1)}
+        return FrameFeatures(pyr, Demodulation(f["albedo"], f["depth"], cfg.demod_eps, blank_rule=rule), scale,
+                             outs[n] if cfg.history_length else None, acc, any_domain(domains, regions))
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         n = self.model.n_scales
@@ -488,7 +514,8 @@ class FusedBackend(Backend):
                 bands.append(layout.bands[i - 1])
         self.kernels.composite_finish(radiance, state, base.float(), base_scale, finer, boxes, scales, regions, radii,
                                       bands, float(gaze[0]), float(gaze[1]), f["albedo"], f["normal"], f["depth"],
-                                      self.model.config.demod_eps, feats.depth_scale, feats.length)
+                                      self.model.config.demod_eps, feats.depth_scale, feats.length,
+                                      BLANK_ALBEDO if self.model.config.unmodulated_blank_albedo else 0.0)
         return radiance, state
 
 
@@ -652,11 +679,6 @@ class FoveatedDenoiser:
         prev = self._history(f)
         feats = backend.features(f, prev, self._state_scale, regions, None if prev is None else self._acc,
                                  self.history_dtype)
-        if "domain" in f:
-            domains = domain_pyramid(f["domain"], self.model.n_scales)
-            # a frame of ordinary surfaces only has nothing to mask (its 2x2 means are > 0 at the
-            # coarsest scale wherever any pixel under them is not; checked there, 1/64 of the pixels)
-            feats.domains = domains if bool(domains[-1].any()) else None
         timings = {"prepare": self._clock() - t0}
         layers = self._run_layers(backend, feats, regions, (w, h), timings)
         t = self._clock()
@@ -717,12 +739,7 @@ class FoveatedDenoiser:
         for name, t in out.items():
             if t.shape[-2:] != shape:
                 raise FovdenError(f"frame buffer '{name}' is {tuple(t.shape[-2:])}, color is {tuple(shape)}")
-        cfg = self.model.config
-        if cfg.reads_domain:   # from the frame's own albedo, before the rule below
-            out["domain"] = surface_domain(out["albedo"], out["depth"])
-        if self.model.config.unmodulated_blank_albedo:   # both paths read this albedo (features, d)
-            out["albedo"] = self._backend(out).unmodulated_albedo(out["albedo"], out["depth"])
-        return out
+        return out   # the blank-albedo rule and the surface domain: Backend.features
 
     def _whole_regions(self, w: int, h: int) -> dict[int, tuple[Box, Box]]:
         """Full mode: every layer exact and computed over its whole size."""
@@ -782,14 +799,14 @@ class FoveatedDenoiser:
                 continue
             t = self._clock()
             coarse = coarse_domain = None
-            domain = None if feats.domains is None else crop(feats.domains[i - 1], computed)
+            domain = None if feats.domains is None else feats.domains[i]   # over `computed`
             if i < n:
                 if coarse_full is None:
                     raise RuntimeError(f"layer {i} needs layer {i + 1}, which was not computed")
                 size_c = layer_size(size[0], size[1], i + 1)
                 coarse = crop(coarse_full, sub_box(coarser_box(computed, size_c), coarse_box))
                 if feats.domains is not None:
-                    coarse_domain = crop(feats.domains[i], coarser_box(computed, size_c))
+                    coarse_domain = crop(feats.domains[i + 1], sub_box(coarser_box(computed, size_c), coarse_box))
             res = backend.run_scale(i, feats.per_scale[i], coarse, domain, coarse_domain)   # (1, 3, h_c, w_c) over `computed`
             timings[f"layer{i}"] = self._clock() - t
             log_exact = crop(res, sub_box(exact, computed))

@@ -72,7 +72,7 @@ struct FrameInputs {
                                  // store_row divides at each level; false: divided here, d = 1
   float n_max = 0.f;             // history length clamp; 0 = no history length (10 features)
   int nrow = kRow;               // planar rows per level: kRow, kRow + 1 with the history length,
-                                 // kRow + 2 with accum.relstd too
+                                 // kRow + 2 with accum.relstd too; 2 more with the surface domain
   int nfeat = kFeat;             // features written per pixel: kFeat, kFeat + 1 or kFeat + 2
   float* length_out = nullptr;   // (H, W) this frame's n, with the history length
   // NetworkConfig.accumulate_input (features.accumulate_input; needs the history length):
@@ -83,6 +83,14 @@ struct FrameInputs {
   bool acc_half = false;         // acc_out (and prev_acc) float16
   bool moments = false;          // NetworkConfig.input_std: the acc's 4th channel is the luminance rms
                                  // (features.accumulate_input's moments), row kStdRow relative_std
+  // The blank-albedo rule and the surface domain (features.unmodulated_albedo, surface_domain), both
+  // read from the frame's own albedo: blank = a hit (depth > 0) whose albedo is below blank_thresh in
+  // every channel (a NaN channel fails the comparison, as amax does in the reference).
+  float blank_thresh = 0.f;      // BLANK_ALBEDO; 0: no pixel is blank (neither is wanted)
+  bool blank_rule = false;       // NetworkConfig.unmodulated_blank_albedo: blank pixels get albedo 1
+                                 // in d (blank_row writes the row's albedo to RowWork::alb)
+  int dom_row = -1;              // >= 0 (NetworkConfig.domain_mask): the planar rows dom_row,
+                                 // dom_row + 1 hold the domain [escaped, blank], averaged like the features
   std::vector<float> base_x, base_y;   // grid_sample coordinates of pixel centres (warp._base_grid)
   float step_x = 0.f, step_y = 0.f;    // 2 / W, 2 / H
 };
@@ -236,13 +244,21 @@ inline float expm1_(float x) {
 
 // Per-thread workspace of one full-resolution row, structure of arrays (SIMD-friendly).
 struct RowWork {
-  explicit RowWork(int W) : o00(W), dx(W), dy(W), on(W), wx(W), wy(W), inb(W), h(8 * static_cast<size_t>(W)) {}
+  explicit RowWork(int W)
+      : o00(W), dx(W), dy(W), on(W), wx(W), wy(W), inb(W), h(8 * static_cast<size_t>(W)), alb(3 * static_cast<size_t>(W)) {}
   std::vector<int32_t> o00, dx, dy;       // top-left tap (float offset in the state), +1 column / +1 row (0 off-frame)
   std::vector<int32_t> on;                // the nearest tap (history length only)
   std::vector<float> wx, wy;              // bilinear fractions (east, south)
   std::vector<float> inb;                 // 1 where the previous position is on screen
   std::vector<float> h;                   // (8, W) warped history planes: 7 bilinear, n nearest
+  std::vector<float> alb;                 // (3, W) the row's albedo after the blank-albedo rule (blank_row)
 };
+
+// Row y's albedo, channel c, as d is made of it: the blank-albedo rule's (RowWork::alb, written by
+// blank_row before the row's features) where it applies, else the input's.
+inline const float* row_albedo(const FrameInputs& in, const RowWork& r, int y, int c) {
+  return in.blank_rule ? r.alb.data() + static_cast<int64_t>(c) * in.W : in.albedo[c] + static_cast<int64_t>(y) * in.W;
+}
 
 // Bilinear taps of every pixel of row y at its previous position, border padding, as ATen's
 // vectorised grid_sampler_2d (GridSamplerKernel.cpp, align_corners=false): unnormalise
@@ -405,7 +421,7 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
   T* out = static_cast<T*>(in.acc_out) + row * 4;
   const float* nl = in.length_out + row;
   const float* col[3] = {in.color[0] + row, in.color[1] + row, in.color[2] + row};
-  const float* alb[3] = {in.albedo[0] + row, in.albedo[1] + row, in.albedo[2] + row};
+  const float* alb[3] = {row_albedo(in, r, y, 0), row_albedo(in, r, y, 1), row_albedo(in, r, y, 2)};
   const float* dep = in.depth + row;
   constexpr bool half = std::is_same<T, at::Half>::value;
   const int64_t down = static_cast<int64_t>(W) * 4;
@@ -472,6 +488,36 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
   }
 }
 
+// Row y's blank-albedo rule and surface domain, before the feature loop: with blank_rule the row's
+// albedo in r.alb (1 in every channel of a blank pixel, the input elsewhere: features.unmodulated_albedo),
+// with dom_row >= 0 the domain rows [escaped, blank] as 0 / 1 (features.surface_domain).
+inline void blank_row(const FrameInputs& in, int y, RowWork& r, float* const f[]) {
+  const int W = in.W;
+  const int64_t row = static_cast<int64_t>(y) * W;
+  const float *a0 = in.albedo[0] + row, *a1 = in.albedo[1] + row, *a2 = in.albedo[2] + row;
+  const float* dep = in.depth + row;
+  const float t = in.blank_thresh;
+  if (in.blank_rule) {
+    float *o0 = r.alb.data(), *o1 = o0 + W, *o2 = o1 + W;
+    #pragma omp simd
+    for (int x = 0; x < W; ++x) {
+      const bool blank = (a0[x] < t) & (a1[x] < t) & (a2[x] < t) & (dep[x] > 0.f);
+      o0[x] = blank ? 1.f : a0[x];
+      o1[x] = blank ? 1.f : a1[x];
+      o2[x] = blank ? 1.f : a2[x];
+    }
+  }
+  if (in.dom_row >= 0) {
+    float *esc = f[in.dom_row], *blk = f[in.dom_row + 1];
+    #pragma omp simd
+    for (int x = 0; x < W; ++x) {
+      const bool escaped = dep[x] <= 0.f;
+      esc[x] = escaped ? 1.f : 0.f;
+      blk[x] = ((a0[x] < t) & (a1[x] < t) & (a2[x] < t) & !escaped) ? 1.f : 0.f;
+    }
+  }
+}
+
 template <bool PerScale>
 void feature_row_impl(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const int W = in.W;
@@ -492,12 +538,13 @@ void feature_row_impl(const FrameInputs& in, int y, RowWork& r, float* dst) {
   const float* hs[7];
   for (int c = 0; c < 7; ++c) hs[c] = r.h.data() + static_cast<int64_t>(c) * W;
   const float *col0 = in.color[0] + row, *col1 = in.color[1] + row, *col2 = in.color[2] + row;
-  const float *alb0 = in.albedo[0] + row, *alb1 = in.albedo[1] + row, *alb2 = in.albedo[2] + row;
+  const float *alb0 = row_albedo(in, r, y, 0), *alb1 = row_albedo(in, r, y, 1), *alb2 = row_albedo(in, r, y, 2);
   const float *n0 = in.normal[0] + row, *n1 = in.normal[1] + row, *n2 = in.normal[2] + row;
   const float* dep = in.depth + row;
-  float* f[kRow + 2];
+  float* f[kRow + 4];
   for (int c = 0; c < in.nrow; ++c) f[c] = dst + static_cast<int64_t>(c) * W;
   constexpr bool per_scale = PerScale;
+  if (in.blank_thresh > 0.f) blank_row(in, y, r, f);
   #pragma omp simd
   for (int x = 0; x < W; ++x) {
     const float depth = dep[x];
@@ -559,6 +606,8 @@ struct LevelOut {
   bool compress = true;
   int nfeat = kFeat;                    // 10, 11 with the history length (row kLenRow), 12 with
                                         // accum.relstd (row kStdRow)
+  int dom_row = -1;                     // >= 0: the domain rows (FrameInputs::dom_row), written to
+  float* dom = nullptr;                 // (2, y1 - y0, x1 - x0), planar (NCHW)
 };
 
 // Per-thread row buffers: two child rows per level above 1, planar.
@@ -596,6 +645,12 @@ inline void store_row(const LevelOut& L, int y, const float* src, float* tmp) {
       for (int64_t p = 0; p < npx; ++p) q[p] = s[p] / dv[p];
     }
     ch[c] = q;
+  }
+  if (L.dom != nullptr) {   // the domain's two planes, as they are (means of 0 / 1)
+    const int64_t plane = static_cast<int64_t>(L.y1 - L.y0) * npx;
+    for (int c = 0; c < 2; ++c)
+      std::memcpy(L.dom + c * plane + static_cast<int64_t>(y - L.y0) * npx,
+                  src + static_cast<int64_t>(L.dom_row + c) * L.W + L.x0, sizeof(float) * npx);
   }
   int64_t p = 0;
 #if defined(__AVX2__)
@@ -700,13 +755,23 @@ bool check_acc(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
 // fovden.infer.keep_acc keeps it. moments (NetworkConfig.input_std): the acc's 4th channel is the
 // rms of the samples' luminance (features.accumulate_input with moments), and every level gets a
 // 12th feature, accum.relstd (features.relative_std at full resolution, averaged to the level).
+//
+// blank_thresh > 0 (features.BLANK_ALBEDO): `albedo` is the frame's own, and a hit whose albedo is
+// below it in every channel is blank. With blank_rule (NetworkConfig.unmodulated_blank_albedo), d is
+// made of features.unmodulated_albedo's values (albedo 1 where blank), row by row: no albedo is
+// written (composite_finish applies the same rule; kernels v30-v39 wrote it in a pass of their
+// own before). With domain (NetworkConfig.domain_mask), the surface domain
+// [escaped, blank] (features.surface_domain) is averaged to every level like the features
+// (features.domain_pyramid) and written over each level's box as a (1, 2, h, w) planar tensor,
+// appended after this frame's n (an empty box: a (1, 2, 0, 0) tensor).
 std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, torch::Tensor normal,
                                    torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
                                    double prev_depth_scale,
                                    double depth_scale, double eps, double depth_tol, double normal_cos,
                                    std::vector<std::vector<int64_t>> boxes, bool compress, int64_t n_max,
                                    bool per_scale, c10::optional<torch::Tensor> prev_acc,
-                                   c10::optional<torch::Tensor> acc_out, double alpha_min, bool moments) {
+                                   c10::optional<torch::Tensor> acc_out, double alpha_min, bool moments,
+                                   double blank_thresh, bool blank_rule, bool domain) {
   const int64_t H = color.size(2), W = color.size(3);
   check_plane(color, "color", 3, H, W);
   check_plane(albedo, "albedo", 3, H, W);
@@ -744,6 +809,14 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   in.moments = moments;
   in.nrow = moments ? kRow + 2 : n_max > 0 ? kRow + 1 : kRow;
   in.nfeat = moments ? kFeat + 2 : n_max > 0 ? kFeat + 1 : kFeat;
+  in.blank_thresh = static_cast<float>(blank_thresh);
+  TORCH_CHECK(blank_thresh > 0.0 || (!domain && !blank_rule),
+              "the blank-albedo rule and the surface domain need blank_thresh > 0");
+  in.blank_rule = blank_rule;
+  if (domain) {   // two more planar rows, after the features' (and d's)
+    in.dom_row = in.nrow;
+    in.nrow += 2;
+  }
   torch::Tensor length_plane = n_max > 0 ? torch::empty({1, 1, H, W}, color.options())
                                          : torch::empty({1, 1, 0, 0}, color.options());
   if (n_max > 0) in.length_out = length_plane.data_ptr<float>();
@@ -770,7 +843,7 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
 
   const int n = static_cast<int>(boxes.size());
   std::vector<LevelOut> levels(n);
-  std::vector<torch::Tensor> outputs;
+  std::vector<torch::Tensor> outputs, domains;
   int64_t h = H, w = W;
   for (int k = 0; k < n; ++k) {
     LevelOut& L = levels[k];
@@ -787,8 +860,14 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
       L.x1 = static_cast<int>(b[2]); L.y1 = static_cast<int>(b[3]);
       outputs.push_back(torch::empty({1, b[3] - b[1], b[2] - b[0], in.nfeat}, color.options()));
       L.data = outputs.back().data_ptr<float>();
+      if (domain) {
+        domains.push_back(torch::empty({1, 2, b[3] - b[1], b[2] - b[0]}, color.options()));
+        L.dom = domains.back().data_ptr<float>();
+        L.dom_row = in.dom_row;
+      }
     } else {
       outputs.push_back(torch::empty({1, 0, 0, in.nfeat}, color.options()));
+      if (domain) domains.push_back(torch::empty({1, 2, 0, 0}, color.options()));
     }
     h = (h + 1) / 2;
     w = (w + 1) / 2;
@@ -805,6 +884,7 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
     for (int64_t y = begin; y < end; ++y) level_row(in, levels, scratch, top, static_cast<int>(y), row.data(), true);
   });
   outputs.push_back(length_plane);
+  outputs.insert(outputs.end(), domains.begin(), domains.end());
   return outputs;
 }
 
@@ -999,13 +1079,15 @@ inline void drop_non_finite(float* v, float* dq, const float* nr[4], int64_t W, 
 // albedo + eps, 1 + eps where the ray escaped); state (1, H, W, 8), float32 or float16, the next
 // frame's history: that radiance, depth * (1 / depth_scale), normal, and the history length n
 // from prepare's last output (length, (1, 1, H, W); None / empty: 0) per pixel (float16
-// saturating at 65504; n is a small integer, exact).
+// saturating at 65504; n is a small integer, exact). blank_thresh > 0: the blank-albedo rule
+// (features.unmodulated_albedo, NetworkConfig.unmodulated_blank_albedo) on the frame's own albedo:
+// d = 1 + eps where a hit's albedo is below it in every channel.
 void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor base, int64_t base_scale,
                       std::vector<torch::Tensor> finer, std::vector<std::vector<int64_t>> boxes,
                       std::vector<int64_t> scales, std::vector<std::vector<int64_t>> regions,
                       std::vector<double> radii, std::vector<double> bands, double gaze_x, double gaze_y,
                       torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps,
-                      double depth_scale, c10::optional<torch::Tensor> length) {
+                      double depth_scale, c10::optional<torch::Tensor> length, double blank_thresh) {
   const int64_t H = radiance.size(2), W = radiance.size(3);
   check_plane(radiance, "radiance", 3, H, W);
   const float* len = nullptr;
@@ -1025,6 +1107,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     layers.push_back(make_layer(finer[j], boxes[j], scales[j], regions[j], radii[j], bands[j]));
   const float gx = static_cast<float>(gaze_x), gy = static_cast<float>(gaze_y);
   const float e = static_cast<float>(eps), esc = static_cast<float>(1.0 + eps);
+  const float bt = static_cast<float>(blank_thresh);
   // tap tables: base over the whole frame, finer layers over their regions; columns index a
   // blended row (stride 1), rows the layer itself
   Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, 1);
@@ -1049,6 +1132,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination, then radiance, of one row
     std::vector<float> tmp(3 * static_cast<size_t>(widest) + 8);   // + 8: upsample_cols' block loads
     std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W)), dq(static_cast<size_t>(W));
+    std::vector<float> one(bt > 0.f ? static_cast<size_t>(W) : 0);   // 1 where the albedo is blank
     std::vector<float> fix;   // drop_non_finite's normal / length rows, sized on first use
     for (int64_t y = begin; y < end; ++y) {
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
@@ -1070,14 +1154,30 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       }
       const int64_t row = y * W;
       const float* dr = dep + row;
+      if (bt > 0.f) {   // the rule's mask: a hit below bt in every channel
+        const float *a0 = alb + row, *a1 = alb + plane + row, *a2 = alb + 2 * plane + row;
+        #pragma omp simd
+        for (int64_t x = 0; x < W; ++x)
+          one[x] = ((a0[x] < bt) & (a1[x] < bt) & (a2[x] < bt) & (dr[x] > 0.f)) ? 1.f : 0.f;
+      }
       for (int c = 0; c < 3; ++c) {   // max(expm1(.), 0) * d, in place
         const float* a = alb + c * plane + row;
         float* vc = v.data() + c * W;
-        #pragma omp simd
-        for (int64_t x = 0; x < W; ++x) {
-          const float ax = a[x];   // loaded unconditionally so the select is if-convertible
-          const float d = dr[x] <= 0.f ? esc : ax + e;
-          vc[x] = vmax(expm1_(vc[x]), 0.f) * d;
+        if (bt > 0.f) {
+          const float* o = one.data();
+          #pragma omp simd
+          for (int64_t x = 0; x < W; ++x) {
+            const float ax = o[x] != 0.f ? 1.f : a[x];   // features.unmodulated_albedo
+            const float d = dr[x] <= 0.f ? esc : ax + e;
+            vc[x] = vmax(expm1_(vc[x]), 0.f) * d;
+          }
+        } else {
+          #pragma omp simd
+          for (int64_t x = 0; x < W; ++x) {
+            const float ax = a[x];   // loaded unconditionally so the select is if-convertible
+            const float d = dr[x] <= 0.f ? esc : ax + e;
+            vc[x] = vmax(expm1_(vc[x]), 0.f) * d;
+          }
         }
       }
       // the radiance planes and the next frame's history, pixel-interleaved
@@ -1683,37 +1783,6 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
   return out;
 }
 
-// features.unmodulated_albedo in one pass (issue 12's blank-albedo rule): a new (1, 3, H, W) albedo
-// with 1 in every channel where the surface was hit (depth > 0) and its albedo is below `thresh` in
-// every channel, the input elsewhere. The same decision as the reference's
-// amax(albedo) < thresh & depth > 0: a NaN channel fails its comparison there and here, so such a
-// pixel keeps its values. The PyTorch version is three full-resolution ops (about 10 ms at 1080p on
-// 2 cores); this loop vectorises. albedo, depth: contiguous float32 (1, 3, H, W), (1, 1, H, W).
-torch::Tensor unmodulated_albedo(torch::Tensor albedo, torch::Tensor depth, double thresh) {
-  TORCH_CHECK(albedo.dtype() == torch::kFloat32 && albedo.dim() == 4 && albedo.size(0) == 1 && albedo.size(1) == 3
-              && albedo.is_contiguous(), "albedo must be a contiguous float32 (1, 3, H, W) tensor, got ", albedo.sizes());
-  TORCH_CHECK(depth.dtype() == torch::kFloat32 && depth.dim() == 4 && depth.size(0) == 1 && depth.size(1) == 1
-              && depth.size(2) == albedo.size(2) && depth.size(3) == albedo.size(3) && depth.is_contiguous(),
-              "depth must be a contiguous float32 (1, 1, H, W) tensor of the albedo's size, got ", depth.sizes());
-  torch::Tensor out = torch::empty_like(albedo);
-  const int64_t n = depth.numel();
-  const float t = static_cast<float>(thresh);
-  const float* a = albedo.data_ptr<float>();
-  const float* d = depth.data_ptr<float>();
-  float* o = out.data_ptr<float>();
-  at::parallel_for(0, n, 16384, [&](int64_t begin, int64_t end) {
-    const float* a0 = a; const float* a1 = a + n; const float* a2 = a + 2 * n;
-    float* o0 = o; float* o1 = o + n; float* o2 = o + 2 * n;
-    for (int64_t i = begin; i < end; ++i) {
-      const bool blank = (a0[i] < t) & (a1[i] < t) & (a2[i] < t) & (d[i] > 0.f);
-      o0[i] = blank ? 1.f : a0[i];
-      o1[i] = blank ? 1.f : a1[i];
-      o2[i] = blank ? 1.f : a2[i];
-    }
-  });
-  return out;
-}
-
 // features.frame_depth_scale in one pass: the mean view depth of the pixels that hit (depth > 0),
 // 1 where none did. Float sums over blocks of 1024 pixels (8-wide AVX2 lanes, as torch's own
 // float reduction), added up in double; agrees with the reference to float rounding.
@@ -1787,13 +1856,13 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("motion"), py::arg("prev"), py::arg("prev_depth_scale"), py::arg("depth_scale"), py::arg("eps"),
         py::arg("depth_tol"), py::arg("normal_cos"), py::arg("boxes"), py::arg("compress"), py::arg("n_max"),
         py::arg("per_scale"), py::arg("prev_acc") = py::none(), py::arg("acc_out") = py::none(),
-        py::arg("alpha_min") = 0.0, py::arg("moments") = false, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
+        py::arg("alpha_min") = 0.0, py::arg("moments") = false, py::arg("blank_thresh") = 0.0,
+        py::arg("blank_rule") = false, py::arg("domain") = false, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
         py::arg("a_gain") = py::none(),
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
-  m.def("unmodulated_albedo", &unmodulated_albedo, "features.unmodulated_albedo (the blank-albedo rule), one pass");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");
   m.def("expm1", &expm1_tensor, "expm1(x) as the kernels compute it");
