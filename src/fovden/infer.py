@@ -304,11 +304,12 @@ class Backend:
         of the whole frame, so a crop reads the full-resolution history and history length like
         the full run.
 
-        ``f["albedo"]`` is the frame's own albedo. With ``NetworkConfig.unmodulated_blank_albedo`` the
-        blank-albedo rule (:func:`fovden.model.features.unmodulated_albedo`) is applied to what ``d``
-        is made of, here and in stage 3 (the PyTorch backend replaces ``f["albedo"]`` by the rule's, a
-        new tensor; the fused kernels apply it on the fly in both passes); the surface domain
-        (``domain_mask``; :attr:`FrameFeatures.domains`) is read from the frame's own albedo."""
+        ``f["albedo"]`` is the frame's own albedo, and ``f`` is not changed. With
+        ``NetworkConfig.unmodulated_blank_albedo`` the blank-albedo rule
+        (:func:`fovden.model.features.unmodulated_albedo`) is applied to what ``d`` is made of (the
+        PyTorch backend on a copy, whose ``d`` stage 3 re-modulates with; the fused kernels on the fly,
+        here and again in stage 3); the surface domain (``domain_mask``; :attr:`FrameFeatures.domains`)
+        is read from the frame's own albedo."""
         raise NotImplementedError
 
     def run_scale(self, scale: int, features: torch.Tensor, coarse: torch.Tensor | None,
@@ -361,8 +362,7 @@ class TorchBackend(Backend):
             pyr_d = domain_pyramid(surface_domain(f["albedo"], f["depth"]), self.model.n_scales)
             domains = {i: None if computed is None else crop(pyr_d[i - 1], computed)
                        for i, (_, computed) in regions.items()}
-        if cfg.unmodulated_blank_albedo:
-            f["albedo"] = unmodulated_albedo(f["albedo"], f["depth"])
+        albedo = unmodulated_albedo(f["albedo"], f["depth"]) if cfg.unmodulated_blank_albedo else f["albedo"]
         state = None if prev is None else prev.permute(0, 3, 1, 2)   # (N, 8, H, W) view of (N, H, W, 8)
         warped_acc = None
         if state is None:
@@ -387,7 +387,7 @@ class TorchBackend(Backend):
             relstd = relative_std(acc) if cfg.input_std else None
         scale = frame_depth_scale(f["depth"])
         per_scale = cfg.demodulate_per_scale
-        lin, d = linear_features(f["color"] if acc is None else acc[:, 0:3], f["albedo"], f["normal"], f["depth"],
+        lin, d = linear_features(f["color"] if acc is None else acc[:, 0:3], albedo, f["normal"], f["depth"],
                                  history, valid, scale, eps=cfg.demod_eps, demodulate=not per_scale, length=length,
                                  relstd=relstd)
         lin_pyr = build_pyramid(lin, self.model.n_scales)
