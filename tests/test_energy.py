@@ -34,6 +34,7 @@ def _frame(seed=0, shift=0.0, h=H, w=W):
 
 def _model(window=5, **kw):
     torch.manual_seed(0)
+    kw.setdefault("exposure_key", 0.0)    # the tests rebuild the coarsest scale's input in the scene's units
     model = MultiScaleDenoiser(NetworkConfig(energy_window=window, accumulate_input=True, **kw)).eval()
     if model.config.band_gain:            # b = sigmoid(4 logit + 3) about 0.5, varying: the band gain matters
         with torch.no_grad():

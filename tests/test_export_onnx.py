@@ -340,6 +340,11 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
     assert 0 < valid.mean() < 1                                   # part valid, part disoccluded
     assert (valid == v["valid"]).all()
     _close(history, v["history"], rel=1e-5)
+    # the input exposure k (manifest definitions k, exposed): the network sees k * colour and history
+    kx = float(v["exposure"].reshape(())) if "exposure_key" in k else 1.0
+    if "exposure_key" in k:
+        assert m["definitions"]["k"].startswith("the sequence's input exposure") and kx != 1.0
+    color, history = kx * color, kx * history
     parts = [color, normal[:, :2], depth / depth_scale, history, valid]
     if cfg["history_length"]:
         n = np.where(valid > 0, np.minimum(warp(v["prev_length"], motion, "nearest") + 1,
@@ -347,7 +352,7 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
         assert (n == v["length"]).all()
         parts.append(1.0 / n)
         if cfg.get("accumulate_input"):                            # SVGF's accumulation of the input
-            prev_acc = warp(v["prev_acc"], motion)
+            prev_acc = kx * warp(v["prev_acc"], motion)             # kept in the scene's units
             acc = prev_acc[:, 0:3] + np.maximum(cfg["accumulate_alpha_min"], 1.0 / n) * (color - prev_acc[:, 0:3])
             if cfg.get("input_std"):                               # its moments and accum.relstd
                 lw = np.array(k["luminance"]).reshape(1, 3, 1, 1)
@@ -359,7 +364,7 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
                 relstd = np.minimum(np.sqrt(np.maximum(rms ** 2 - mean ** 2, 0)) / (np.maximum(mean, 0)
                                                                                       + k["relstd_eps"]), k["relstd_max"])
                 assert relstd.max() > 0.05                            # the moments differ from the mean's square
-            _close(acc, v["acc"], rel=1e-5)
+            _close(acc / kx, v["acc"], rel=1e-5)
             parts[0] = acc[:, 0:3]
             if cfg.get("input_std"):
                 parts.append(relstd)
@@ -394,7 +399,7 @@ def test_whole_frame_step_from_the_manifest_matches_the_network(export):
         dom_c = None if domains is None or i == cfg["n_scales"] else domains[i]
         coarse = scale_step(export, i, pyramid[i - 1], coarse, dom_i, dom_c)
         _close(coarse, export.vector(f"scale{i}", "result"))
-    radiance = np.maximum(np.expm1(coarse), 0.0) * d
+    radiance = np.maximum(np.expm1(coarse), 0.0) * d / kx
     _close(radiance, v["radiance"])
 
 

@@ -370,7 +370,7 @@ def test_float16_history_is_close_to_float32_and_is_used(fused, use_fused):
 
 
 def test_float16_history_saturates_instead_of_overflowing(fused):
-    model = MultiScaleDenoiser().eval()
+    model = MultiScaleDenoiser(NetworkConfig(exposure_key=0.0)).eval()   # no input exposure
     f = _frame(40, 64, seed=3)
     f["color"] = f["color"] * 1e6                              # radiance far above float16's 65504
     for use_fused in (True, False):
@@ -378,6 +378,15 @@ def test_float16_history_saturates_instead_of_overflowing(fused):
         den(f)
         state = den.history_state()
         assert torch.isfinite(state).all() and float(state[:, :3].max()) == 65504.0
+    # with the input exposure (NetworkConfig.exposure_key) the history is kept near the key's level,
+    # so the same frame is kept in float16 without saturating
+    exposed = MultiScaleDenoiser(NetworkConfig(exposure_key=0.18)).eval()
+    for use_fused in (True, False):
+        den = FoveatedDenoiser(model=exposed, fused=use_fused, full=True)
+        out = den(f).radiance
+        state = den.history_state()
+        assert torch.isfinite(state).all() and float(state[:, :3].max()) > 65504.0
+        assert torch.allclose(state[:, :3], out, rtol=2e-3)     # float16 rounding of the kept radiance
 
 
 def test_a_failed_build_falls_back_to_the_reference_path(monkeypatch, tmp_path, capfd):
@@ -413,9 +422,11 @@ def test_blank_albedo_pixels_agree_on_both_paths(blank):
 
 # ------------------------------------------------------------------ accumulated input (SVGF-style)
 
-def _accumulating_model():
+def _accumulating_model(exposure_key=0.0):
+    """Without the input exposure by default: the tests below compare the kept accumulation with
+    the colour bit for bit (with it, the kept values are k * colour rounded, then divided by k)."""
     torch.manual_seed(0)
-    return MultiScaleDenoiser(NetworkConfig(accumulate_input=True)).eval()
+    return MultiScaleDenoiser(NetworkConfig(accumulate_input=True, exposure_key=exposure_key)).eval()
 
 
 @pytest.mark.parametrize("half_history", [False, True])

@@ -88,9 +88,12 @@ def test_moving_gaze_over_several_frames_uses_history(model):
         assert out.radiance.shape == (1, 3, H, W)
         assert torch.isfinite(out.radiance).all() and (out.radiance >= 0).all()
         assert out.layout.gaze == g
-        # the history the next frame reads is this output, as stored (float16, saturating at 65504)
-        stored = den.history_state()[:, :3].float()
-        assert torch.equal(stored, out.radiance.clamp_max(65504.0).half().float())
+        # the history the next frame reads is this output, as stored (float16, saturating at 65504),
+        # kept in the input exposure's units (history_state() gives it back in the scene's)
+        k = den._exposure
+        stored = den._state[..., :3].permute(0, 3, 1, 2).float()
+        assert torch.allclose(stored, (out.radiance * k).clamp_max(65504.0).half().float(), rtol=1e-3, atol=1e-7)
+        assert torch.allclose(den.history_state()[:, :3], stored / k)
     # the history changes the result: same frame, with and without history
     with_hist = den(_frame(seed=9, shift=1.0), gaze=gazes[-1]).radiance
     den.reset()
@@ -225,6 +228,7 @@ def test_foveated_crops_read_the_history_length_like_the_full_run(model):
         assert float(n.min()) == 1 and float(n.max()) == 2 and 0.2 < float((n == 1).float().mean()) < 0.8
         fov = FoveatedDenoiser(model=model, halo=model.halo, fused=fused)
         fov._state, fov._state_scale = full._state.clone(), full._state_scale   # one layout on both paths
+        fov._exposure = full._exposure                         # the history's units (NetworkConfig.exposure_key)
         gaze = (150.3, 100.7)
         out_fov, out_full = fov(frames[2], gaze=gaze), full(frames[2])
         for i in (1, 2, 3):

@@ -165,6 +165,7 @@ def test_foveated_crops_equal_the_full_run_with_the_exact_halo(gaze, fused):
         full(f)
     fov = FoveatedDenoiser(model=model, halo=model.halo, fused=fused, half_history=False)
     fov._state, fov._state_scale, fov._acc = full._state.clone(), full._state_scale, full._acc.clone()
+    fov._exposure = full._exposure                           # the history's units (NetworkConfig.exposure_key)
     assert float(full._acc[..., 3].max()) > 0
     out_fov, out_full = fov(frames[2], gaze=gaze), full(frames[2])
     checked = 0

@@ -462,7 +462,8 @@ def _log(tmp_path) -> list[dict]:
 def test_tiny_overfit_lowers_the_loss_clearly(tmp_path, prediction):
     """Direct prediction starts at the noisy input; kernel prediction starts as a 5x5 box
     filter (uniform softmax), already far below it, and must still improve on it."""
-    net = dataclasses.replace(TINY, prediction=prediction, output_channels=None)
+    # without the input exposure: the thresholds below were measured without it
+    net = dataclasses.replace(TINY, prediction=prediction, output_channels=None, exposure_key=0.0)
     data = write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
     clips = SequenceClips([data], frames=3, crop=0, random=False)
     torch.manual_seed(0)   # the initial network of the run below (seed 0: torch.manual_seed(0 * 7919 + rank 0))
@@ -706,7 +707,8 @@ def test_accumulate_input_over_init_weights_trains_and_infers_like_the_unroll(tm
         plain, acc = unroll(first.model.eval(), frames), unroll(acc_net.eval(), frames)
     assert plain[-1].state.acc is None
     # the state carries the accumulated input: frame 0 is its own input, later frames a blend
-    assert torch.equal(acc[0].state.acc, frames[0].color)
+    # (with the input exposure the kept value is (k * colour) / k: the colour to float rounding)
+    assert torch.allclose(acc[0].state.acc, frames[0].color, rtol=1e-6, atol=0)
     want = accumulate_input(frames[1].color, None, acc[1].state.length, 0.2)
     assert torch.equal(want, frames[1].color)                    # no previous: the input itself
     assert float(acc[-1].state.length.max()) == 4

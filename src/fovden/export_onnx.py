@@ -40,7 +40,8 @@ import torch
 from . import __version__
 from .errors import FovdenError
 from .model import channels as ch
-from .model.features import BLANK_ALBEDO, LUMINANCE, RELSTD_EPS, RELSTD_MAX, domain_pyramid, surface_domain
+from .model.features import (BLANK_ALBEDO, EXPOSURE_BIN, EXPOSURE_EPS, LUMINANCE, RELSTD_EPS, RELSTD_MAX,
+                             domain_pyramid, surface_domain)
 from .model.filtering import DOMAIN_KERNEL_EPS
 from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
@@ -61,7 +62,7 @@ INPUT_NAME, OUTPUT_NAME = "input", "output"
 #: What the frame-level test vectors hold, in the order written (see :func:`vectors`).
 FRAME_VECTORS = ("color", "albedo", "normal", "depth", "motion",
                  "prev_radiance", "prev_depth", "prev_normal", "prev_length",
-                 "history", "valid", "length", "d", "depth_scale", "radiance", "prev_acc", "acc")
+                 "history", "valid", "length", "d", "depth_scale", "radiance", "prev_acc", "acc", "exposure")
 #: Vectors only a network with ``accumulate_input`` has: the previous and this frame's accumulated input.
 ACC_VECTORS = ("prev_acc", "acc")
 
@@ -219,7 +220,8 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
         accumulated input, only with ``accumulate_input``): frame 1's buffers (``color`` ..
         ``motion``), frame 0's output and G-buffer (``prev_*``), and what the step computed from
         them (the warped ``history``, ``valid``, ``length``, ``d``, ``depth_scale`` (1, 1, 1, 1)
-        and the final ``radiance``).
+        and the final ``radiance``); with ``exposure_key`` also ``exposure``, the sequence's input
+        exposure k (1, 1, 1, 1), set on frame 0 (whose colour is not a vector).
     """
     from .synthetic import synthetic_frame
     from .train.unroll import FrameInputs, denoise_step
@@ -264,10 +266,12 @@ def vectors(model: MultiScaleDenoiser, width: int, height: int, seed: int = VECT
     values = {"color": frame.color, "albedo": frame.albedo, "normal": frame.normal, "depth": frame.depth,
               "motion": frame.motion, "prev_radiance": prev.radiance, "prev_depth": prev.depth,
               "prev_normal": prev.normal, "prev_length": prev.length, "history": state.history,
-              "valid": state.valid, "length": state.length, "d": state.d, "depth_scale": frame.depth_scale,
-              "radiance": radiance, "prev_acc": prev.acc, "acc": state.acc}
+              "valid": state.valid, "length": state.length, "depth_scale": frame.depth_scale,
+              "d": state.d if state.exposure is None else state.d * state.exposure,   # the manifest's d (no 1 / k)
+              "radiance": radiance, "prev_acc": prev.acc, "acc": state.acc, "exposure": state.exposure}
     names = [k for k in FRAME_VECTORS if (model.config.history_length or k not in ("prev_length", "length"))
-             and (model.config.accumulate_input or k not in ACC_VECTORS)]
+             and (model.config.accumulate_input or k not in ACC_VECTORS)
+             and (model.config.exposure_key or k != "exposure")]
     return scales, {k: _f32(values[k]) for k in names}
 
 
@@ -384,8 +388,8 @@ def manifest(model: MultiScaleDenoiser, payload: dict[str, Any], weights: Path, 
         "scales": [_scale_entry(model, i, unet_files[i]) for i in range(1, n + 1)],
         "combine": _combine(c),
         "final": {
-            "radiance": "max(expm1(result_1), 0) * d",
-            "layer_radiance": "layer i alone: max(expm1(result_i), 0) * down_i(d)",
+            "radiance": "max(expm1(result_1), 0) * d" + (" / k" if c.exposure_key else ""),
+            "layer_radiance": "layer i alone: max(expm1(result_i), 0) * down_i(d)" + (" / k" if c.exposure_key else ""),
         },
         "history_state": _history_state(c),
         "crops": {"alignment": model.alignment, "halo": model.halo,
@@ -425,6 +429,9 @@ def _constants(c) -> dict[str, Any]:
             out["accumulate_alpha_min"] = c.accumulate_alpha_min
         if c.input_std:          # the moments and accum.relstd, docs/onnx.md step 2
             out.update(luminance=list(LUMINANCE), relstd_eps=RELSTD_EPS, relstd_max=RELSTD_MAX)
+    if c.exposure_key:
+        out.update(exposure_key=c.exposure_key, exposure_bin=EXPOSURE_BIN, exposure_eps=EXPOSURE_EPS,
+                   luminance=list(LUMINANCE))
     if c.prediction == "kernel":
         out.update(kernel_size=c.kernel_size, history_kernel_size=c.history_kernel_size, masked_kernel_eps=1e-6)
         if c.domain_mask:
@@ -486,6 +493,15 @@ def _definitions(c) -> dict[str, str]:
                  "wn = warp(prev_normal) (the bilinear mix, not renormalised), hit = depth > 0, "
                  "prev_hit = wd > 0; 0 everywhere on the first frame",
     }
+    if c.exposure_key:
+        out["k"] = (f"the sequence's input exposure (Intel Open Image Denoise's autoexposure): k = {c.exposure_key} / "
+                    f"2^mean(log2 L_b) over the {EXPOSURE_BIN} x {EXPOSURE_BIN}-pixel bins b of the sequence's FIRST "
+                    f"frame (the last row / column of bins partial: their own mean) whose mean luminance L_b "
+                    f"({LUMINANCE[0]} R + {LUMINANCE[1]} G + {LUMINANCE[2]} B of color) exceeds {EXPOSURE_EPS}; "
+                    "k = 1 if none does; fixed until the history is dropped (a cut), then set again")
+        out["exposed"] = ("the network and every step below see k * color, k * history and k * warp(prev_acc) in "
+                          "place of color, history and warp(prev_acc); what is kept between frames (the final "
+                          "radiance, acc) is divided by k again, in the scene's units")
     if c.history_length:
         out["n"] = (f"history length: n = min(warp_nearest(prev_n) + 1, {ch.HISTORY_LENGTH_MAX}) where "
                     "valid = 1, else 1; n = 1 everywhere on the first frame; kept at full resolution")

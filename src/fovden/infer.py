@@ -46,7 +46,7 @@ from .boxes import Box, box_area, expand_box  # noqa: F401 (box_area re-exported
 from .foveation import Display, FoveationLayout, layer_scale, layer_size, make_layout, parse_display
 from . import kernels
 from .model.channels import HISTORY_LENGTH_MAX
-from .model.features import (BLANK_ALBEDO, accumulate_input, domain_pyramid, surface_domain, relative_std, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
+from .model.features import (BLANK_ALBEDO, accumulate_input, autoexposure, domain_pyramid, surface_domain, relative_std, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
                              to_radiance)
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
@@ -112,16 +112,16 @@ class LayerResult:
         log_illum: (1, 3, h, w) denoised log-illumination over ``box``.
         radiance: (1, 3, h, w) the same re-modulated by the layer's downsampled albedo; computed
             on first access from ``demod`` (the frame's full-resolution :class:`Demodulation`)
-            unless given.
+            unless given, in the scene's units (``log_illum`` is in the input exposure's, ``exposure``).
         box: the exact (core) region of this layer that ``log_illum`` covers, layer pixels.
         computed: the region the UNet actually ran on (box + halo, clipped), layer pixels.
         size: ``(width, height)`` of the whole layer.
     """
 
     def __init__(self, scale: int, log_illum: torch.Tensor, radiance: torch.Tensor | None, box: Box,
-                 computed: Box, size: tuple[int, int], demod: Demodulation | None = None):
+                 computed: Box, size: tuple[int, int], demod: Demodulation | None = None, exposure: float = 1.0):
         self.scale, self.log_illum, self.box, self.computed, self.size = scale, log_illum, box, computed, size
-        self._radiance, self._demod = radiance, demod
+        self._radiance, self._demod, self._exposure = radiance, demod, exposure
 
     @property
     def radiance(self) -> torch.Tensor:
@@ -131,7 +131,7 @@ class LayerResult:
             demod = self._demod.tensor
             h, w = demod.shape[-2:]
             d = downsample_to_layer(demod[..., y0 * s:min(h, y1 * s), x0 * s:min(w, x1 * s)], self.scale)
-            self._radiance = to_radiance(self.log_illum.float(), d).contiguous()
+            self._radiance = (to_radiance(self.log_illum.float(), d) / self._exposure).contiguous()
         return self._radiance
 
     def __repr__(self) -> str:
@@ -203,6 +203,10 @@ class FrameFeatures:
             ``per_scale`` (:func:`fovden.model.features.domain_pyramid` cropped; None where the
             scale is skipped) of a network with ``domain_mask``; None: none to respect (the network
             has no mask, or every pixel of the frame is an ordinary surface).
+        exposure: the input exposure ``k`` the frame was read with (``NetworkConfig.exposure_key``;
+            :meth:`FoveatedDenoiser.__call__` sets it on the first frame of a history): the network
+            sees ``k * color``, the history state and ``acc`` are kept in those units, and stage 3
+            hands the radiance out divided by ``k``.
     """
 
     per_scale: dict[int, torch.Tensor | None]
@@ -211,6 +215,7 @@ class FrameFeatures:
     length: torch.Tensor | None
     acc: torch.Tensor | None = None
     domains: dict[int, torch.Tensor | None] | None = None
+    exposure: float = 1.0
 
 
 def any_domain(domains: dict[int, torch.Tensor | None] | None, regions) -> dict[int, torch.Tensor | None] | None:
@@ -295,12 +300,14 @@ class Backend:
 
     def features(self, f: dict[str, torch.Tensor], prev: torch.Tensor | None, prev_scale: float,
                  regions: dict[int, tuple[Box | None, Box | None]], prev_acc: torch.Tensor | None = None,
-                 state_dtype: torch.dtype = torch.float16) -> FrameFeatures:
+                 state_dtype: torch.dtype = torch.float16, exposure: float = 1.0) -> FrameFeatures:
         """Stage 1. ``prev``: the history state (N, H, W, 8) as stored, or None (first frame, cut);
         ``prev_scale``: the depth scale its depth is divided by; ``regions``: scale ->
         ``(exact, computed)`` boxes (:meth:`FoveatedDenoiser.regions`); ``prev_acc``: the previous
         accumulated input as kept (N, H, W, 4) (:func:`keep_acc`) of a network
-        with ``accumulate_input``, or None; ``state_dtype``: the dtype history is kept in. Features are
+        with ``accumulate_input``, or None; ``state_dtype``: the dtype history is kept in; ``exposure``:
+        the input exposure ``k`` (:attr:`FrameFeatures.exposure`; ``prev`` and ``prev_acc`` are in its
+        units). Features are
         of the whole frame, so a crop reads the full-resolution history and history length like
         the full run.
 
@@ -355,8 +362,10 @@ class TorchBackend(Backend):
     :mod:`fovden.pyramid`): any device, any batch. Reads the interleaved history state through
     a permuted (N, 8, H, W) view (no copy)."""
 
-    def features(self, f, prev, prev_scale, regions, prev_acc=None, state_dtype=torch.float16) -> FrameFeatures:
+    def features(self, f, prev, prev_scale, regions, prev_acc=None, state_dtype=torch.float16,
+                 exposure=1.0) -> FrameFeatures:
         cfg = self.model.config
+        color = f["color"] * exposure if exposure != 1.0 else f["color"]   # the history is in k's units already
         domains = None
         if cfg.reads_domain:   # from the frame's own albedo, before the rule below
             pyr_d = domain_pyramid(surface_domain(f["albedo"], f["depth"]), self.model.n_scales)
@@ -366,7 +375,7 @@ class TorchBackend(Backend):
         state = None if prev is None else prev.permute(0, 3, 1, 2)   # (N, 8, H, W) view of (N, H, W, 8)
         warped_acc = None
         if state is None:
-            history = torch.zeros_like(f["color"])
+            history = torch.zeros_like(color)
             valid = torch.zeros_like(f["depth"])
         elif cfg.accumulate_input and prev_acc is not None:   # one pass: [radiance, acc, depth, normal]
             k = 4 if cfg.input_std else 3                        # [RGB(, rms)]
@@ -383,11 +392,11 @@ class TorchBackend(Backend):
                                               HISTORY_LENGTH_MAX)
         acc = relstd = None
         if cfg.accumulate_input:
-            acc = accumulate_input(f["color"], warped_acc, length, cfg.accumulate_alpha_min, cfg.input_std)
+            acc = accumulate_input(color, warped_acc, length, cfg.accumulate_alpha_min, cfg.input_std)
             relstd = relative_std(acc) if cfg.input_std else None
         scale = frame_depth_scale(f["depth"])
         per_scale = cfg.demodulate_per_scale
-        lin, d = linear_features(f["color"] if acc is None else acc[:, 0:3], albedo, f["normal"], f["depth"],
+        lin, d = linear_features(color if acc is None else acc[:, 0:3], albedo, f["normal"], f["depth"],
                                  history, valid, scale, eps=cfg.demod_eps, demodulate=not per_scale, length=length,
                                  relstd=relstd)
         lin_pyr = build_pyramid(lin, self.model.n_scales)
@@ -399,7 +408,7 @@ class TorchBackend(Backend):
         pyr = {i: None if computed is None else level(i, computed) for i, (_, computed) in regions.items()}
         # a batch stores every depth / the first frame's scale
         return FrameFeatures(pyr, Demodulation.of(d), float(scale.flatten()[0]), length,
-                             None if acc is None else keep_acc(acc, state_dtype), any_domain(domains, regions))
+                             None if acc is None else keep_acc(acc, state_dtype), any_domain(domains, regions), exposure)
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
@@ -417,7 +426,8 @@ class TorchBackend(Backend):
         drop_non_finite(planar)
         state = d.new_empty(n, h, w, 8, dtype=state_dtype)
         state.permute(0, 3, 1, 2).copy_(planar.clamp_max(HALF_MAX) if state_dtype == torch.float16 else planar)
-        return planar[:, 0:3], state
+        radiance = planar[:, 0:3]   # in the input exposure's units, as the state keeps it
+        return (radiance * (1.0 / feats.exposure) if feats.exposure != 1.0 else radiance), state
 
     def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout) -> torch.Tensor:
         """Coarse-to-fine alpha blend at full resolution, region-wise (paper Sec. 2.1)."""
@@ -458,7 +468,8 @@ class FusedBackend(Backend):
         c = f["color"]
         return c.shape[0] == 1 and c.device.type == "cpu" and c.dtype == torch.float32
 
-    def features(self, f, prev, prev_scale, regions, prev_acc=None, state_dtype=torch.float16) -> FrameFeatures:
+    def features(self, f, prev, prev_scale, regions, prev_acc=None, state_dtype=torch.float16,
+                 exposure=1.0) -> FrameFeatures:
         cfg = self.model.config
         n = self.model.n_scales
         boxes = [list(regions[i][1]) if regions[i][1] is not None else [0, 0, 0, 0] for i in range(1, n + 1)]
@@ -477,7 +488,7 @@ class FusedBackend(Backend):
                                     HISTORY_LENGTH_MAX if cfg.history_length else 0,
                                     cfg.demodulate_per_scale, prev_acc, acc,
                                     cfg.accumulate_alpha_min if cfg.accumulate_input else 0.0, cfg.input_std,
-                                    blank, rule, cfg.reads_domain)
+                                    blank, rule, cfg.reads_domain, exposure)
         # level i: (1, h, w, C) -> a channels-last (1, C, h, w) view; outs[n]: this frame's n (1, 1, H, W);
         # outs[n + i]: level i's domain (1, 2, h, w) with domain_mask
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
@@ -485,7 +496,7 @@ class FusedBackend(Backend):
         if cfg.reads_domain:
             domains = {i: None if regions[i][1] is None else outs[n + i] for i in range(1, n + 1)}
         return FrameFeatures(pyr, Demodulation(f["albedo"], f["depth"], cfg.demod_eps, blank_rule=rule), scale,
-                             outs[n] if cfg.history_length else None, acc, any_domain(domains, regions))
+                             outs[n] if cfg.history_length else None, acc, any_domain(domains, regions), exposure)
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         n = self.model.n_scales
@@ -515,7 +526,8 @@ class FusedBackend(Backend):
         self.kernels.composite_finish(radiance, state, base.float(), base_scale, finer, boxes, scales, regions, radii,
                                       bands, float(gaze[0]), float(gaze[1]), f["albedo"], f["normal"], f["depth"],
                                       self.model.config.demod_eps, feats.depth_scale, feats.length,
-                                      BLANK_ALBEDO if self.model.config.unmodulated_blank_albedo else 0.0)
+                                      BLANK_ALBEDO if self.model.config.unmodulated_blank_albedo else 0.0,
+                                      1.0 / feats.exposure)
         return radiance, state
 
 
@@ -593,6 +605,7 @@ class FoveatedDenoiser:
         self.band = band
         self._state: torch.Tensor | None = None   # the history state (N, H, W, 8), see Backend
         self._state_scale = 1.0                   # the depth scale the state's depth is divided by
+        self._exposure = 1.0                      # the history's input exposure k (its radiance is in k's units)
         self._acc: torch.Tensor | None = None     # accumulated input (N, H, W, 4), accumulate_input only
         self.half_history = bool(half_history)
         if runtime != "torch" and half:
@@ -613,6 +626,7 @@ class FoveatedDenoiser:
         """Forget the temporal history (call on a camera cut or a new sequence); the history
         length starts again at 1."""
         self._state, self._state_scale, self._acc = None, 1.0, None
+        self._exposure = 1.0
 
     def layout(self, width: int, height: int, gaze: tuple[float, float]) -> FoveationLayout:
         """The foveation layout this denoiser uses for a frame size and gaze."""
@@ -677,8 +691,11 @@ class FoveatedDenoiser:
         regions = self._whole_regions(w, h) if full else self.regions(layout)
         backend = self._backend(f)
         prev = self._history(f)
+        if prev is None:   # a new history: its input exposure (NetworkConfig.exposure_key)
+            key = self.model.config.exposure_key
+            self._exposure = float(autoexposure(f["color"][:1], key).flatten()[0]) if key else 1.0
         feats = backend.features(f, prev, self._state_scale, regions, None if prev is None else self._acc,
-                                 self.history_dtype)
+                                 self.history_dtype, self._exposure)
         timings = {"prepare": self._clock() - t0}
         layers = self._run_layers(backend, feats, regions, (w, h), timings)
         t = self._clock()
@@ -757,6 +774,7 @@ class FoveatedDenoiser:
             return None
         state = self._state.permute(0, 3, 1, 2).to(torch.float32, memory_format=torch.contiguous_format, copy=True)
         state[:, 3:4] *= self._state_scale
+        state[:, 0:3] /= self._exposure          # kept in the input exposure's units
         return state
 
     @property
@@ -765,8 +783,9 @@ class FoveatedDenoiser:
         (``NetworkConfig.accumulate_input``; values as stored, e.g. float16-rounded), or None."""
         if self._acc is None:
             return None
-        return self._acc.permute(0, 3, 1, 2)[:, 0:3].to(torch.float32, memory_format=torch.contiguous_format,
-                                                         copy=True)
+        acc = self._acc.permute(0, 3, 1, 2)[:, 0:3].to(torch.float32, memory_format=torch.contiguous_format,
+                                                        copy=True)
+        return acc / self._exposure if self._exposure != 1.0 else acc   # kept in the exposure's units
 
     def _history(self, f: dict[str, torch.Tensor]) -> torch.Tensor | None:
         """The history state as stored (N, H, W, 8) (:class:`Backend`; its dtype, depth /
@@ -810,7 +829,8 @@ class FoveatedDenoiser:
             res = backend.run_scale(i, feats.per_scale[i], coarse, domain, coarse_domain)   # (1, 3, h_c, w_c) over `computed`
             timings[f"layer{i}"] = self._clock() - t
             log_exact = crop(res, sub_box(exact, computed))
-            layers[i] = LayerResult(i, log_exact, None, exact, computed, layer_size(size[0], size[1], i), feats.demod)
+            layers[i] = LayerResult(i, log_exact, None, exact, computed, layer_size(size[0], size[1], i), feats.demod,
+                                    feats.exposure)
             coarse_full, coarse_box = res, computed
         return layers
 

@@ -89,6 +89,7 @@ struct FrameInputs {
   float blank_thresh = 0.f;      // BLANK_ALBEDO; 0: no pixel is blank (neither is wanted)
   bool blank_rule = false;       // NetworkConfig.unmodulated_blank_albedo: blank pixels get albedo 1
                                  // in d (blank_row writes the row's albedo to RowWork::alb)
+  float color_scale = 1.f;       // the input exposure k (NetworkConfig.exposure_key): colour is read as k * color
   int dom_row = -1;              // >= 0 (NetworkConfig.domain_mask): the planar rows dom_row,
                                  // dom_row + 1 hold the domain [escaped, blank], averaged like the features
   std::vector<float> base_x, base_y;   // grid_sample coordinates of pixel centres (warp._base_grid)
@@ -140,21 +141,23 @@ inline void store_state8(at::Half* p, __m256 v, bool nt) {   // round to nearest
 }
 #endif
 
-// One row of outputs: src[0..2] (planar radiance) to the planes dst[0..2], and all 8 channel
-// rows of src (null = zeros) interleaved into state[x * 8 + c], with stores that bypass the cache.
+// One row of outputs: src[0..2] (planar radiance) times out_scale to the planes dst[0..2], and all
+// 8 channel rows of src (null = zeros) interleaved into state[x * 8 + c], with stores that bypass
+// the cache (the state keeps the radiance as it is: in the input exposure's units).
 // A float16 state saturates at 65504 (radiance, and depth / scale, which src[3] already is).
 template <typename T>
-inline void write_outputs(const float* const src[8], float* const dst[3], int64_t n, T* state) {
+inline void write_outputs(const float* const src[8], float* const dst[3], int64_t n, T* state, float out_scale) {
   constexpr bool half = std::is_same<T, at::Half>::value;
   int64_t x = 0;
 #if defined(__AVX2__)
+  const __m256 os = _mm256_set1_ps(out_scale);
   const bool nt_state = half ? (reinterpret_cast<uintptr_t>(state) & 15) == 0 : aligned32(state);
   const bool nt_planes = aligned32(dst[0]) && aligned32(dst[1]) && aligned32(dst[2]);
   const __m256 cap = _mm256_set1_ps(kHalfMax);
   for (; x + 8 <= n; x += 8) {
     __m256 r[8];
     for (int c = 0; c < 8; ++c) r[c] = src[c] ? _mm256_loadu_ps(src[c] + x) : _mm256_setzero_ps();
-    for (int c = 0; c < 3; ++c) store8(dst[c] + x, r[c], nt_planes);
+    for (int c = 0; c < 3; ++c) store8(dst[c] + x, _mm256_mul_ps(r[c], os), nt_planes);
     if (half)
       for (int c = 0; c < 4; ++c) r[c] = _mm256_min_ps(r[c], cap);
     transpose8(r);
@@ -162,7 +165,7 @@ inline void write_outputs(const float* const src[8], float* const dst[3], int64_
   }
 #endif
   for (; x < n; ++x) {
-    for (int c = 0; c < 3; ++c) dst[c][x] = src[c][x];
+    for (int c = 0; c < 3; ++c) dst[c][x] = src[c][x] * out_scale;
     for (int c = 0; c < 8; ++c) {
       const float v = src[c] ? src[c][x] : 0.f;
       state[x * 8 + c] = static_cast<T>(half && c < 4 ? std::min(v, kHalfMax) : v);
@@ -428,6 +431,7 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
   const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.f), halfv = _mm_set1_ps(0.5f);
   const __m128 amin = _mm_set1_ps(in.alpha_min), eps = _mm_set1_ps(in.eps), esc = _mm_set1_ps(in.escaped_factor);
   const __m128 sat = _mm_set1_ps(65504.f);
+  const __m128 cs = _mm_set1_ps(in.color_scale);
   int x = 0;
   // 4 pixels at a time: their taps, a 4x4 transpose to R, G, B planes, the blend as ATen's
   // vectorised lerp (base + coeff (end - start), coeff = w or w - 1), the kept values transposed back
@@ -441,7 +445,7 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
     const __m128 escaped = _mm_cmple_ps(_mm_loadu_ps(dep + x), zero);
     __m128 kept[4], v[3], e[3];
     for (int c = 0; c < 3; ++c) {
-      e[c] = _mm_loadu_ps(col[c] + x);
+      e[c] = _mm_mul_ps(_mm_loadu_ps(col[c] + x), cs);
       v[c] = _mm_fmadd_ps(coeff, _mm_sub_ps(e[c], h[c]), _mm_blendv_ps(e[c], h[c], low));
       const __m128 d = _mm_blendv_ps(_mm_add_ps(_mm_loadu_ps(alb[c] + x), eps), esc, escaped);
       _mm_storeu_ps(f[c] + x, in.per_scale ? v[c] : _mm_div_ps(v[c], d));
@@ -469,7 +473,7 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
     alignas(16) float kept[4] = {0.f, 0.f, 0.f, 0.f};
     float vs[3];
     for (int c = 0; c < 3; ++c) {
-      const float s0 = h[c], e = col[c][x];
+      const float s0 = h[c], e = col[c][x] * in.color_scale;
       const float v = std::fma(low ? alpha : alpha - 1.f, e - s0, low ? s0 : e);
       vs[c] = v;
       const float dc = escaped ? in.escaped_factor : alb[c][x] + in.eps;
@@ -553,9 +557,10 @@ void feature_row_impl(const FrameInputs& in, int y, RowWork& r, float* dst) {
     const float d0 = escaped ? in.escaped_factor : alb0[x] + in.eps;
     const float d1 = escaped ? in.escaped_factor : alb1[x] + in.eps;
     const float d2 = escaped ? in.escaped_factor : alb2[x] + in.eps;
-    f[0][x] = per_scale ? col0[x] : col0[x] / d0;
-    f[1][x] = per_scale ? col1[x] : col1[x] / d1;
-    f[2][x] = per_scale ? col2[x] : col2[x] / d2;
+    const float cs = in.color_scale;   // 1: exactly the colour
+    f[0][x] = per_scale ? col0[x] * cs : col0[x] * cs / d0;
+    f[1][x] = per_scale ? col1[x] * cs : col1[x] * cs / d1;
+    f[2][x] = per_scale ? col2[x] * cs : col2[x] * cs / d2;
     f[3][x] = n0[x];
     f[4][x] = n1[x];
     f[5][x] = depth / in.depth_scale;
@@ -764,6 +769,10 @@ bool check_acc(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
 // [escaped, blank] (features.surface_domain) is averaged to every level like the features
 // (features.domain_pyramid) and written over each level's box as a (1, 2, h, w) planar tensor,
 // appended after this frame's n (an empty box: a (1, 2, 0, 0) tensor).
+//
+// color_scale k (NetworkConfig.exposure_key, fovden.infer's input exposure): the colour is read as
+// k * color everywhere (features, accumulation, moments); the history state and the accumulated
+// input are kept in those units already (1: the colour as it is, bit for bit).
 std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, torch::Tensor normal,
                                    torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
                                    double prev_depth_scale,
@@ -771,7 +780,7 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
                                    std::vector<std::vector<int64_t>> boxes, bool compress, int64_t n_max,
                                    bool per_scale, c10::optional<torch::Tensor> prev_acc,
                                    c10::optional<torch::Tensor> acc_out, double alpha_min, bool moments,
-                                   double blank_thresh, bool blank_rule, bool domain) {
+                                   double blank_thresh, bool blank_rule, bool domain, double color_scale) {
   const int64_t H = color.size(2), W = color.size(3);
   check_plane(color, "color", 3, H, W);
   check_plane(albedo, "albedo", 3, H, W);
@@ -813,6 +822,8 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   TORCH_CHECK(blank_thresh > 0.0 || (!domain && !blank_rule),
               "the blank-albedo rule and the surface domain need blank_thresh > 0");
   in.blank_rule = blank_rule;
+  TORCH_CHECK(color_scale > 0.0 && std::isfinite(color_scale), "color_scale must be finite and > 0, got ", color_scale);
+  in.color_scale = static_cast<float>(color_scale);
   if (domain) {   // two more planar rows, after the features' (and d's)
     in.dom_row = in.nrow;
     in.nrow += 2;
@@ -1081,13 +1092,15 @@ inline void drop_non_finite(float* v, float* dq, const float* nr[4], int64_t W, 
 // from prepare's last output (length, (1, 1, H, W); None / empty: 0) per pixel (float16
 // saturating at 65504; n is a small integer, exact). blank_thresh > 0: the blank-albedo rule
 // (features.unmodulated_albedo, NetworkConfig.unmodulated_blank_albedo) on the frame's own albedo:
-// d = 1 + eps where a hit's albedo is below it in every channel.
+// d = 1 + eps where a hit's albedo is below it in every channel. out_scale: the radiance planes are
+// multiplied by it (1 / the input exposure k), the state keeps the radiance in k's units.
 void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor base, int64_t base_scale,
                       std::vector<torch::Tensor> finer, std::vector<std::vector<int64_t>> boxes,
                       std::vector<int64_t> scales, std::vector<std::vector<int64_t>> regions,
                       std::vector<double> radii, std::vector<double> bands, double gaze_x, double gaze_y,
                       torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps,
-                      double depth_scale, c10::optional<torch::Tensor> length, double blank_thresh) {
+                      double depth_scale, c10::optional<torch::Tensor> length, double blank_thresh,
+                      double out_scale) {
   const int64_t H = radiance.size(2), W = radiance.size(3);
   check_plane(radiance, "radiance", 3, H, W);
   const float* len = nullptr;
@@ -1108,6 +1121,8 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
   const float gx = static_cast<float>(gaze_x), gy = static_cast<float>(gaze_y);
   const float e = static_cast<float>(eps), esc = static_cast<float>(1.0 + eps);
   const float bt = static_cast<float>(blank_thresh);
+  TORCH_CHECK(out_scale > 0.0 && std::isfinite(out_scale), "out_scale must be finite and > 0, got ", out_scale);
+  const float os = static_cast<float>(out_scale);
   // tap tables: base over the whole frame, finer layers over their regions; columns index a
   // blended row (stride 1), rows the layer itself
   Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, 1);
@@ -1188,8 +1203,8 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       const float* const planes[kState] = {v.data(), v.data() + W, v.data() + 2 * W, dq.data(),
                                            nr[0], nr[1], nr[2], nr[3]};
       float* const outs[3] = {out + row, out + plane + row, out + 2 * plane + row};
-      if (half_state) write_outputs(planes, outs, W, static_cast<at::Half*>(st) + row * kState);
-      else write_outputs(planes, outs, W, static_cast<float*>(st) + row * kState);
+      if (half_state) write_outputs(planes, outs, W, static_cast<at::Half*>(st) + row * kState, os);
+      else write_outputs(planes, outs, W, static_cast<float*>(st) + row * kState, os);
     }
     stream_fence();
   });
@@ -1857,7 +1872,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("depth_tol"), py::arg("normal_cos"), py::arg("boxes"), py::arg("compress"), py::arg("n_max"),
         py::arg("per_scale"), py::arg("prev_acc") = py::none(), py::arg("acc_out") = py::none(),
         py::arg("alpha_min") = 0.0, py::arg("moments") = false, py::arg("blank_thresh") = 0.0,
-        py::arg("blank_rule") = false, py::arg("domain") = false, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
+        py::arg("blank_rule") = false, py::arg("domain") = false, py::arg("color_scale") = 1.0, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),

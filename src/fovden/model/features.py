@@ -8,6 +8,7 @@ that trains stably (as in Bako et al. 2017 / Vogels et al. 2018's diffuse log tr
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from ..pyramid import build_pyramid
 from . import channels as ch
@@ -61,6 +62,34 @@ def domain_pyramid(domain: torch.Tensor, n_scales: int) -> list[torch.Tensor]:
     """``[scale1, ..., scaleN]`` of a :func:`surface_domain`: 2x2 means, so scale i holds each
     class's fraction of the 2^(i-1) x 2^(i-1) pixels under it (as the features are averaged)."""
     return build_pyramid(domain, n_scales)
+
+
+#: Intel Open Image Denoise's autoexposure (core/autoexposure.h): the key the log-average luminance
+#: is mapped to, the bins' size (pixels) and the luminance below which a bin does not count.
+EXPOSURE_KEY = 0.18
+EXPOSURE_BIN = 16
+EXPOSURE_EPS = 1e-8
+
+
+def autoexposure(color: torch.Tensor, key: float = EXPOSURE_KEY) -> torch.Tensor:
+    """The input exposure ``k`` of each frame: ``key / 2^mean(log2 L)`` over the 16 x 16-pixel
+    bins whose mean luminance ``L`` (Rec. 709) exceeds 1e-8, 1 where none does (Intel Open Image
+    Denoise's autoexposure, its ``inputScale`` when none is given). A frame scaled by ``k`` has the
+    log-average luminance ``key`` whatever its own exposure; ``NetworkConfig.exposure_key``.
+
+    Args: (N, 3, H, W) linear radiance (the noisy colour). Returns: (N, 1, 1, 1) float32.
+    """
+    lum = luminance(color.float())                                        # (N, 1, H, W)
+    bins = F.avg_pool2d(lum, EXPOSURE_BIN, ceil_mode=True)                # partial bins: their own mean
+    if lum.shape[-1] % EXPOSURE_BIN or lum.shape[-2] % EXPOSURE_BIN:      # avg_pool2d divides by the full bin
+        ones = F.avg_pool2d(torch.ones_like(lum[:1]), EXPOSURE_BIN, ceil_mode=True)
+        bins = bins / ones
+    bins = bins.flatten(1).double()
+    lit = bins > EXPOSURE_EPS
+    count = lit.sum(dim=1)
+    mean_log2 = torch.where(lit, torch.log2(bins.clamp_min(EXPOSURE_EPS)), 0.0).sum(dim=1) / count.clamp_min(1)
+    k = torch.where(count > 0, key / torch.exp2(mean_log2), torch.ones_like(mean_log2))
+    return k.float().view(-1, 1, 1, 1)
 
 
 def demodulation_factor(albedo: torch.Tensor, depth: torch.Tensor, eps: float = DEMOD_EPS) -> torch.Tensor:

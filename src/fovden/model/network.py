@@ -115,6 +115,11 @@ class NetworkConfig:
                                            # coarse term stay within the pixel's surface domain (sky / blank
                                            # albedo / surface; filtering.apply_domain_kernel); False: the
                                            # weights before it (checkpoints without the field)
+    exposure_key: float = 0.18             # > 0: every sequence is scaled by its input exposure k =
+                                           # key / log-average luminance of its first frame's colour
+                                           # (features.autoexposure, Intel Open Image Denoise's) before the
+                                           # network and its output divided by k; 0: off (checkpoints
+                                           # without the field)
     band_gain: bool = False                # kernel prediction: each scale with a coarser one also predicts
                                            # the gain b of its filtered result's detail band (compositor.b;
                                            # _combine_kernel); False: the weights before it
@@ -142,6 +147,8 @@ class NetworkConfig:
                                             or self.energy_window_coarsest % 2 == 0):
             raise CheckpointError("energy_window_coarsest must be 0 (energy_window's) or odd and >= 3, with "
                                   f"energy_window on; got {self.energy_window_coarsest} ({self.energy_window})")
+        if not (self.exposure_key >= 0.0 and math.isfinite(self.exposure_key)):
+            raise CheckpointError(f"exposure_key must be 0 (off) or a finite key > 0, got {self.exposure_key}")
         if self.energy_ratio_max < 1.0:
             raise CheckpointError(f"energy_ratio_max must be >= 1, got {self.energy_ratio_max}")
         if self.feature_channels is None:
@@ -194,6 +201,7 @@ class NetworkConfig:
         kwargs.setdefault("unmodulated_blank_albedo", False)   # written before the field existed
         kwargs.setdefault("history_length", False)         # written before the history length feature
         kwargs.setdefault("domain_mask", False)            # written before the surface-domain mask
+        kwargs.setdefault("exposure_key", 0.0)             # written before the input exposure
         return cls(**kwargs)
 
 

@@ -33,7 +33,7 @@ from typing import Mapping, Sequence
 import torch
 
 from ..model.channels import HISTORY_LENGTH_MAX
-from ..model.features import (accumulate_input, domain_pyramid, feature_pyramid, surface_domain, frame_depth_scale, linear_features, relative_std,
+from ..model.features import (accumulate_input, autoexposure, domain_pyramid, feature_pyramid, surface_domain, frame_depth_scale, linear_features, relative_std,
                               to_radiance, unmodulated_albedo)
 from ..model.network import ScaleOutput
 from ..pyramid import downsample_to_layer
@@ -107,6 +107,10 @@ class RecurrentState:
             the next frame whether or not the network reads it; None counts as 1 everywhere.
         acc: (N, 3, H, W) this frame's accumulated noisy input (:func:`fovden.model.features.accumulate_input`)
             of a network with ``accumulate_input``, (N, 4, H, W) ``[RGB, rms]`` with ``input_std``, else None.
+        exposure: (N, 1, 1, 1) the sequence's input exposure ``k`` (``NetworkConfig.exposure_key``,
+            :func:`fovden.model.features.autoexposure` of its first frame), or None (off). Radiance,
+            history and ``acc`` are kept in the scene's own units; the network sees them times ``k``,
+            and ``d`` includes ``1 / k`` (``radiance = illumination * d``).
     """
 
     radiance: torch.Tensor
@@ -117,11 +121,13 @@ class RecurrentState:
     d: torch.Tensor
     length: torch.Tensor | None = None
     acc: torch.Tensor | None = None
+    exposure: torch.Tensor | None = None
 
     def detached(self) -> "RecurrentState":
         """The same state cut from the autograd graph (truncated back-propagation / inference)."""
         return RecurrentState(*(None if getattr(self, f) is None else getattr(self, f).detach() for f in
-                                ("radiance", "depth", "normal", "history", "valid", "d", "length", "acc")))
+                                ("radiance", "depth", "normal", "history", "valid", "d", "length", "acc",
+                                 "exposure")))
 
 
 def warped_history(frame: FrameInputs, prev: RecurrentState | None
@@ -198,17 +204,36 @@ def denoise_step(model, frame: FrameInputs, prev_state: RecurrentState | None, d
     length = history_length(frame, prev_state, valid)
     acc = relstd = None
     config = model.config
+    k = sequence_exposure(config, frame, prev_state)
+    color, fed = frame.color, history                       # what the network sees: times k
+    if k is not None:
+        color, fed = color * k, history * k
+        warped_acc = None if warped_acc is None else warped_acc * k
     if config.accumulate_input:                             # SVGF's accumulation of the input (and moments)
-        acc = accumulate_input(frame.color, warped_acc, length, config.accumulate_alpha_min, config.input_std)
+        acc = accumulate_input(color, warped_acc, length, config.accumulate_alpha_min, config.input_std)
         relstd = relative_std(acc) if config.input_std else None
-    pyramid, d = scale_features(model, frame, history, valid, length, color=None if acc is None else acc[:, 0:3],
+    pyramid, d = scale_features(model, frame, fed, valid, length, color=color if acc is None else acc[:, 0:3],
                                 relstd=relstd)
     domains = None
     if config.reads_domain:   # the kernels stay within a surface domain
         domains = domain_pyramid(surface_domain(frame.albedo, frame.depth), config.n_scales)
     outs = model(pyramid, detach_coarse=detach_coarse, domains=domains)   # coarse-to-fine, [layer1..layerN]
+    if k is not None:                                       # back to the scene's units
+        d = d / k
+        acc = None if acc is None else acc / k
     radiance = to_radiance(outs[0].result.float(), d)               # re-modulate by the albedo
-    return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d, length, acc)
+    return radiance, outs, RecurrentState(radiance, frame.depth, frame.normal, history, valid, d, length, acc, k)
+
+
+def sequence_exposure(config, frame: FrameInputs, prev: RecurrentState | None) -> torch.Tensor | None:
+    """The (N, 1, 1, 1) input exposure of a network with ``exposure_key``: the previous state's, or on
+    a sequence's first frame :func:`~fovden.model.features.autoexposure` of its colour (as
+    :class:`fovden.infer.FoveatedDenoiser` sets it on the first frame of every history); None: off."""
+    if not config.exposure_key:
+        return None
+    if prev is not None and prev.exposure is not None:
+        return prev.exposure
+    return autoexposure(frame.color.detach(), config.exposure_key)
 
 
 def layer_radiances(outs: Sequence[ScaleOutput], d: torch.Tensor) -> list[torch.Tensor]:
