@@ -56,3 +56,21 @@ def test_refuses_to_write_into_input_and_reports_bad_sequence(make_sequence, ran
     assert main(["denoise", str(seq), "--out", str(tmp_path / "x"), "--weights", str(random_weights)]) == 2
     err = capsys.readouterr().err
     assert "frame_0001.exr" in err and "Traceback" not in err
+
+
+def test_input_scale_fixes_the_exposure_and_bad_values_are_one_line_errors(make_sequence, random_weights, tmp_path,
+                                                                          capsys):
+    """--input-scale S: the network sees S * colour (as Intel Open Image Denoise's inputScale) instead
+    of its autoexposure; the output stays in the scene's units."""
+    seq = make_sequence(width=48, height=32, frames=2)
+    for name, extra in (("auto", []), ("s1", ["--input-scale", "1"]), ("s50", ["--input-scale", "50"])):
+        assert main(["denoise", str(seq), "--out", str(tmp_path / name), "--weights", str(random_weights),
+                     "--full"] + extra) == 0
+    a, b, c = (read_exr(tmp_path / n / "frame_0001.exr")[0]["R"] for n in ("auto", "s1", "s50"))
+    assert np.isfinite(c).all() and not np.allclose(a, b) and not np.allclose(b, c)
+    assert 0.2 < float(c.mean() / b.mean()) < 5          # scene units either way
+    capsys.readouterr()
+    assert main(["denoise", str(seq), "--out", str(tmp_path / "bad"), "--weights", str(random_weights),
+                 "--input-scale", "-2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "input scale -2.0" in err and "\n" not in err

@@ -118,3 +118,16 @@ def test_checkpoints_without_the_field_load_without_the_exposure(tmp_path):
     assert MultiScaleDenoiser().config.exposure_key == EXPOSURE_KEY   # on for new networks
     with pytest.raises(Exception, match="exposure_key"):
         NetworkConfig(exposure_key=-1.0)
+
+
+def test_a_fixed_input_scale_replaces_the_autoexposure(model):
+    f = _frame()
+    k = 7.5
+    fixed = FoveatedDenoiser(model=model, full=True, input_scale=k)
+    plain = MultiScaleDenoiser(NetworkConfig(**{**model.config.to_dict(), "exposure_key": 0.0,
+                                                "widths": tuple(model.config.widths)}))
+    plain.load_state_dict(model.state_dict())
+    ref = FoveatedDenoiser(model=plain.eval(), full=True)(_scaled(f, k)).radiance / k
+    assert torch.allclose(fixed(f).radiance, ref, rtol=1e-4, atol=1e-6) and fixed._exposure == k
+    with pytest.raises(Exception, match="input scale"):
+        FoveatedDenoiser(model=model, input_scale=0.0)

@@ -561,6 +561,10 @@ class FoveatedDenoiser:
             depth is stored relative to that frame's mean depth (:data:`HALF_MAX`); n is a small
             integer, exact in float16.
             Both paths round the same way. False keeps float32, the training path's precision.
+        input_scale: the input exposure ``k`` of every history (the network sees ``k * color`` and
+            its output is divided by ``k``, as Intel Open Image Denoise's ``inputScale``), for an
+            engine that knows its exposure; None (default): the network's autoexposure
+            (``NetworkConfig.exposure_key``, set on the first frame of each history; 1 without it).
         runtime: what runs the UNets (:mod:`fovden.runtimes`): ``"torch"`` (default),
             ``"onnxruntime"``, ``"openvino"`` (float32) or ``"openvino-bf16"``; the rest of the
             frame stays on the fused kernels / PyTorch ops either way. CPU only for the ONNX
@@ -585,9 +589,14 @@ class FoveatedDenoiser:
                  device: str | torch.device = "cpu", full: bool = False, band: float | None = None,
                  channels_last: bool = True, half: bool = False, model: MultiScaleDenoiser | None = None,
                  fused: bool = True, halo: int | None = None, half_history: bool = True,
-                 sanitize: bool = True, runtime: str = "torch"):
+                 sanitize: bool = True, runtime: str = "torch", input_scale: float | None = None):
         self.device = torch.device(device)
         self.sanitize = bool(sanitize)
+        if input_scale is not None and not (math.isfinite(float(input_scale)) and float(input_scale) > 0):
+            raise FovdenError(f"input scale {input_scale} must be a finite number > 0 (or None: the network's "
+                              "autoexposure)")
+        #: the fixed input exposure k of every history, or None: the network's rule (exposure_key)
+        self.input_scale = None if input_scale is None else float(input_scale)
         if model is None:
             path = Path(weights) if weights is not None else default_weights_path()
             if weights is None and not path.is_file():
@@ -691,9 +700,12 @@ class FoveatedDenoiser:
         regions = self._whole_regions(w, h) if full else self.regions(layout)
         backend = self._backend(f)
         prev = self._history(f)
-        if prev is None:   # a new history: its input exposure (NetworkConfig.exposure_key)
+        if prev is None:   # a new history: its input exposure (input_scale, else NetworkConfig.exposure_key)
             key = self.model.config.exposure_key
-            self._exposure = float(autoexposure(f["color"][:1], key).flatten()[0]) if key else 1.0
+            if self.input_scale is not None:
+                self._exposure = self.input_scale
+            else:
+                self._exposure = float(autoexposure(f["color"][:1], key).flatten()[0]) if key else 1.0
         feats = backend.features(f, prev, self._state_scale, regions, None if prev is None else self._acc,
                                  self.history_dtype, self._exposure)
         timings = {"prepare": self._clock() - t0}

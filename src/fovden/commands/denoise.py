@@ -26,6 +26,11 @@ def add_arguments(p) -> None:
     p.add_argument("--no-overlay", action="store_true", help="video without gaze marker / layer outlines")
     p.add_argument("--save-layers", action="store_true", help="write every layer's own output to layer{1..4}/")
     p.add_argument("--half", action="store_true", help="fp16 UNets (CUDA only)")
+    p.add_argument("--input-scale", type=float, default=None, metavar="S",
+                   help="multiply the colour by S before the network and divide its output by S, instead of "
+                        "the network's autoexposure (Intel Open Image Denoise's inputScale): for a renderer that "
+                        "knows its exposure, S = 0.18 / the log-average luminance it shows (default: autoexposure "
+                        "from each history's first frame)")
     common.add_backend(p)
     common.add_halo(p)
     common.add_history(p)
@@ -43,7 +48,7 @@ def run(args) -> int:
     den = FoveatedDenoiser(weights=args.weights, display=display, device=device, full=args.full, band=args.band,
                            half=args.half,
                            halo=args.halo, half_history=not args.fp32_history, runtime=args.backend,
-                           sanitize=False)   # denoise_sequence reads frames with read_frame: sanitised
+                           sanitize=False, input_scale=args.input_scale)   # denoise_sequence reads frames with read_frame: sanitised
     gaze_xy = args.gaze.resolve(info.width, info.height) if args.gaze is not None else None
     quiet = args.json == "-"
     layout = common.log_display(display, args.display, [(info.width, info.height)], den.model.n_scales,
