@@ -841,3 +841,30 @@ def test_domain_mask_over_init_weights_without_it_keeps_them_and_guards_resume(t
     with pytest.raises(FovdenError, match="cannot resume"):
         train(_config(tmp_path, out=str(tmp_path / "b"), steps=2, domain_mask=False, network=TINY),
               resume=True, progress=False)
+
+
+def test_exposure_key_over_init_weights_without_it_keeps_them_and_guards_resume(tmp_path):
+    """--init W --exposure-key K: W's weights unchanged (the exposure has none), the key in the run's
+    checkpoint, and training's unroll then scales each clip by its input exposure; resuming with
+    another key is an error."""
+    from fovden.model import load_checkpoint
+
+    write_synthetic_sequence(tmp_path / "data", 32, 32, frames=6, seed=0)
+    old_net = dataclasses.replace(TINY, exposure_key=0.0)
+    first = train(_config(tmp_path, steps=1, network=old_net), progress=False)
+    assert first.model.config.exposure_key == 0.0
+    ckpt = str(tmp_path / "run" / "checkpoint.pt")
+    _warm_start_one_step(tmp_path, ckpt, "--exposure-key", "0.18")
+    warm, _ = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert warm.config.exposure_key == 0.18
+    start = load_checkpoint(ckpt)[0].state_dict()
+    for k, v in warm.state_dict().items():
+        assert torch.allclose(v, start[k], atol=1e-6), k
+    frames = _frames(tmp_path, n=2)
+    with torch.no_grad():
+        a, b = unroll(first.model.eval(), frames), unroll(warm.eval(), frames)
+    assert b[-1].state.exposure is not None and a[-1].state.exposure is None
+    assert not torch.allclose(a[-1].radiance, b[-1].radiance, atol=1e-4)   # the exposure is applied
+    with pytest.raises(FovdenError, match="cannot resume"):
+        train(_config(tmp_path, out=str(tmp_path / "b"), steps=2, exposure_key=0.0, network=TINY),
+              resume=True, progress=False)

@@ -127,6 +127,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "stay within each pixel's surface domain (sky / blank albedo / surface; "
                              "docs/method.md); on for new networks; with --init it overrides the weights' "
                              "setting (no new weights)")
+    parser.add_argument("--exposure-key", type=float, default=None, metavar="KEY",
+                        help="every training clip (and, at inference, every sequence) is scaled by its input "
+                             "exposure, KEY / the log-average luminance of its first frame (Intel Open Image "
+                             "Denoise's autoexposure; docs/method.md), and the output divided by it; 0: off; "
+                             "default: the --init / resumed weights' setting, 0.18 for new networks")
     parser.add_argument("--band-gain", action=argparse.BooleanOptionalAction, default=None,
                         help="kernel prediction: every scale with a coarser one also predicts the gain b in "
                              "[0, 1] of its filtered result's detail band (compositor.b), so a flat, noisy "
@@ -206,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
         init=args.init, demodulation=args.demodulation, history_length=args.history_length,
         blank_albedo=args.unmodulated_blank_albedo, accumulate_input=args.accumulate_input,
         energy_window=args.energy_window, energy_window_coarsest=args.energy_window_coarsest,
-        band_gain=args.band_gain, domain_mask=args.domain_mask, input_std=args.input_std, thin_input=args.thin_input, thin_keep_min=args.thin_keep_min,
+        band_gain=args.band_gain, domain_mask=args.domain_mask, exposure_key=args.exposure_key, input_std=args.input_std, thin_input=args.thin_input, thin_keep_min=args.thin_keep_min,
         augment_exposure=args.augment_exposure, augment_colour=args.augment_colour, stop_patience=args.stop_patience, stop_min_delta=args.stop_min_delta,
         loss=LossConfig(coarse_weight=args.coarse_weight, temporal_weight=args.temporal_weight,
                         reference_floor=args.loss_reference_floor,

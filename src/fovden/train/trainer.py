@@ -105,6 +105,8 @@ class TrainConfig:
                                        # the accum.relstd input with zero weights (network.with_input_std)
     domain_mask: bool | None = None    # NetworkConfig.domain_mask (no weights: it only masks the kernels);
                                        # None: the --init / resumed weights' setting (new networks: on)
+    exposure_key: float | None = None  # NetworkConfig.exposure_key (no weights; 0: off); None: the --init /
+                                       # resumed weights' setting (new networks: 0.18)
     band_gain: bool | None = None      # NetworkConfig.band_gain; True over --init weights without it adds
                                        # the output with zero weights (network.with_band_gain: b = 0.953
                                        # to start from); None = the network's own
@@ -600,6 +602,11 @@ def _build_run(config: TrainConfig, ctx: DistContext, resume: bool) -> _Run:
             raise CheckpointError(f"{ckpt}: was trained {'without' if config.domain_mask else 'with'} "
                                   "--domain-mask; it cannot resume with the other setting")
         config.network = dataclasses.replace(config.network, domain_mask=config.domain_mask)
+    if config.exposure_key is not None and config.exposure_key != config.network.exposure_key:
+        if resuming:
+            raise CheckpointError(f"{ckpt}: was trained with exposure key {config.network.exposure_key}; "
+                                  f"it cannot resume with --exposure-key {config.exposure_key}")
+        config.network = dataclasses.replace(config.network, exposure_key=config.exposure_key)
     if config.band_gain is not None and config.band_gain != config.network.band_gain:
         if resuming:
             raise CheckpointError(f"{ckpt}: was trained {'without' if config.band_gain else 'with'} "
