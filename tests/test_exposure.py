@@ -85,10 +85,11 @@ def test_the_key_is_the_plain_network_fed_k_times_the_colour(model, fused):
     for t, f in enumerate(frames):
         got, want = den(f).radiance, ref(_scaled(f, k)).radiance / k
         assert torch.allclose(got, want, rtol=1e-4, atol=1e-6), f"frame {t}"
-    assert den._exposure == pytest.approx(k)
+    assert den.exposure == pytest.approx(k)
     den.reset()
+    assert den.exposure == 1.0
     den(frames[1])
-    assert den._exposure == pytest.approx(float(autoexposure(frames[1]["color"])))
+    assert den.exposure == pytest.approx(float(autoexposure(frames[1]["color"])))
 
 
 def test_training_unroll_uses_the_same_exposure(model):
@@ -131,3 +132,16 @@ def test_a_fixed_input_scale_replaces_the_autoexposure(model):
     assert torch.allclose(fixed(f).radiance, ref, rtol=1e-4, atol=1e-6) and fixed._exposure == k
     with pytest.raises(Exception, match="input scale"):
         FoveatedDenoiser(model=model, input_scale=0.0)
+
+
+def test_eval_records_the_input_exposure(make_sequence, random_weights):
+    from fovden.evaluate import EvalConfig, evaluate_sequence, make_denoisers
+    from fovden.sequence import open_sequence
+
+    seq = make_sequence(width=48, height=32, frames=2)
+    full, fov = make_denoisers(random_weights)
+    r = evaluate_sequence(seq, full=full, foveated=fov, oidn=None, config=EvalConfig(fvvdp=False, svgf=False),
+                          progress=False, log=lambda *a: None)
+    first = open_sequence(seq).read_frame(0).layers["color"]
+    first = first[None] if first.dim() == 3 else first
+    assert r["input_exposure"] == pytest.approx(float(autoexposure(first)), rel=1e-5)

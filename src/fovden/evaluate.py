@@ -443,7 +443,9 @@ def evaluate_sequence(seq_path: str | Path, *, full: FrameDenoiser, foveated: Fr
     per_layer = _mean_per_layer(per_layer_frames)
     result = {
         "path": str(seq.path), "scene": seq.path.name, "scene_kind": seq.info.scene, "width": seq.width,
-        "height": seq.height, "frames": n, "fps": seq.info.fps, "exposure": config.exposure, "gaze": gaze.description,
+        "height": seq.height, "frames": n, "fps": seq.info.fps, "exposure": config.exposure,
+        "input_exposure": getattr(full, "exposure", None),   # the denoiser's k (FoveatedDenoiser.exposure)
+        "gaze": gaze.description,
         "gaze_moving": _is_moving(gaze.per_frame[:n]), "gaze_center": all(g == centre for g in primary),
         "per_layer": per_layer,
         "target_misses": check_layer_target(per_layer), "metrics": {},

@@ -790,6 +790,13 @@ class FoveatedDenoiser:
         return state
 
     @property
+    def exposure(self) -> float:
+        """The current history's input exposure ``k`` (the network sees ``k * color``): the fixed
+        ``input_scale``, or the autoexposure set on the history's first frame
+        (``NetworkConfig.exposure_key``), 1 without either (or before the first frame)."""
+        return self._exposure
+
+    @property
     def accumulated_input(self) -> torch.Tensor | None:
         """The accumulated noisy input kept for the next frame, (1, 3, H, W) float32 radiance
         (``NetworkConfig.accumulate_input``; values as stored, e.g. float16-rounded), or None."""
