@@ -57,3 +57,20 @@ def fused():
     m = kernels.load()
     assert m is not None, f"fused kernels failed to build: {kernels.status()}"
     return m
+
+
+@pytest.fixture
+def checkpoint_without(tmp_path):
+    """Factory: ``checkpoint_without(model, field)`` -> path of ``model`` saved as a checkpoint whose
+    config lacks ``field``, as written before that field existed."""
+    from fovden.model import save_checkpoint
+
+    def _write(model, field, name="old.pt"):
+        path = tmp_path / name
+        save_checkpoint(path, model)
+        payload = torch.load(path, weights_only=False)
+        del payload["config"][field]
+        torch.save(payload, path)
+        return path
+
+    return _write

@@ -7,7 +7,7 @@ from fovden.infer import FoveatedDenoiser
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.features import domain_pyramid, surface_domain
 from fovden.model.filtering import apply_domain_kernel, apply_kernel, apply_masked_kernel, domain_similarity
-from fovden.model.network import load_checkpoint, save_checkpoint
+from fovden.model.network import load_checkpoint
 from fovden.pyramid import upsample2x
 
 
@@ -113,15 +113,10 @@ def test_combine_with_the_domain_masks_the_kernels_and_the_compositor():
     assert old._domain_terms(dom, None, True, (20, 30)) == (None, None)
 
 
-def test_checkpoints_without_the_field_load_without_the_mask(tmp_path):
+def test_checkpoints_without_the_field_load_without_the_mask(checkpoint_without):
     model = MultiScaleDenoiser(NetworkConfig(widths=(4, 4)))
     assert model.config.domain_mask                  # new networks have it
-    path = tmp_path / "old.pt"
-    save_checkpoint(path, model)
-    payload = torch.load(path, weights_only=False)
-    del payload["config"]["domain_mask"]             # as written before the field existed
-    torch.save(payload, path)
-    old, _ = load_checkpoint(path)
+    old, _ = load_checkpoint(checkpoint_without(model, "domain_mask"))
     assert old.config.domain_mask is False
 
 

@@ -1,12 +1,14 @@
 """The input exposure (NetworkConfig.exposure_key): every sequence is denoised at one exposure level."""
 
+import dataclasses
+
 import pytest
 import torch
 
 from fovden.infer import FoveatedDenoiser
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.features import EXPOSURE_KEY, autoexposure
-from fovden.model.network import load_checkpoint, save_checkpoint
+from fovden.model.network import load_checkpoint
 
 
 def _frame(h=72, w=128, seed=0, shift=0.0, gain=1.0):
@@ -24,6 +26,13 @@ def _frame(h=72, w=128, seed=0, shift=0.0, gain=1.0):
 
 def _scaled(frame, s):
     return dict(frame, color=frame["color"] * s)
+
+
+def _without_exposure(model):
+    """The same weights with ``exposure_key = 0`` (eval mode)."""
+    plain = MultiScaleDenoiser(dataclasses.replace(model.config, exposure_key=0.0))
+    plain.load_state_dict(model.state_dict())
+    return plain.eval()
 
 
 def test_autoexposure_maps_the_log_average_luminance_to_the_key():
@@ -61,11 +70,9 @@ def test_the_denoiser_is_scale_equivariant(model, fused, full):
 
 
 def test_without_the_key_the_network_is_not_scale_equivariant(model):
-    plain = MultiScaleDenoiser(NetworkConfig(**{**model.config.to_dict(), "exposure_key": 0.0,
-                                                "widths": tuple(model.config.widths)}))
-    plain.load_state_dict(model.state_dict())
+    plain = _without_exposure(model)
     f = _frame()
-    a = FoveatedDenoiser(model=plain.eval(), full=True)(f).radiance
+    a = FoveatedDenoiser(model=plain, full=True)(f).radiance
     b = FoveatedDenoiser(model=plain, full=True)(_scaled(f, 16.0)).radiance
     assert not torch.allclose(b, 16.0 * a, rtol=1e-2)
 
@@ -75,13 +82,11 @@ def test_the_key_is_the_plain_network_fed_k_times_the_colour(model, fused):
     """With the key, frame t's output is the plain network's on k * colour, divided by k, with k set
     on the first frame of a history (a brighter later frame does not change it) and again after
     reset()."""
-    plain = MultiScaleDenoiser(NetworkConfig(**{**model.config.to_dict(), "exposure_key": 0.0,
-                                                "widths": tuple(model.config.widths)}))
-    plain.load_state_dict(model.state_dict())
+    plain = _without_exposure(model)
     frames = [_frame(seed=0), _frame(seed=1, shift=1.0, gain=3.0)]
     k = float(autoexposure(frames[0]["color"]))
     den = FoveatedDenoiser(model=model, full=True, fused=fused, half_history=False)
-    ref = FoveatedDenoiser(model=plain.eval(), full=True, fused=fused, half_history=False)
+    ref = FoveatedDenoiser(model=plain, full=True, fused=fused, half_history=False)
     for t, f in enumerate(frames):
         got, want = den(f).radiance, ref(_scaled(f, k)).radiance / k
         assert torch.allclose(got, want, rtol=1e-4, atol=1e-6), f"frame {t}"
@@ -106,15 +111,9 @@ def test_training_unroll_uses_the_same_exposure(model):
     assert torch.allclose(records[-1].state.exposure, autoexposure(frames[0]["color"]))
 
 
-def test_checkpoints_without_the_field_load_without_the_exposure(tmp_path):
+def test_checkpoints_without_the_field_load_without_the_exposure(checkpoint_without):
     torch.manual_seed(1)
-    m = MultiScaleDenoiser(NetworkConfig(exposure_key=0.0))
-    path = tmp_path / "old.pt"
-    save_checkpoint(path, m)
-    payload = torch.load(path, weights_only=False)
-    del payload["config"]["exposure_key"]                      # as written before the field existed
-    torch.save(payload, path)
-    loaded, _ = load_checkpoint(path)
+    loaded, _ = load_checkpoint(checkpoint_without(MultiScaleDenoiser(NetworkConfig(widths=(4, 4))), "exposure_key"))
     assert loaded.config.exposure_key == 0.0
     assert MultiScaleDenoiser().config.exposure_key == EXPOSURE_KEY   # on for new networks
     with pytest.raises(Exception, match="exposure_key"):
@@ -125,10 +124,8 @@ def test_a_fixed_input_scale_replaces_the_autoexposure(model):
     f = _frame()
     k = 7.5
     fixed = FoveatedDenoiser(model=model, full=True, input_scale=k)
-    plain = MultiScaleDenoiser(NetworkConfig(**{**model.config.to_dict(), "exposure_key": 0.0,
-                                                "widths": tuple(model.config.widths)}))
-    plain.load_state_dict(model.state_dict())
-    ref = FoveatedDenoiser(model=plain.eval(), full=True)(_scaled(f, k)).radiance / k
+    plain = _without_exposure(model)
+    ref = FoveatedDenoiser(model=plain, full=True)(_scaled(f, k)).radiance / k
     assert torch.allclose(fixed(f).radiance, ref, rtol=1e-4, atol=1e-6) and fixed._exposure == k
     with pytest.raises(Exception, match="input scale"):
         FoveatedDenoiser(model=model, input_scale=0.0)

@@ -80,11 +80,8 @@ def autoexposure(color: torch.Tensor, key: float = EXPOSURE_KEY) -> torch.Tensor
     Args: (N, 3, H, W) linear radiance (the noisy colour). Returns: (N, 1, 1, 1) float32.
     """
     lum = luminance(color.float())                                        # (N, 1, H, W)
-    bins = F.avg_pool2d(lum, EXPOSURE_BIN, ceil_mode=True)                # partial bins: their own mean
-    if lum.shape[-1] % EXPOSURE_BIN or lum.shape[-2] % EXPOSURE_BIN:      # avg_pool2d divides by the full bin
-        ones = F.avg_pool2d(torch.ones_like(lum[:1]), EXPOSURE_BIN, ceil_mode=True)
-        bins = bins / ones
-    bins = bins.flatten(1).double()
+    # ceil_mode: the partial bins at the right / bottom edge are the mean of the pixels they hold
+    bins = F.avg_pool2d(lum, EXPOSURE_BIN, ceil_mode=True).flatten(1).double()
     lit = bins > EXPOSURE_EPS
     count = lit.sum(dim=1)
     mean_log2 = torch.where(lit, torch.log2(bins.clamp_min(EXPOSURE_EPS)), 0.0).sum(dim=1) / count.clamp_min(1)
