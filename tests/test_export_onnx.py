@@ -52,7 +52,8 @@ def exports(tmp_path_factory):
     root = tmp_path_factory.mktemp("onnx")
     torch.manual_seed(0)
     config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5,
-                           energy_window_coarsest=7, band_gain=True, input_std=True)
+                           energy_window_coarsest=7, band_gain=True, input_std=True, shrink_detail=2.0,
+                           shrink_coarse=4.0)
     small = root / "small.pt"
     model = MultiScaleDenoiser(config)
     with torch.no_grad():                 # b = sigmoid(4 logit + 3) about 0.05: the detail band gain matters
@@ -179,13 +180,33 @@ def similarity(p, q):
     return 1.0 - 0.5 * (np.abs(de) + np.abs(db) + np.abs(de + db))
 
 
-def masked_kernel(x, wts, k, dom, mask, eps):
-    """sum_j w_j s(p_j, p) mask(p_j) x(p_j) / max(sum_j w_j s(p_j, p) mask(p_j), eps) (the manifest's F and H)."""
-    num, den = 0.0, 0.0
+def masked_kernel(x, wts, k, dom, mask, eps, energy=False):
+    """sum_j w_j s(p_j, p) mask(p_j) x(p_j) / max(sum_j w_j s(p_j, p) mask(p_j), eps) (the manifest's F and H);
+    with ``energy`` also sum_j w'_j^2 of the normalised weights w'."""
+    num, den, sq = 0.0, 0.0, 0.0
     for j, (tx, td, tm) in enumerate(zip(taps(x, k), taps(dom, k), taps(mask, k))):
         wj = wts[:, j:j + 1] * similarity(td, dom) * tm
-        num, den = num + wj * tx, den + wj
-    return num / np.maximum(den, eps)
+        num, den, sq = num + wj * tx, den + wj, sq + wj * wj
+    den = np.maximum(den, eps)
+    return (num / den, sq / den ** 2) if energy else num / den
+
+
+def shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq):
+    """The manifest's band shrinkage (network_config.shrink_detail / shrink_coarse): (g_b, g_a)."""
+    cst = m["constants"]
+    lum_w = np.asarray(cst["luminance"], np.float64).reshape(1, 3, 1, 1)
+    lum = lambda x: (x * lum_w).sum(axis=1, keepdims=True)          # noqa: E731
+    k = cst["kernel_size"]
+    l = lum(np.maximum(np.expm1(f64[:, [channel(feats, f"illum.{c}") for c in "RGB"]]), 0.0))
+    inv_n = f64[:, [channel(feats, "history.length")]]
+    rs = f64[:, [channel(feats, "accum.relstd")]]
+    temporal = (rs * l) ** 2 * np.clip(inv_n, 1.0 / cst["shrink_n_max"], 1.0) * 4.0 ** -(scale - 1)
+    spatial = np.maximum(box(l ** 2, k) - box(l, k) ** 2, 0.0)
+    var = np.where(inv_n < cst["one_sample_inv_n"], temporal, spatial) * w_sq
+    def gain(band, lam):
+        return band ** 2 / (band ** 2 + lam * var + cst["shrink_eps"]) if lam > 0 else np.ones_like(var)
+    return (gain(lum(F - lp), cst["shrink_detail"]),
+            gain(lum(lp - np.maximum(np.expm1(coarse_up), 0.0)), cst["shrink_coarse"]))
 
 
 def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None):
@@ -223,12 +244,14 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
     l_in = np.maximum(np.expm1(illum), 0.0)
     masked = m["constants"].get("domain_mask", False)
     assert masked == (domain is not None)
+    a_gain = 1.0
     if masked:
-        F = masked_kernel(l_in, kern, k, domain, np.ones_like(v), m["constants"]["domain_kernel_eps"])
+        F, w_sq = masked_kernel(l_in, kern, k, domain, np.ones_like(v), m["constants"]["domain_kernel_eps"], energy=True)
         if coarse_up is not None:
-            a = a * similarity(up(coarse_domain, (h, w)), domain)
+            a_gain = similarity(up(coarse_domain, (h, w)), domain)
     else:
         F = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l_in, k)))
+        w_sq = (kern ** 2).sum(axis=1, keepdims=True)
     C = F
     if coarse_up is not None:
         b = 1.0
@@ -236,6 +259,11 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
             assert any("(1 - b)" in step for step in m["combine"]["steps"])
             b = sigmoid(4.0 * raw[:, [channel(outs, "compositor.b")]] + 3.0)
         lp = low_pass(F)
+        if "shrink_detail" in m["constants"]:                # network_config.shrink_detail / shrink_coarse
+            assert any("g_b" in step for step in m["combine"]["steps"])
+            g_b, g_a = shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq)
+            a, b = 1.0 - (1.0 - a) * g_a, b * g_b
+        a = a * a_gain
         C = np.maximum(F - a * lp + a * np.maximum(np.expm1(coarse_up), 0.0) - (1.0 - b) * (F - lp), 0.0)
     l_hist = np.maximum(np.expm1(hist), 0.0)
     if masked:

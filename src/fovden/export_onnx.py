@@ -42,7 +42,7 @@ from .errors import FovdenError
 from .model import channels as ch
 from .model.features import (BLANK_ALBEDO, EXPOSURE_BIN, EXPOSURE_EPS, LUMINANCE, RELSTD_EPS, RELSTD_MAX,
                              domain_pyramid, surface_domain)
-from .model.filtering import DOMAIN_KERNEL_EPS
+from .model.filtering import DOMAIN_KERNEL_EPS, ONE_SAMPLE_INV_N, SHRINK_EPS
 from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
 
@@ -436,6 +436,9 @@ def _constants(c) -> dict[str, Any]:
         out.update(kernel_size=c.kernel_size, history_kernel_size=c.history_kernel_size, masked_kernel_eps=1e-6)
         if c.domain_mask:
             out.update(domain_mask=True, domain_kernel_eps=DOMAIN_KERNEL_EPS, blank_albedo=BLANK_ALBEDO)
+        if c.shrinks:            # the band shrinkage, docs/onnx.md step 4
+            out.update(shrink_detail=c.shrink_detail, shrink_coarse=c.shrink_coarse, shrink_n_max=c.shrink_n_max,
+                       shrink_eps=SHRINK_EPS, one_sample_inv_n=ONE_SAMPLE_INV_N, luminance=list(LUMINANCE))
     return out
 
 
@@ -636,16 +639,35 @@ def _combine_steps(c) -> dict[str, Any]:
         ]
         history = (f"H = sum_j wh_j * v(p_j) * L_hist(p_j) / max(sum_j wh_j * v(p_j), 1e-6),  p_j = (x + dx_j, y + dy_j) "
                    f"clamped ({kh}x{kh}; Hasselgren et al. 2020)")
+    band = []
+    if c.band_gain:
+        band.append(f"b = sigmoid({BAND_GAIN_SCALE:g} * raw[compositor.b] + {BAND_GAIN_OFFSET:g})             "
+                    "(scales 1..N-1: the detail band gain)")
+    if c.shrinks:   # MultiScaleDenoiser._shrink_gains, filtering.input_variance / band_shrinkage
+        band += [
+            "lum(x) = luminance . x (constants.luminance), per pixel",
+            "inv_n = features[history.length], rs = features[accum.relstd], l = lum(L_in)    "
+            "(scales 1..N-1: the band shrinkage)",
+            "var_in = (rs * l)^2 * clamp(inv_n, 1 / shrink_n_max, 1) * 4^-(i - 1)   where inv_n < one_sample_inv_n, "
+            f"else box{k}(l^2) - box{k}(l)^2 clamped >= 0 (the {k}x{k} mean, replicate borders)",
+            "var_F = var_in * sum_j w'_j^2,  w'_j the normalised weights F was computed with",
+            "D = lum(F - low_pass(F)),  E = lum(low_pass(F) - max(expm1(coarse_up), 0))",
+            "g_b = D^2 / (D^2 + shrink_detail * var_F + shrink_eps)   (1 if shrink_detail = 0)",
+            "g_a = E^2 / (E^2 + shrink_coarse * var_F + shrink_eps)   (1 if shrink_coarse = 0)",
+            "a = 1 - (1 - sigmoid(raw[compositor.a])) * g_a  [ * s(up(D_(i+1)), D_i) with the domain mask ]",
+            "b = b * g_b   (b = g_b without the detail band gain)",
+        ]
+    if band:
+        band.append("C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0) - (1 - b) * (F - low_pass(F)), 0)"
+                    "   (scales 1..N-1; Vogels et al. 2018, the detail band scaled by b)")
+    else:
+        band.append("C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0), 0)   (scales 1..N-1; Vogels et al. 2018)")
     return {
         "domain": "linear demodulated illumination; result_i back in log1p",
         "steps": [
             "L_in = max(expm1(features[illum.RGB]), 0)",
             *spatial,
-            *([f"b = sigmoid({BAND_GAIN_SCALE:g} * raw[compositor.b] + {BAND_GAIN_OFFSET:g})             "
-               "(scales 1..N-1: the detail band gain)",
-               "C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0) - (1 - b) * (F - low_pass(F)), 0)"
-               "   (scales 1..N-1; Vogels et al. 2018, the detail band scaled by b)"] if c.band_gain else
-              ["C = max(F - a * low_pass(F) + a * max(expm1(coarse_up), 0), 0)   (scales 1..N-1; Vogels et al. 2018)"]),
+            *band,
             "C = F                                               (coarsest scale N)",
             "v = features[history.valid]",
             "L_hist = max(expm1(features[history.RGB]), 0)",

@@ -1330,6 +1330,7 @@ inline Lane1 vmax(Lane1 a, Lane1 b) { return {vmax(a.v, b.v)}; }
 inline Lane1 fma_(Lane1 a, Lane1 b, Lane1 c) { return {std::fma(a.v, b.v, c.v)}; }
 inline Lane1 exp_v(Lane1 x) { return {exp_(x.v)}; }
 inline Lane1 exp_neg_v(Lane1 x) { return {exp_neg(x.v)}; }
+inline Lane1 select_ge(Lane1 x, Lane1 t, Lane1 a, Lane1 b) { return {x.v >= t.v ? a.v : b.v}; }   // x >= t ? a : b
 
 #if defined(__AVX2__) && defined(__FMA__)
 struct Lane8 {
@@ -1344,6 +1345,9 @@ inline Lane8 operator*(Lane8 a, Lane8 b) { return {_mm256_mul_ps(a.v, b.v)}; }
 inline Lane8 operator/(Lane8 a, Lane8 b) { return {_mm256_div_ps(a.v, b.v)}; }
 inline Lane8 vmax(Lane8 a, Lane8 b) { return {_mm256_max_ps(b.v, a.v)}; }   // b > a ? b : a
 inline Lane8 fma_(Lane8 a, Lane8 b, Lane8 c) { return {_mm256_fmadd_ps(a.v, b.v, c.v)}; }
+inline Lane8 select_ge(Lane8 x, Lane8 t, Lane8 a, Lane8 b) {
+  return {_mm256_blendv_ps(b.v, a.v, _mm256_cmp_ps(x.v, t.v, _CMP_GE_OQ))};
+}
 // exp_'s reduction of clamped x to 2^ki (1 + expm1(r)): returns expm1(r), ki in *ki_out.
 inline __m256 exp_poly8(__m256 xc, __m256i* ki_out) {
   const __m256 t = _mm256_mul_ps(xc, _mm256_set1_ps(1.44269504088896341f));
@@ -1402,6 +1406,9 @@ inline Lane16 operator*(Lane16 a, Lane16 b) { return {_mm512_mul_ps(a.v, b.v)}; 
 inline Lane16 operator/(Lane16 a, Lane16 b) { return {_mm512_div_ps(a.v, b.v)}; }
 inline Lane16 vmax(Lane16 a, Lane16 b) { return {_mm512_max_ps(b.v, a.v)}; }
 inline Lane16 fma_(Lane16 a, Lane16 b, Lane16 c) { return {_mm512_fmadd_ps(a.v, b.v, c.v)}; }
+inline Lane16 select_ge(Lane16 x, Lane16 t, Lane16 a, Lane16 b) {
+  return {_mm512_mask_blend_ps(_mm512_cmp_ps_mask(x.v, t.v, _CMP_GE_OQ), b.v, a.v)};
+}
 // exp_poly8 on 16 lanes.
 inline __m512 exp_poly16(__m512 xc, __m512i* ki_out) {
   const __m512 t = _mm512_mul_ps(xc, _mm512_set1_ps(1.44269504088896341f));
@@ -1456,6 +1463,11 @@ struct CombineSetup {
   bool band = false;   // NetworkConfig.band_gain: logit C - 1 is compositor.b
   bool has_domain = false;   // NetworkConfig.domain_mask: taps weighted by filtering.domain_similarity
   bool has_again = false;    // the compositor weight a times a_gain (with the domain, at scales with a coarser one)
+  bool shrink = false;       // NetworkConfig.shrink_detail / shrink_coarse (at scales with a coarser one)
+  float lam_b = 0.f, lam_a = 0.f;   // their lambdas (0: that gain is 1)
+  float var_scale = 1.f;     // 4^-(scale - 1) (filtering.input_variance)
+  float inv_nmax = 1.f;      // 1 / NetworkConfig.shrink_n_max
+  int lum = -1;              // with shrink: the illumination ring's luminance plane
   int ip = 3, hp = 4;        // planes of the illumination / history rings: + the 2 domain planes with it
   int h = 0, w = 0, hc = 0, wc = 0;
   int k = 5, kh = 3, r = 2, rh = 1, K2 = 25, KH2 = 9, n2 = 34, C = 36;
@@ -1465,9 +1477,9 @@ struct CombineSetup {
 // Per-thread row buffers. Rings keyed by row index (tag = the row a slot holds): the linear
 // illumination (3 planes, replicate-padded by r; then the domain's 2 with has_domain), the masked
 // history (hist * valid RGB and valid, padded by rh; then the domain's 2 with has_domain), the per-row results of pass 1 (f RGB, h RGB, alpha, a, and sigmoid of
-// compositor.b with the band gain; kStagePlanes) and the column-upsampled
-// rows of down(f) (3 planes).
-constexpr int kStagePlanes = 9;
+// compositor.b with the band gain; with shrink a is sigmoid alone, then var_F and a_gain;
+// kStagePlanes) and the column-upsampled rows of down(f) (3 planes).
+constexpr int kStagePlanes = 11;
 
 struct CombineWork {
   explicit CombineWork(const CombineSetup& S)
@@ -1475,11 +1487,14 @@ struct CombineWork {
         illum(static_cast<size_t>(ni) * S.ip * wp), hist(static_cast<size_t>(nh) * S.hp * wq),
         itag(ni, -1), htag(nh, -1), stage(4 * kStagePlanes * static_cast<size_t>(S.w)), up(2 * 3 * static_cast<size_t>(S.w)),
         down(3 * static_cast<size_t>(S.wc) + 8), coarse(3 * static_cast<size_t>(S.w)),
-        L(static_cast<size_t>(S.C) * kTile), ag(S.has_again ? static_cast<size_t>(S.w) : 0) {}
+        L(static_cast<size_t>(S.C) * kTile), ag(S.has_again ? static_cast<size_t>(S.w) : 0),
+        fx(S.shrink ? 2 * static_cast<size_t>(kTile) : 0), gb(S.shrink ? static_cast<size_t>(S.w) : 0),
+        ga(S.shrink ? static_cast<size_t>(S.w) : 0) {}
   int wp, wq, ni, nh;
   std::vector<float> illum, hist;
   std::vector<int> itag, htag;
   std::vector<float> stage, up, down, coarse, L, ag;
+  std::vector<float> fx, gb, ga;   // with shrink: a tile's 1 / n and relstd; a row's effective b and a
   float* stage_row(const CombineSetup& S, int y) {
     return stage.data() + static_cast<size_t>(y & 3) * kStagePlanes * S.w;
   }
@@ -1511,6 +1526,12 @@ const float* illum_row(const CombineSetup& S, CombineWork& W, int yy) {
   if (S.has_domain) {
     gather_row(S.dom, yy, 0, S.w, 0, 2, d + 3 * W.wp + S.r, W.wp);
     pad_planes(d, 3, 2, W.wp, S.r, S.w);
+  }
+  if (S.shrink) {   // features.luminance of the linear illumination, as the reference's order
+    const float *q0 = d, *q1 = d + W.wp, *q2 = d + 2 * W.wp;
+    float* q = d + S.lum * W.wp;
+    #pragma omp simd
+    for (int x = 0; x < W.wp; ++x) q[x] = q0[x] * 0.2126f + q1[x] * 0.7152f + q2[x] * 0.0722f;
   }
   return d;
 }
@@ -1551,12 +1572,18 @@ template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
 // rounding difference, as are the sums' FMAs), and the history's sum(w_j valid_j) >= 1e-6 clamp
 // becomes sum(e_j valid_j) >= 1e-6 sum(e_j), the same test. Taps in the reference's row-major
 // order.
-template <class V, bool D>
+//
+// With SH (NetworkConfig.shrink_detail / shrink_coarse, filtering.input_variance): also the
+// filtered result's noise variance var_F = var_in * sum_j w_j^2 (plane 9), var_in from the
+// accumulated moments (fx: 1 / n and relstd of the tile) or, where 1 / n >= ONE_SAMPLE_INV_N, the
+// k x k variance of the luminance over the same taps; a = sigmoid alone (plane 7) and a_gain (plane 10).
+template <class V, bool D, bool SH>
 inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, const float* const* irow, int64_t wp,
-                         const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag) {
+                         const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag,
+                         const float* fx) {
   V m = V::load(L + i);
   for (int j = 1; j < S.K2; ++j) m = vmax(m, V::load(L + j * kTile + i));
-  V s = V::all(0.f), sd = s, a0 = s, a1 = s, a2 = s, ce = s, cb = s;
+  V s = V::all(0.f), sd = s, a0 = s, a1 = s, a2 = s, ce = s, cb = s, sq = s, sl = s, sl2 = s;
   if constexpr (D) {   // the centre pixel's domain (filtering.apply_domain_kernel)
     ce = V::load(irow[S.r] + 3 * wp + S.r + x);
     cb = V::load(irow[S.r] + 4 * wp + S.r + x);
@@ -1574,6 +1601,12 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
       a0 = fma_(e, V::load(p + dx), a0);
       a1 = fma_(e, V::load(p + wp + dx), a1);
       a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
+      if constexpr (SH) {
+        sq = fma_(e, e, sq);
+        const V l = V::load(p + S.lum * wp + dx);
+        sl = sl + l;
+        sl2 = fma_(l, l, sl2);
+      }
     }
   }
   // with the domain: sum(e s x) / max(sum(e s), 1e-12 sum(e)), apply_domain_kernel's clamp
@@ -1581,6 +1614,19 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   (a0 * inv).store(out + x);
   (a1 * inv).store(out + ws + x);
   (a2 * inv).store(out + 2 * ws + x);
+  if constexpr (SH) {
+    const V inv_n = V::load(fx + i), one = V::all(1.f);
+    const V lum = V::load(irow[S.r] + S.lum * wp + S.r + x);
+    const V rl = V::load(fx + kTile + i) * lum;
+    const V nclamp = V::all(0.f) - vmax(V::all(0.f) - vmax(inv_n, V::all(S.inv_nmax)), V::all(-1.f));   // clamp(1/n, 1/n_max, 1)
+    const V temporal = rl * rl * nclamp * V::all(S.var_scale);
+    const V box = V::all(1.f / static_cast<float>(S.K2));
+    const V mean = sl * box;
+    const V spatial = vmax(sl2 * box - mean * mean, V::all(0.f));
+    const V var_in = select_ge(inv_n, V::all(0.999f), spatial, temporal);
+    (var_in * (sq * inv * inv)).store(out + 9 * ws + x);
+    (ag != nullptr ? V::load(ag + x) : one).store(out + 10 * ws + x);
+  }
   const float* Lh = L + S.K2 * kTile + i;
   V mh = V::load(Lh);
   for (int j = 1; j < S.KH2; ++j) mh = vmax(mh, V::load(Lh + j * kTile));
@@ -1606,22 +1652,23 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   const V valid = V::load(hrow[S.rh] + 3 * wq + S.rh + x);
   (sigmoid_v(V::load(L + (S.n2 + 1) * kTile + i)) * valid).store(out + 6 * ws + x);
   const V a = sigmoid_v(V::load(L + S.n2 * kTile + i));
-  (ag != nullptr ? a * V::load(ag + x) : a).store(out + 7 * ws + x);
+  (ag != nullptr && !SH ? a * V::load(ag + x) : a).store(out + 7 * ws + x);
   if (S.band) sigmoid_v(fma_(V::load(L + (S.n2 + 2) * kTile + i), V::all(4.f), V::all(3.f))).store(out + 8 * ws + x);
 }
 
 // Pass 1 of the n pixels of the tile at x0 (logits gathered in L): 16, 8, then 1 at a time.
-template <bool D>
+template <bool D, bool SH>
 void stage_tile(const CombineSetup& S, const float* L, int n, int x0, const float* const* irow, const CombineWork& W,
                 const float* const* hrow, float* out, const float* ag) {
+  const float* fx = W.fx.data();
   int i = 0;
 #if defined(__AVX512F__)
-  for (; i + 16 <= n; i += 16) stage_pixels<Lane16, D>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
+  for (; i + 16 <= n; i += 16) stage_pixels<Lane16, D, SH>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
 #endif
 #if defined(__AVX2__) && defined(__FMA__)
-  for (; i + 8 <= n; i += 8) stage_pixels<Lane8, D>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
+  for (; i + 8 <= n; i += 8) stage_pixels<Lane8, D, SH>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
 #endif
-  for (; i < n; ++i) stage_pixels<Lane1, D>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag);
+  for (; i < n; ++i) stage_pixels<Lane1, D, SH>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
 }
 
 // Pass 1 of row y into its stage slot, in tiles of kTile pixels whose logits are first gathered
@@ -1648,8 +1695,15 @@ void combine_stage(const CombineSetup& S, CombineWork& W, int y) {
       for (int64_t b = 0; b < bytes; b += 64) _mm_prefetch(q + b, _MM_HINT_T0);
     }
 #endif
-    if (S.has_domain) stage_tile<true>(S, L, n, x0, irow, W, hrow, out, ag);
-    else stage_tile<false>(S, L, n, x0, irow, W, hrow, out, ag);
+    if (S.shrink) {
+      gather_row(S.feat, y, x0, n, 10, 2, W.fx.data(), kTile);   // history.length (1 / n), accum.relstd
+      if (S.has_domain) stage_tile<true, true>(S, L, n, x0, irow, W, hrow, out, ag);
+      else stage_tile<false, true>(S, L, n, x0, irow, W, hrow, out, ag);
+    } else if (S.has_domain) {
+      stage_tile<true, false>(S, L, n, x0, irow, W, hrow, out, ag);
+    } else {
+      stage_tile<false, false>(S, L, n, x0, irow, W, hrow, out, ag);
+    }
   }
 }
 
@@ -1675,6 +1729,36 @@ void combine_down_up(const CombineSetup& S, CombineWork& W, int ci) {
   for (int c = 0; c < 3; ++c) upsample_cols(S.cols, W.down.data() + static_cast<int64_t>(c) * S.wc, up + c * S.w);
 }
 
+// MultiScaleDenoiser._shrink_gains of row y (stage row st; the coarse row already gathered; u0, u1,
+// l0, l1 low_pass's rows and weights): into W.gb the detail band's gain b g_b (g_b alone without
+// the band gain) and into W.ga the compositor weight (1 - (1 - a) g_a) a_gain, with
+// g = band^2 / (band^2 + lambda var_F + 1e-12) of the luminances of D = f - low_pass(f) and
+// E = low_pass(f) - max(expm1(coarse), 0) (filtering.band_shrinkage; 1 where its lambda is 0).
+void shrink_gains(const CombineSetup& S, CombineWork& W, const float* st, const float* u0, const float* u1,
+                  float l0, float l1) {
+  const int64_t w = S.w;
+  const float *f0 = st, *f1 = st + w, *f2 = st + 2 * w;
+  const float *sa = st + 7 * w, *sb = st + 8 * w, *var = st + 9 * w, *ag = st + 10 * w;
+  const float *c0 = W.coarse.data(), *c1 = c0 + w, *c2 = c0 + 2 * w;
+  float *gb = W.gb.data(), *ga = W.ga.data();
+  const float lam_b = S.lam_b, lam_a = S.lam_a;
+  const bool band = S.band;
+  #pragma omp simd
+  for (int64_t x = 0; x < w; ++x) {
+    const float p0 = u0[x] * l0 + u1[x] * l1;
+    const float p1 = u0[w + x] * l0 + u1[w + x] * l1;
+    const float p2 = u0[2 * w + x] * l0 + u1[2 * w + x] * l1;
+    const float d = (f0[x] - p0) * 0.2126f + (f1[x] - p1) * 0.7152f + (f2[x] - p2) * 0.0722f;
+    const float e = (p0 - vmax(expm1_(c0[x]), 0.f)) * 0.2126f + (p1 - vmax(expm1_(c1[x]), 0.f)) * 0.7152f
+                    + (p2 - vmax(expm1_(c2[x]), 0.f)) * 0.0722f;
+    const float d2 = d * d, e2 = e * e;
+    const float g_b = lam_b > 0.f ? d2 / (d2 + lam_b * var[x] + 1e-12f) : 1.f;
+    const float g_a = lam_a > 0.f ? e2 / (e2 + lam_a * var[x] + 1e-12f) : 1.f;
+    gb[x] = band ? sb[x] * g_b : g_b;
+    ga[x] = (1.f - (1.f - sa[x]) * g_a) * ag[x];
+  }
+}
+
 // Pass 2 of row y: the compositor max(f - a low_pass(f) + a max(expm1(coarse), 0), 0) (f itself at
 // the coarsest scale; with the band gain b = sigmoid(4 logit + 3) minus (1 - b)(f - low_pass(f))
 // before the max), the temporal blend c + alpha (h - c) and log1p, into out (3 planes of h x w).
@@ -1694,6 +1778,12 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
     l0 = S.rows.l0[y];
     l1 = S.rows.l1[y];
   }
+  if (S.has_coarse && S.shrink) {
+    shrink_gains(S, W, st, u0, u1, l0, l1);
+    a = W.ga.data();
+    sb = W.gb.data();
+  }
+  const bool band = S.band || (S.has_coarse && S.shrink);
   for (int c = 0; c < 3; ++c) {
     const float* f = st + c * w;
     const float* hv = st + (3 + c) * w;
@@ -1702,7 +1792,6 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
       const float* cu = W.coarse.data() + c * w;
       const float* t0 = u0 + c * w;
       const float* t1 = u1 + c * w;
-      const bool band = S.band;
       #pragma omp simd
       for (int64_t x = 0; x < w; ++x) {
         const float lp = t0[x] * l0 + t1[x] * l1;
@@ -1741,7 +1830,8 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
 // log-illumination log1p(result).
 torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::optional<torch::Tensor> coarse_up,
                              int64_t k, int64_t kh, bool band_gain, c10::optional<torch::Tensor> domain,
-                             c10::optional<torch::Tensor> a_gain) {
+                             c10::optional<torch::Tensor> a_gain, double shrink_detail, double shrink_coarse,
+                             double var_scale, double n_max) {
   TORCH_CHECK(k >= 1 && k % 2 == 1 && k <= 31 && kh >= 1 && kh % 2 == 1 && kh <= 31,
               "kernel sizes must be odd, 1 .. 31; got ", k, " and ", kh);
   TORCH_CHECK(features.dim() == 4, "features must be (1, C >= 10, h, w), got ", features.sizes());
@@ -1762,6 +1852,19 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
   }
   S.has_again = a_gain.has_value() && a_gain->defined();
   TORCH_CHECK(!S.has_again || S.has_coarse, "kernel_combine: a_gain needs coarse_up (the compositor)");
+  TORCH_CHECK(shrink_detail >= 0.0 && shrink_coarse >= 0.0 && var_scale > 0.0 && n_max > 0.0,
+              "kernel_combine: shrink lambdas must be >= 0, var_scale and n_max > 0");
+  S.shrink = S.has_coarse && (shrink_detail > 0.0 || shrink_coarse > 0.0);
+  if (S.shrink) {
+    TORCH_CHECK(features.size(1) >= kFeat + 2, "kernel_combine: the band shrinkage reads history.length and "
+                "accum.relstd (features 10, 11); got ", features.size(1), " feature channels");
+    S.lam_b = static_cast<float>(shrink_detail);
+    S.lam_a = static_cast<float>(shrink_coarse);
+    S.var_scale = static_cast<float>(var_scale);
+    S.inv_nmax = static_cast<float>(1.0 / n_max);
+    S.lum = S.ip;
+    S.ip += 1;
+  }
   if (S.has_again) S.again = make_view(*a_gain, "a_gain", 1, h, w, false);
   auto out = torch::empty({1, 3, h, w}, features.options().memory_format(at::MemoryFormat::Contiguous));
   if (h == 0 || w == 0) return out;
@@ -1876,7 +1979,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
-        py::arg("a_gain") = py::none(),
+        py::arg("a_gain") = py::none(), py::arg("shrink_detail") = 0.0, py::arg("shrink_coarse") = 0.0,
+        py::arg("var_scale") = 1.0, py::arg("n_max") = 9.0,
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");

@@ -21,6 +21,12 @@ import torch.nn.functional as F
 DOMAIN_KERNEL_EPS = 1e-12
 #: :func:`apply_masked_kernel`'s floor of the valid weight mass (below it the filtered history is 0).
 MASKED_KERNEL_EPS = 1e-6
+#: :func:`band_shrinkage`'s floor of the denominator (the values are in the input exposure's units,
+#: a scene's mean near 0.18: only an exactly flat, noise-free band reaches it, and its gain is then 0).
+SHRINK_EPS = 1e-12
+#: :func:`input_variance`: a 1 / n (2x2-averaged to the scale) at or above this means every pixel under
+#: it has one sample (a first frame, a disocclusion), whose accumulated moments say nothing.
+ONE_SAMPLE_INV_N = 0.999
 
 
 def _taps(x: torch.Tensor, k: int):
@@ -35,7 +41,7 @@ def _taps(x: torch.Tensor, k: int):
             j += 1
 
 
-def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int) -> torch.Tensor:
+def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int, energy: bool = False):
     """``sum_j softmax(logits)_j * x(p + offset_j)``: a per-pixel convex filter.
 
     Args:
@@ -43,9 +49,12 @@ def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int) -> torch.Tensor:
         logits: (N, k*k, h, w) unnormalised weights, row-major over the window's offsets
             (-k//2 .. k//2 in y, then x).
         k: odd window size.
+        energy: also return ``sum_j w_j^2``, the factor by which the filter scales the variance
+            of independent inputs of equal variance (:func:`band_shrinkage`'s noise estimate).
 
     Returns:
-        (N, C, h, w); every output lies between the window's smallest and largest input.
+        (N, C, h, w); every output lies between the window's smallest and largest input. With
+        ``energy``, ``(filtered, (N, 1, h, w) sum of squared weights)``.
     """
     if logits.shape[1] != k * k:
         raise ValueError(f"kernel logits have {logits.shape[1]} channels, expected {k * k}")
@@ -53,6 +62,8 @@ def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int) -> torch.Tensor:
     out = torch.zeros_like(x)
     for j, tap in _taps(x, k):
         out.addcmul_(wts[:, j:j + 1], tap)                   # in place: half the memory traffic
+    if energy:
+        return out, wts.square().sum(dim=1, keepdim=True)
     return out
 
 
@@ -101,7 +112,7 @@ def domain_similarity(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
 
 
 def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Tensor, k: int,
-                        mask: torch.Tensor | None = None, eps: float = DOMAIN_KERNEL_EPS) -> torch.Tensor:
+                        mask: torch.Tensor | None = None, eps: float = DOMAIN_KERNEL_EPS, energy: bool = False):
     """A per-pixel convex filter whose taps stay within the centre pixel's surface domain.
 
     Weights are ``softmax(logits)_j * s_j [* mask(p + offset_j)]``, renormalised (with a mask
@@ -128,13 +139,68 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
     parts = (x, domain) if mask is None else (x, domain, mask)   # the mask weighs a tap once, as in
     num = torch.zeros_like(x)                                      # apply_masked_kernel
     den = torch.zeros_like(domain[:, 0:1])
+    sq = torch.zeros_like(den) if energy else None
     for j, tap in _taps(torch.cat(parts, dim=1), k):
         wj = wts[:, j:j + 1] * domain_similarity(tap[:, c:c + nd], domain)
         if mask is not None:
             wj = wj * tap[:, c + nd:c + nd + 1]
         num.addcmul_(wj, tap[:, :c])
         den.add_(wj)
-    return num / den.clamp_min(eps)
+        if energy:
+            sq.addcmul_(wj, wj)
+    den = den.clamp_min(eps)
+    if energy:
+        return num / den, sq / den.square()
+    return num / den
+
+
+def input_variance(lum: torch.Tensor, relstd: torch.Tensor, inv_n: torch.Tensor, k: int, scale: int,
+                   n_max: float) -> torch.Tensor:
+    """Per-pixel variance of the noisy luminance a scale's kernel filters (``NetworkConfig.shrink_detail``).
+
+    From the accumulated moments, as SVGF estimates it (Schied et al. 2017, Sec. 4.2)::
+
+        var = (relstd * lum)^2 * clamp(1 / n, 1 / n_max, 1) / 4^(scale - 1)
+
+    the spread of the samples the accumulated input averages (``accum.relstd`` times the mean,
+    :func:`fovden.model.features.relative_std`) over the number of samples it holds: ``n`` for
+    the running mean of the first frames, ``n_max = (2 - alpha_min) / alpha_min`` for the
+    exponential average after them (9 at SVGF's 0.2; :func:`fovden.model.features.accumulate_input`),
+    and 4^(scale - 1) pixels, taken as independent, in each 2x2-averaged pixel of the scale.
+    Where every pixel under a scale's pixel has one sample (1 / n >= :data:`ONE_SAMPLE_INV_N`: a
+    first frame, a disocclusion) the moments are 0 and say nothing; there the k x k spatial
+    variance of ``lum`` is used, as SVGF does while a history is short (it includes the signal's
+    own variation there, so it overestimates: the shrinkage it feeds then keeps less detail).
+
+    Args:
+        lum: (N, 1, h, w) linear luminance of the scale's (accumulated) input illumination.
+        relstd: (N, 1, h, w) the ``accum.relstd`` feature; inv_n: (N, 1, h, w) ``history.length`` (1 / n).
+        k: odd spatial window (the kernel's size, so the fused path reads the same taps).
+        scale: 1 (finest) .. N. n_max: the accumulation's sample count bound (> 0).
+
+    Returns:
+        (N, 1, h, w) variance, >= 0.
+    """
+    temporal = (relstd * lum).square() * inv_n.clamp(1.0 / n_max, 1.0) * (0.25 ** (scale - 1))
+    mean = box_blur(lum, k)
+    spatial = (box_blur(lum.square(), k) - mean.square()).clamp_min(0.0)
+    return torch.where(inv_n >= ONE_SAMPLE_INV_N, spatial, temporal)
+
+
+def band_shrinkage(band: torch.Tensor, var: torch.Tensor, lam: float) -> torch.Tensor:
+    """The gain ``band^2 / (band^2 + lam * var)`` in [0, 1): keep a band where it stands out of its noise.
+
+    A Wiener filter's gain for a coefficient with noise variance ``var`` (the empirical Wiener
+    shrinkage of wavelet denoising: a band that is mostly noise is dropped, one far above its
+    noise is kept; here per pixel, of the luminance of one scale's band, as the a-trous filter of
+    SVGF stops at luminance differences its variance estimate does not explain). ``lam`` scales
+    the noise estimate (> 0; larger drops more).
+
+    Args: band: (N, 1, h, w) the band's luminance; var: (N, 1, h, w) its noise variance, >= 0.
+    Returns: (N, 1, h, w) gain.
+    """
+    b2 = band.square()
+    return b2 / (b2 + lam * var + SHRINK_EPS)
 
 
 def _window_reduce(x: torch.Tensor, k: int, op) -> torch.Tensor:

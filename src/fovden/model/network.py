@@ -53,8 +53,9 @@ from .. import kernels
 from ..errors import CheckpointError
 from ..pyramid import downsample2x, low_pass, upsample2x
 from . import channels as ch
-from .filtering import (MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel, domain_similarity,
-                        renormalise_energy)
+from .features import luminance
+from .filtering import (MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel, band_shrinkage,
+                        domain_similarity, input_variance, renormalise_energy)
 from .unet import UNet
 
 #: Format of checkpoint files; bump when the layout of the network changes incompatibly.
@@ -123,6 +124,13 @@ class NetworkConfig:
     band_gain: bool = False                # kernel prediction: each scale with a coarser one also predicts
                                            # the gain b of its filtered result's detail band (compositor.b;
                                            # _combine_kernel); False: the weights before it
+    shrink_detail: float = 0.0             # > 0 (lambda_b): the detail band's gain b times its Wiener gain
+                                           # D^2 / (D^2 + lambda_b var_F) (filtering.band_shrinkage, the noise
+                                           # from the accumulated moments, filtering.input_variance; needs
+                                           # kernel prediction and input_std); 0: off (the weights before it)
+    shrink_coarse: float = 0.0             # > 0 (lambda_a): the compositor takes the coarser result where the
+                                           # difference E = low_pass(F) - coarse is within its noise:
+                                           # 1 - a -> (1 - a) E^2 / (E^2 + lambda_a var_F); 0: off
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -155,6 +163,13 @@ class NetworkConfig:
             self.feature_channels = ch.feature_channels(self.history_length, self.input_std)
         if self.band_gain and self.prediction != "kernel":
             raise CheckpointError("band_gain (the detail band gain) needs kernel prediction")
+        for name in ("shrink_detail", "shrink_coarse"):
+            lam = getattr(self, name)
+            if not (lam >= 0.0 and math.isfinite(lam)):
+                raise CheckpointError(f"{name} must be 0 (off) or a finite lambda > 0, got {lam}")
+        if self.shrinks and (self.prediction != "kernel" or not self.input_std):
+            raise CheckpointError("shrink_detail / shrink_coarse (the band shrinkage) need kernel prediction and "
+                                  "input_std (their noise estimate is the accumulated input's spread)")
         if self.output_channels is None:
             self.output_channels = ch.output_channels(self.prediction, self.kernel_size, self.history_kernel_size,
                                                       self.band_gain)
@@ -167,6 +182,17 @@ class NetworkConfig:
             self.scale_convs = tuple(int(k) for k in self.scale_convs)
             if len(self.scale_convs) != self.n_scales or min(self.scale_convs) < 1:
                 raise CheckpointError(f"scale_convs needs {self.n_scales} values >= 1, got {self.scale_convs}")
+
+    @property
+    def shrinks(self) -> bool:
+        """Whether the compositor's bands are shrunk by their noise (``shrink_detail`` or ``shrink_coarse``)."""
+        return self.shrink_detail > 0.0 or self.shrink_coarse > 0.0
+
+    @property
+    def shrink_n_max(self) -> float:
+        """The accumulated input's sample count bound, ``(2 - alpha_min) / alpha_min`` (9 at 0.2;
+        :func:`~fovden.model.filtering.input_variance`)."""
+        return (2.0 - self.accumulate_alpha_min) / self.accumulate_alpha_min
 
     @property
     def reads_domain(self) -> bool:
@@ -329,10 +355,11 @@ class MultiScaleDenoiser(nn.Module):
             if module is not None:
                 c = self.config
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
-                                               c.band_gain, domain, a_gain)
+                                               c.band_gain, domain, a_gain, c.shrink_detail, c.shrink_coarse,
+                                               0.25 ** (scale - 1), c.shrink_n_max)
                 out = ScaleOutput(result, None, None, None, None)
             else:
-                out = self._combine_kernel(raw, features, coarse_up, domain, a_gain)
+                out = self._combine_kernel(raw, features, coarse_up, domain, a_gain, scale)
         else:
             out = self._combine_direct(raw, features, coarse_up)
         return self._renormalise(out, features, coarse, (h, w))
@@ -414,29 +441,39 @@ class MultiScaleDenoiser(nn.Module):
         return ScaleOutput(result, f, composited, a, alpha)
 
     def _combine_kernel(self, raw: torch.Tensor, features: torch.Tensor, coarse_up: torch.Tensor | None,
-                        domain: torch.Tensor | None = None, a_gain: torch.Tensor | None = None) -> ScaleOutput:
+                        domain: torch.Tensor | None = None, a_gain: torch.Tensor | None = None,
+                        scale: int = 1) -> ScaleOutput:
         """Kernel prediction: convex kernels and blends in the linear domain (module docstring).
 
         ``domain`` (N, 2, h, w) and ``a_gain`` (N, 1, h, w, or None at the coarsest scale), from
         :meth:`_domain_terms`: both kernels' taps are weighted by their domain similarity to the
         centre pixel (:func:`~fovden.model.filtering.apply_domain_kernel`) and the compositor
-        weight ``a`` by ``a_gain``; None: the plain kernels (one domain everywhere)."""
+        weight ``a`` by ``a_gain``; None: the plain kernels (one domain everywhere). ``scale``
+        (1 = finest) sets the band shrinkage's noise estimate (:meth:`_shrink_gains`)."""
         k, kh = self.config.kernel_size, self.config.history_kernel_size
         n1, n2 = k * k, k * k + kh * kh
+        shrink = coarse_up is not None and self.config.shrinks
         illum = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)          # (N, 3, h, w) linear
         if domain is None:
-            f_lin = apply_kernel(illum, raw[:, :n1], k)                     # Bako et al. 2017
+            f_lin = apply_kernel(illum, raw[:, :n1], k, energy=shrink)      # Bako et al. 2017
         else:
-            f_lin = apply_domain_kernel(illum, raw[:, :n1], domain, k)
+            f_lin = apply_domain_kernel(illum, raw[:, :n1], domain, k, energy=shrink)
+        if shrink:
+            f_lin, w_sq = f_lin
         if coarse_up is not None:
             a = torch.sigmoid(raw[:, n2:n2 + 1])
-            if a_gain is not None:
-                a = a * a_gain
             coarse_lin = torch.expm1(coarse_up).clamp_min(0.0)
             lp = low_pass(f_lin)
+            b = band_gain_of(raw[:, n2 + 2:n2 + 3]) if self.config.band_gain else None
+            if shrink:
+                g_b, g_a = self._shrink_gains(illum, features, f_lin, lp, coarse_lin, w_sq, scale)
+                b = g_b if b is None else b * g_b
+                a = 1.0 - (1.0 - a) * g_a
+            if a_gain is not None:
+                a = a * a_gain
             c_lin = f_lin - a * lp + a * coarse_lin                         # Vogels et al. 2018
-            if self.config.band_gain:       # the detail band f - up(down(f)) scaled by b in [0, 1]
-                c_lin = c_lin - (1.0 - band_gain_of(raw[:, n2 + 2:n2 + 3])) * (f_lin - lp)
+            if b is not None:               # the detail band f - up(down(f)) scaled by b in [0, 1]
+                c_lin = c_lin - (1.0 - b) * (f_lin - lp)
             c_lin = c_lin.clamp_min(0.0)
         else:
             a = torch.zeros_like(raw[:, n2:n2 + 1])
@@ -450,6 +487,35 @@ class MultiScaleDenoiser(nn.Module):
         alpha = torch.sigmoid(raw[:, n2 + 1:n2 + 2]) * valid
         result_lin = c_lin + alpha * (h_lin - c_lin)
         return ScaleOutput(torch.log1p(result_lin), torch.log1p(f_lin), torch.log1p(c_lin), a, alpha)
+
+    def _shrink_gains(self, illum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, lp: torch.Tensor,
+                      coarse_lin: torch.Tensor, w_sq: torch.Tensor, scale: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The band shrinkage's gains ``(g_b, g_a)`` (``NetworkConfig.shrink_detail`` / ``shrink_coarse``).
+
+        The filtered result's noise variance is ``var_F = var_in * sum_j w_j^2`` (the input's
+        variance at the pixel, :func:`~fovden.model.filtering.input_variance`, taken as constant over
+        the kernel's window), and with the luminances of the detail band ``D = F - low_pass(F)`` and
+        of the coarse difference ``E = low_pass(F) - max(expm1(coarse), 0)``::
+
+            g_b = D^2 / (D^2 + shrink_detail * var_F)      b -> b g_b
+            g_a = E^2 / (E^2 + shrink_coarse * var_F)      a -> 1 - (1 - a) g_a
+
+        (:func:`~fovden.model.filtering.band_shrinkage`; a lambda of 0 gives the gain 1). Why: the
+        mottling on diffuse walls is the finer scales' own filtered noise at their scale (BENCHMARKS.md,
+        "Where the wall blotches come from"), which the network's b and a keep; a band or a
+        departure from the coarser result that its noise explains is dropped, one well above it kept.
+
+        Args: (N, 3, h, w) illum (the scale's linear input), f_lin, lp = low_pass(f_lin), coarse_lin;
+        features (N, C, h, w); w_sq (N, 1, h, w) the kernel's sum of squared weights; scale (1 = finest).
+        Returns: two (N, 1, h, w) gains in [0, 1].
+        """
+        c = self.config
+        var = input_variance(luminance(illum), features[:, ch.RELSTD], features[:, ch.LENGTH], c.kernel_size,
+                             scale, c.shrink_n_max) * w_sq
+        one = torch.ones_like(var)
+        g_b = band_shrinkage(luminance(f_lin - lp), var, c.shrink_detail) if c.shrink_detail > 0 else one
+        g_a = band_shrinkage(luminance(lp - coarse_lin), var, c.shrink_coarse) if c.shrink_coarse > 0 else one
+        return g_b, g_a
 
     def forward(self, pyramid: list[torch.Tensor], detach_coarse: bool = False,
                 domains: list[torch.Tensor] | None = None) -> list[ScaleOutput]:

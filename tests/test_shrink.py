@@ -1,0 +1,208 @@
+"""The band shrinkage (NetworkConfig.shrink_detail / shrink_coarse): bands that their noise explains are dropped."""
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from fovden.infer import FoveatedDenoiser
+from fovden.model import MultiScaleDenoiser, NetworkConfig
+from fovden.model.filtering import ONE_SAMPLE_INV_N, band_shrinkage, box_blur, input_variance
+from fovden.model.network import load_checkpoint, save_checkpoint
+from fovden.pyramid import upsample2x
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _config(**kw):
+    base = dict(accumulate_input=True, input_std=True, band_gain=True, shrink_detail=2.0, shrink_coarse=4.0,
+                widths=(4, 4))
+    return NetworkConfig(**{**base, **kw})
+
+
+def test_band_shrinkage_is_the_wiener_gain():
+    var = torch.full((1, 1, 1, 4), 0.25)
+    band = torch.tensor([0.0, 0.5, 1.0, 100.0]).view(1, 1, 1, 4)
+    g = band_shrinkage(band, var, 1.0)
+    assert float(g[..., 0]) == 0.0                                    # no band: nothing kept
+    assert float(g[..., 1]) == pytest.approx(0.5)                     # band^2 = lam var: half
+    assert float(g[..., 2]) == pytest.approx(0.8)
+    assert float(g[..., 3]) == pytest.approx(1.0, abs=1e-4)           # far above its noise: kept
+    assert torch.all(band_shrinkage(band, var, 4.0) <= g)             # a larger lambda drops more
+    assert float(band_shrinkage(band, torch.zeros_like(var), 1.0)[..., 2]) == pytest.approx(1.0)
+
+
+def test_input_variance_from_the_moments_and_spatially_for_one_sample():
+    lum = torch.full((1, 1, 6, 6), 2.0)
+    relstd = torch.full_like(lum, 0.5)
+    inv_n = torch.full_like(lum, 0.25)                                # 4 samples
+    var = input_variance(lum, relstd, inv_n, 5, 1, 9.0)
+    assert torch.allclose(var, torch.full_like(lum, 1.0 * 0.25))      # (0.5 * 2)^2 / 4
+    assert torch.allclose(input_variance(lum, relstd, inv_n, 5, 3, 9.0), var / 16)   # 4^-(scale - 1)
+    long = input_variance(lum, relstd, torch.full_like(lum, 1 / 32), 5, 1, 9.0)
+    assert torch.allclose(long, torch.full_like(lum, 1.0 / 9.0))      # the exponential average's 9 samples
+    # one sample: the moments are 0; the spatial variance of the window instead
+    one = torch.ones_like(lum)
+    assert torch.equal(input_variance(lum, torch.zeros_like(lum), one, 5, 1, 9.0), torch.zeros_like(lum))  # flat
+    g = torch.Generator().manual_seed(0)
+    noisy = torch.rand(1, 1, 12, 14, generator=g)
+    got = input_variance(noisy, torch.zeros_like(noisy), torch.ones_like(noisy), 5, 1, 9.0)
+    want = box_blur(noisy ** 2, 5) - box_blur(noisy, 5) ** 2
+    assert torch.allclose(got, want.clamp_min(0), atol=1e-6) and float(got.mean()) > 0.05
+    assert ONE_SAMPLE_INV_N < 1.0
+
+
+def _flat_and_edge(h=48, w=64, sigma=0.1, n=4, seed=0):
+    """Features of one scale: illumination 1 (+ noise of std sigma) on the left, 4 on the right, a history
+    of n samples whose moments say exactly that noise; the coarser result the noise-free image."""
+    g = torch.Generator().manual_seed(seed)
+    clean = torch.ones(1, 3, h, w)
+    clean[..., w // 2:] = 4.0
+    noise = torch.randn(1, 1, h, w, generator=g) * sigma
+    noisy = (clean + noise).clamp_min(0)
+    feats = torch.zeros(1, 12, h, w)
+    feats[:, 0:3] = torch.log1p(noisy)
+    feats[:, 10] = 1.0 / n
+    feats[:, 11] = sigma * n ** 0.5 / noisy.mean(1)                   # relstd: (relstd l)^2 / n = sigma^2
+    coarse_up = upsample2x(torch.log1p(torch.nn.functional.avg_pool2d(clean, 2)), size=(h, w))
+    return feats, coarse_up, clean
+
+
+def test_noise_is_dropped_and_an_edge_is_kept():
+    """Uniform kernels, no history: with the shrinkage the flat noisy half is nearer its clean value
+    and the step between the halves is unchanged."""
+    feats, coarse_up, clean = _flat_and_edge()
+    cfg = _config()
+    raw = torch.zeros(1, len(cfg.output_channels), *feats.shape[-2:])
+    on = MultiScaleDenoiser(cfg)._combine_kernel(raw, feats, coarse_up, scale=1).result
+    off = MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0))._combine_kernel(raw, feats, coarse_up).result
+    w = feats.shape[-1]
+    flat = (slice(None), slice(None), slice(4, -4), slice(4, w // 2 - 6))
+    err_on = float((torch.expm1(on) - clean)[flat].square().mean())
+    err_off = float((torch.expm1(off) - clean)[flat].square().mean())
+    assert err_on < 0.6 * err_off, (err_on, err_off)
+    step_on = torch.expm1(on)[..., w // 2 + 3:].mean() - torch.expm1(on)[..., : w // 2 - 3].mean()
+    step_off = torch.expm1(off)[..., w // 2 + 3:].mean() - torch.expm1(off)[..., : w // 2 - 3].mean()
+    assert float(step_on) == pytest.approx(float(step_off), rel=0.02) and float(step_on) == pytest.approx(3.0, rel=0.05)
+
+
+def test_off_by_default_and_for_checkpoints_without_the_fields(checkpoint_without):
+    assert not NetworkConfig().shrinks
+    torch.manual_seed(1)
+    path = checkpoint_without(MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0)), "shrink_detail")
+    loaded, _ = load_checkpoint(path)
+    assert loaded.config.shrink_detail == 0.0 and not loaded.config.shrinks
+    for bad in (dict(shrink_detail=-1.0), dict(shrink_coarse=float("nan")), dict(input_std=False, accumulate_input=False),
+                dict(prediction="direct", band_gain=False)):
+        with pytest.raises(Exception, match="shrink"):
+            _config(**bad)
+
+
+@pytest.mark.parametrize("size", [(37, 53), (2, 3), (9, 150)])
+@pytest.mark.parametrize("band_gain", [True, False], ids=["band-gain", "no-band-gain"])
+@pytest.mark.parametrize("lams", [(2.0, 4.0), (2.0, 0.0), (0.0, 4.0)], ids=["both", "detail", "coarse"])
+@pytest.mark.parametrize("domain", [False, True], ids=["plain", "domain"])
+@pytest.mark.parametrize("scale", [1, 3])
+def test_fused_combine_equals_the_reference(fused, size, band_gain, lams, domain, scale):
+    h, w = size
+    cfg = _config(band_gain=band_gain, shrink_detail=lams[0], shrink_coarse=lams[1])
+    model = MultiScaleDenoiser(cfg)
+    k, kh = cfg.kernel_size, cfg.history_kernel_size
+    g = torch.Generator().manual_seed(h * w + scale)
+    raw = torch.randn(1, len(cfg.output_channels), h, w, generator=g) * 3
+    feats = torch.randn(1, 12, h, w, generator=g)
+    feats[:, 0:3] = torch.rand(1, 3, h, w, generator=g) * 2
+    feats[:, 6:9] = torch.rand(1, 3, h, w, generator=g) * 2
+    feats[:, 9] = (torch.rand(1, h, w, generator=g) > 0.3).float()
+    inv_n = 1.0 / torch.randint(1, 40, (1, h, w), generator=g).float().clamp_max(32)
+    feats[:, 10] = inv_n
+    feats[:, 11] = torch.rand(1, h, w, generator=g) * 2 * (inv_n < 1)
+    coarse_up = upsample2x(torch.rand(1, 3, (h + 1) // 2, (w + 1) // 2, generator=g) * 2, size=(h, w))
+    dom = a_gain = None
+    if domain:
+        cls = torch.randint(0, 3, (h, w), generator=g)
+        dom = torch.stack([(cls == 1).float(), (cls == 2).float()])[None]
+        a_gain = torch.rand(1, 1, h, w, generator=g)
+    ref = model._combine_kernel(raw, feats, coarse_up, dom, a_gain, scale).result
+    got = fused.kernel_combine(raw.contiguous(memory_format=torch.channels_last), feats, coarse_up, k, kh, band_gain,
+                               dom, a_gain, cfg.shrink_detail, cfg.shrink_coarse, 0.25 ** (scale - 1), cfg.shrink_n_max)
+    assert torch.isfinite(got).all()
+    diff = (got - ref).abs()
+    assert torch.allclose(got, ref, rtol=1e-5, atol=5e-5), f"max diff {diff.max()}"
+    assert float(diff.mean()) < 1e-6
+    off = dataclasses.replace(cfg, shrink_detail=0.0, shrink_coarse=0.0)
+    plain = MultiScaleDenoiser(off)._combine_kernel(raw, feats, coarse_up, dom, a_gain, scale).result
+    if h * w > 6:
+        assert not torch.allclose(ref, plain, atol=1e-3)              # the shrinkage is applied
+    # at the coarsest scale (no coarser result) there is no band to shrink
+    assert torch.equal(fused.kernel_combine(raw, feats, None, k, kh, band_gain, dom, None, 2.0, 4.0, 1.0, 9.0),
+                       fused.kernel_combine(raw, feats, None, k, kh, band_gain, dom, None))
+
+
+def test_fused_combine_needs_the_moments(fused):
+    feats = torch.rand(1, 11, 8, 8)
+    raw = torch.randn(1, 36, 8, 8)
+    with pytest.raises(RuntimeError, match="relstd"):
+        fused.kernel_combine(raw, feats, torch.rand(1, 3, 8, 8), 5, 3, False, None, None, 2.0, 4.0, 1.0, 9.0)
+
+
+def _frame(h, w, seed, shift):
+    g = torch.Generator().manual_seed(seed)
+    n = torch.randn(1, 3, h, w, generator=g)
+    n[:, 2] = n[:, 2].abs() + 0.5
+    depth = torch.rand(1, 1, h, w, generator=g) + 1.0
+    depth[..., : h // 5, : w // 4] = 0.0
+    motion = torch.zeros(1, 2, h, w)
+    motion[:, 0] = shift
+    return {"color": torch.rand(1, 3, h, w, generator=g) ** 3 * 3, "albedo": torch.rand(1, 3, h, w, generator=g),
+            "normal": torch.nn.functional.normalize(n, dim=1), "depth": depth, "motion": motion}
+
+
+def test_inference_paths_and_training_agree():
+    """Full inference on both paths, the foveated crops and training's unroll compute the same shrinkage."""
+    from fovden.train.unroll import FrameInputs, unroll
+
+    torch.manual_seed(0)
+    model = MultiScaleDenoiser(_config(widths=(8, 8))).eval()
+    frames = [_frame(64, 96, seed=t, shift=1.0 if t else 0.0) for t in range(3)]
+    ref = FoveatedDenoiser(model=model, full=True, channels_last=False, half_history=False, fused=False)
+    fast = FoveatedDenoiser(model=model, full=True, half_history=False)
+    with torch.no_grad():
+        records = unroll(model, [FrameInputs.from_full_frame(**f) for f in frames])
+    for t, (f, rec) in enumerate(zip(frames, records)):
+        a, b = ref(f).radiance, fast(f).radiance
+        assert torch.allclose(a, rec.radiance, rtol=1e-4, atol=1e-5), f"frame {t}: inference differs from training"
+        assert torch.allclose(b, a, rtol=1e-4, atol=1e-4), f"frame {t}: the fused path differs"
+    frame = _frame(216, 384, seed=5, shift=0.0)
+    for use_fused in (False, True):
+        fov = FoveatedDenoiser(model=model, halo=model.halo, fused=use_fused)(frame, gaze=(150.3, 100.7))
+        full = FoveatedDenoiser(model=model, full=True, fused=use_fused)(frame)
+        for i in (1, 2, 3):
+            x0, y0, x1, y1 = fov.layers[i].box
+            assert torch.allclose(fov.layers[i].log_illum, full.layers[i].log_illum[..., y0:y1, x0:x1], atol=1e-4)
+
+
+def test_configure_weights_switches_the_shrinkage_on_a_copy(tmp_path):
+    torch.manual_seed(2)
+    src = tmp_path / "src.pt"
+    save_checkpoint(src, MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0)), meta={"name": "a"})
+    out = tmp_path / "out.pt"
+    script = [sys.executable, str(ROOT / "scripts" / "configure_weights.py")]
+    run = subprocess.run(script + [str(src), "--out", str(out), "--set", "shrink_detail=2", "--set",
+                                   "shrink_coarse=4", "--name", "b"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    a, _ = load_checkpoint(src)
+    b, payload = load_checkpoint(out)
+    assert (b.config.shrink_detail, b.config.shrink_coarse) == (2.0, 4.0) and a.config.shrink_detail == 0.0
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert payload["meta"]["name"] == "b" and payload["meta"]["configured_from"]["changes"]["shrink_coarse"] == 4.0
+    for args, msg in ((["--set", "widths=3"], "one of"), ([], "nothing to change"),
+                      (["--set", "shrink_detail=-1"], "shrink_detail")):
+        bad = subprocess.run(script + [str(src), "--out", str(tmp_path / "x.pt"), *args], capture_output=True, text=True)
+        assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr
+    same = subprocess.run(script + [str(src), "--out", str(src), "--set", "shrink_detail=1"], capture_output=True,
+                          text=True)
+    assert same.returncode == 2 and "overwrite" in same.stderr
