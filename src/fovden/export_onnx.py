@@ -651,9 +651,9 @@ def _combine_steps(c) -> dict[str, Any]:
             "var_in = (rs * l)^2 * clamp(inv_n, 1 / shrink_n_max, 1) * 4^-(i - 1)   where inv_n < one_sample_inv_n, "
             f"else box{k}(l^2) - box{k}(l)^2 clamped >= 0 (the {k}x{k} mean, replicate borders)",
             "var_F = var_in * sum_j w'_j^2,  w'_j the normalised weights F was computed with",
-            "D = lum(F - low_pass(F)),  E = lum(low_pass(F) - max(expm1(coarse_up), 0))",
-            "g_b = D^2 / (D^2 + shrink_detail * var_F + shrink_eps)   (1 if shrink_detail = 0)",
-            "g_a = E^2 / (E^2 + shrink_coarse * var_F + shrink_eps)   (1 if shrink_coarse = 0)",
+            "dl = lum(F - low_pass(F)),  el = lum(low_pass(F) - max(expm1(coarse_up), 0))",
+            "g_b = dl^2 / (dl^2 + shrink_detail * var_F + shrink_eps)   (1 if shrink_detail = 0)",
+            "g_a = el^2 / (el^2 + shrink_coarse * var_F + shrink_eps)   (1 if shrink_coarse = 0)",
             "a = 1 - (1 - sigmoid(raw[compositor.a])) * g_a  [ * s(up(D_(i+1)), D_i) with the domain mask ]",
             "b = b * g_b   (b = g_b without the detail band gain)",
         ]
