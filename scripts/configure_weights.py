@@ -6,7 +6,8 @@
         --set shrink_detail=2 --set shrink_coarse=4 --name kernel-real-v13
 
 Only the fields that change what is computed around the weights, not the weights' shapes, can be
-set (:data:`SETTABLE`): the input exposure's key and the band shrinkage's lambdas. The output keeps
+set (:data:`SETTABLE`): the input exposure's key, the band shrinkage's lambdas and the energy
+renormalisation's windows and bound. The output keeps
 the source's weights and meta record, adds ``meta["configured_from"]`` (the source and the changes)
 and ``meta["name"]``, and never overwrites its source.
 """
@@ -20,21 +21,26 @@ from fovden.errors import FovdenError
 from fovden.model.network import MultiScaleDenoiser, NetworkConfig, load_checkpoint, save_checkpoint
 
 #: NetworkConfig fields that need no retraining to change (they do not change the state dict).
-SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse")
+SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "energy_window", "energy_window_coarsest",
+            "energy_ratio_max")
+#: Of those, the integer ones (odd window sizes).
+INTEGER = ("energy_window", "energy_window_coarsest")
 
 
-def parse_assignment(text: str) -> tuple[str, float]:
-    """``"name=value"`` -> (name, float value); FovdenError for another field or a bad value."""
+def parse_assignment(text: str) -> tuple[str, float | int]:
+    """``"name=value"`` -> (name, value: int for :data:`INTEGER`, else float); FovdenError for another
+    field or a bad value."""
     name, sep, value = text.partition("=")
     if not sep or name not in SETTABLE:
         raise FovdenError(f"--set {text!r}: expected NAME=VALUE with NAME one of {', '.join(SETTABLE)}")
     try:
-        return name, float(value)
+        return name, int(value) if name in INTEGER else float(value)
     except ValueError:
-        raise FovdenError(f"--set {text!r}: {value!r} is not a number") from None
+        kind = "an integer" if name in INTEGER else "a number"
+        raise FovdenError(f"--set {text!r}: {value!r} is not {kind}") from None
 
 
-def configure(source: str, out: str, changes: dict[str, float], name: str | None) -> Path:
+def configure(source: str, out: str, changes: dict[str, float | int], name: str | None) -> Path:
     """Write ``source``'s weights with ``changes`` applied to its config to ``out``; returns ``out``."""
     if Path(out).resolve() == Path(source).resolve():
         raise FovdenError(f"{out}: the output would overwrite its source; give another --out")

@@ -191,17 +191,17 @@ def masked_kernel(x, wts, k, dom, mask, eps, energy=False):
     return (num / den, sq / den ** 2) if energy else num / den
 
 
-def shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq):
-    """The manifest's band shrinkage (network_config.shrink_detail / shrink_coarse): (g_b, g_a)."""
+def shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq, l2_mean):
+    """The manifest's band shrinkage (network_config.shrink_detail / shrink_coarse): (g_b, g_a).
+    ``l2_mean``: sum_j w'_j lum(L_in)(p_j)^2 under F's normalised weights."""
     cst = m["constants"]
     lum_w = np.asarray(cst["luminance"], np.float64).reshape(1, 3, 1, 1)
     lum = lambda x: (x * lum_w).sum(axis=1, keepdims=True)          # noqa: E731
-    k = cst["kernel_size"]
     l = lum(np.maximum(np.expm1(f64[:, [channel(feats, f"illum.{c}") for c in "RGB"]]), 0.0))
     inv_n = f64[:, [channel(feats, "history.length")]]
     rs = f64[:, [channel(feats, "accum.relstd")]]
     temporal = (rs * l) ** 2 * np.clip(inv_n, 1.0 / cst["shrink_n_max"], 1.0) * 4.0 ** -(scale - 1)
-    spatial = np.maximum(box(l ** 2, k) - box(l, k) ** 2, 0.0)
+    spatial = np.maximum(l2_mean - lum(F) ** 2, 0.0)
     var = np.where(inv_n < cst["one_sample_inv_n"], temporal, spatial) * w_sq
     def gain(band, lam):
         return band ** 2 / (band ** 2 + lam * var + cst["shrink_eps"]) if lam > 0 else np.ones_like(var)
@@ -245,13 +245,17 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
     masked = m["constants"].get("domain_mask", False)
     assert masked == (domain is not None)
     a_gain = 1.0
+    lum_w = np.asarray(m["constants"].get("luminance", [0.0, 0.0, 0.0]), np.float64).reshape(1, 3, 1, 1)
+    l2 = (l_in * lum_w).sum(axis=1, keepdims=True) ** 2               # lum(L_in)^2, the shrinkage's
     if masked:
         F, w_sq = masked_kernel(l_in, kern, k, domain, np.ones_like(v), m["constants"]["domain_kernel_eps"], energy=True)
+        l2_mean = masked_kernel(l2, kern, k, domain, np.ones_like(v), m["constants"]["domain_kernel_eps"])
         if coarse_up is not None:
             a_gain = similarity(up(coarse_domain, (h, w)), domain)
     else:
         F = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l_in, k)))
         w_sq = (kern ** 2).sum(axis=1, keepdims=True)
+        l2_mean = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l2, k)))
     C = F
     if coarse_up is not None:
         b = 1.0
@@ -261,7 +265,7 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
         lp = low_pass(F)
         if "shrink_detail" in m["constants"]:                # network_config.shrink_detail / shrink_coarse
             assert any("g_b" in step for step in m["combine"]["steps"])
-            g_b, g_a = shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq)
+            g_b, g_a = shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq, l2_mean)
             a, b = 1.0 - (1.0 - a) * g_a, b * g_b
         a = a * a_gain
         C = np.maximum(F - a * lp + a * np.maximum(np.expm1(coarse_up), 0.0) - (1.0 - b) * (F - lp), 0.0)

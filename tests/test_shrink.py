@@ -39,20 +39,44 @@ def test_input_variance_from_the_moments_and_spatially_for_one_sample():
     lum = torch.full((1, 1, 6, 6), 2.0)
     relstd = torch.full_like(lum, 0.5)
     inv_n = torch.full_like(lum, 0.25)                                # 4 samples
-    var = input_variance(lum, relstd, inv_n, 5, 1, 9.0)
+    spatial = torch.full_like(lum, 7.0)
+    var = input_variance(lum, relstd, inv_n, spatial, 1, 9.0)
     assert torch.allclose(var, torch.full_like(lum, 1.0 * 0.25))      # (0.5 * 2)^2 / 4
-    assert torch.allclose(input_variance(lum, relstd, inv_n, 5, 3, 9.0), var / 16)   # 4^-(scale - 1)
-    long = input_variance(lum, relstd, torch.full_like(lum, 1 / 32), 5, 1, 9.0)
+    assert torch.allclose(input_variance(lum, relstd, inv_n, spatial, 3, 9.0), var / 16)   # 4^-(scale - 1)
+    long = input_variance(lum, relstd, torch.full_like(lum, 1 / 32), spatial, 1, 9.0)
     assert torch.allclose(long, torch.full_like(lum, 1.0 / 9.0))      # the exponential average's 9 samples
-    # one sample: the moments are 0; the spatial variance of the window instead
-    one = torch.ones_like(lum)
-    assert torch.equal(input_variance(lum, torch.zeros_like(lum), one, 5, 1, 9.0), torch.zeros_like(lum))  # flat
-    g = torch.Generator().manual_seed(0)
-    noisy = torch.rand(1, 1, 12, 14, generator=g)
-    got = input_variance(noisy, torch.zeros_like(noisy), torch.ones_like(noisy), 5, 1, 9.0)
-    want = box_blur(noisy ** 2, 5) - box_blur(noisy, 5) ** 2
-    assert torch.allclose(got, want.clamp_min(0), atol=1e-6) and float(got.mean()) > 0.05
+    # one sample (the moments are 0): the spatial variance the caller gives
+    one = input_variance(lum, torch.zeros_like(lum), torch.ones_like(lum), spatial, 1, 9.0)
+    assert torch.equal(one, spatial)
     assert ONE_SAMPLE_INV_N < 1.0
+
+
+def test_one_sample_variance_is_that_under_the_kernel():
+    """For one-sample pixels the shrinkage uses the variance of the luminance under the pixel's own
+    kernel: uniform kernels give the window's variance, one-hot kernels 0 (nothing is shrunk)."""
+    g = torch.Generator().manual_seed(0)
+    h, w = 12, 14
+    feats = torch.zeros(1, 12, h, w)
+    feats[:, 0:3] = torch.rand(1, 1, h, w, generator=g).expand(1, 3, h, w)   # grey: lum = the value
+    feats[:, 10] = 1.0                                                       # one sample everywhere
+    model = MultiScaleDenoiser(_config(shrink_coarse=0.0))
+    cfg = model.config
+    illum = torch.expm1(feats[:, 0:3])
+    seen = {}
+    def spy(illum_, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale):
+        seen["var"] = (l2_mean - f_lin[:, :1].square()).clamp_min(0.0)
+        seen["w_sq"] = w_sq
+        return type(model)._shrink_gains(model, illum_, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale)
+    model._shrink_gains = spy
+    coarse_up = torch.zeros(1, 3, h, w)
+    raw = torch.zeros(1, len(cfg.output_channels), h, w)                       # uniform 5x5 kernels
+    model._combine_kernel(raw, feats, coarse_up)
+    l = illum[:, :1]
+    assert torch.allclose(seen["var"], (box_blur(l ** 2, 5) - box_blur(l, 5) ** 2).clamp_min(0), atol=1e-6)
+    assert torch.allclose(seen["w_sq"], torch.full_like(l, 1 / 25))
+    raw[:, 12] = 50.0                                                          # one-hot on the centre tap
+    model._combine_kernel(raw, feats, coarse_up)
+    assert float(seen["var"].max()) < 1e-5 and float(seen["w_sq"].min()) > 0.999
 
 
 def _flat_and_edge(h=48, w=64, sigma=0.1, n=4, seed=0):

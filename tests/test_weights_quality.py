@@ -11,10 +11,10 @@ untrained network of the same architecture leaves, so replaced or broken weights
 when it was written: shipped 0.22, v10 0.23, untrained kernel network 1.12; in session 15, whose
 architecture filters the accumulated input, so that even untrained kernels leave 0.46:
 kernel-real-v11 0.217, kernel-real-v12 0.244 (its input exposure costs these dim 96x64 scenes 12 %
-of relMSE; the factor was 0.5 before it); in session 16, kernel-real-v13 0.310 against 0.490 for
-the untrained network with its band shrinkage (which trades relMSE for FovVideoVDP: it flattens
-some real detail of sparse bright paths; BENCHMARKS.md, "Band shrinkage (session 16)"), so the
-factor is 0.7: a trained network still has to take off a third of what untrained kernels leave."""
+of relMSE; the factor was 0.5 before it); in session 16, kernel-real-v13 0.290 against 0.470 for
+the untrained network with its band shrinkage (which flattens some real detail of sparse bright
+paths in these dim scenes; BENCHMARKS.md, "Band shrinkage (session 16)"), a ratio of 0.62, so the
+factor is 0.7: a trained network still has to take off 30 % of what untrained kernels leave."""
 
 from __future__ import annotations
 

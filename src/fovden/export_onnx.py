@@ -649,7 +649,7 @@ def _combine_steps(c) -> dict[str, Any]:
             "inv_n = features[history.length], rs = features[accum.relstd], l = lum(L_in)    "
             "(scales 1..N-1: the band shrinkage)",
             "var_in = (rs * l)^2 * clamp(inv_n, 1 / shrink_n_max, 1) * 4^-(i - 1)   where inv_n < one_sample_inv_n, "
-            f"else box{k}(l^2) - box{k}(l)^2 clamped >= 0 (the {k}x{k} mean, replicate borders)",
+            "else sum_j w'_j l(p_j)^2 - lum(F)^2 clamped >= 0 (the variance of l under F's kernel)",
             "var_F = var_in * sum_j w'_j^2,  w'_j the normalised weights F was computed with",
             "dl = lum(F - low_pass(F)),  el = lum(low_pass(F) - max(expm1(coarse_up), 0))",
             "g_b = dl^2 / (dl^2 + shrink_detail * var_F + shrink_eps)   (1 if shrink_detail = 0)",

@@ -1467,7 +1467,7 @@ struct CombineSetup {
   float lam_b = 0.f, lam_a = 0.f;   // their lambdas (0: that gain is 1)
   float var_scale = 1.f;     // 4^-(scale - 1) (filtering.input_variance)
   float inv_nmax = 1.f;      // 1 / NetworkConfig.shrink_n_max
-  int lum = -1;              // with shrink: the illumination ring's luminance plane
+  int lum = -1;              // with shrink: the illumination ring's plane of the squared luminance
   int ip = 3, hp = 4;        // planes of the illumination / history rings: + the 2 domain planes with it
   int h = 0, w = 0, hc = 0, wc = 0;
   int k = 5, kh = 3, r = 2, rh = 1, K2 = 25, KH2 = 9, n2 = 34, C = 36;
@@ -1527,11 +1527,14 @@ const float* illum_row(const CombineSetup& S, CombineWork& W, int yy) {
     gather_row(S.dom, yy, 0, S.w, 0, 2, d + 3 * W.wp + S.r, W.wp);
     pad_planes(d, 3, 2, W.wp, S.r, S.w);
   }
-  if (S.shrink) {   // features.luminance of the linear illumination, as the reference's order
+  if (S.shrink) {   // features.luminance of the linear illumination, squared, as the reference's order
     const float *q0 = d, *q1 = d + W.wp, *q2 = d + 2 * W.wp;
     float* q = d + S.lum * W.wp;
     #pragma omp simd
-    for (int x = 0; x < W.wp; ++x) q[x] = q0[x] * 0.2126f + q1[x] * 0.7152f + q2[x] * 0.0722f;
+    for (int x = 0; x < W.wp; ++x) {
+      const float l = q0[x] * 0.2126f + q1[x] * 0.7152f + q2[x] * 0.0722f;
+      q[x] = l * l;
+    }
   }
   return d;
 }
@@ -1576,14 +1579,15 @@ template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
 // With SH (NetworkConfig.shrink_detail / shrink_coarse, filtering.input_variance): also the
 // filtered result's noise variance var_F = var_in * sum_j w_j^2 (plane 9), var_in from the
 // accumulated moments (fx: 1 / n and relstd of the tile) or, where 1 / n >= ONE_SAMPLE_INV_N, the
-// k x k variance of the luminance over the same taps; a = sigmoid alone (plane 7) and a_gain (plane 10).
+// variance of the luminance under the kernel, sum_j w_j l_j^2 - lum(f)^2; a = sigmoid alone (plane 7)
+// and a_gain (plane 10).
 template <class V, bool D, bool SH>
 inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, const float* const* irow, int64_t wp,
                          const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag,
                          const float* fx) {
   V m = V::load(L + i);
   for (int j = 1; j < S.K2; ++j) m = vmax(m, V::load(L + j * kTile + i));
-  V s = V::all(0.f), sd = s, a0 = s, a1 = s, a2 = s, ce = s, cb = s, sq = s, sl = s, sl2 = s;
+  V s = V::all(0.f), sd = s, a0 = s, a1 = s, a2 = s, ce = s, cb = s, sq = s, sl2 = s;
   if constexpr (D) {   // the centre pixel's domain (filtering.apply_domain_kernel)
     ce = V::load(irow[S.r] + 3 * wp + S.r + x);
     cb = V::load(irow[S.r] + 4 * wp + S.r + x);
@@ -1603,26 +1607,25 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
       a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
       if constexpr (SH) {
         sq = fma_(e, e, sq);
-        const V l = V::load(p + S.lum * wp + dx);
-        sl = sl + l;
-        sl2 = fma_(l, l, sl2);
+        sl2 = fma_(e, V::load(p + S.lum * wp + dx), sl2);
       }
     }
   }
   // with the domain: sum(e s x) / max(sum(e s), 1e-12 sum(e)), apply_domain_kernel's clamp
   const V inv = D ? V::all(1.f) / vmax(sd, V::all(1e-12f) * s) : V::all(1.f) / s;
-  (a0 * inv).store(out + x);
-  (a1 * inv).store(out + ws + x);
-  (a2 * inv).store(out + 2 * ws + x);
+  const V f0 = a0 * inv, f1 = a1 * inv, f2 = a2 * inv;
+  f0.store(out + x);
+  f1.store(out + ws + x);
+  f2.store(out + 2 * ws + x);
   if constexpr (SH) {
     const V inv_n = V::load(fx + i), one = V::all(1.f);
-    const V lum = V::load(irow[S.r] + S.lum * wp + S.r + x);
+    const float* c = irow[S.r] + S.r + x;   // the centre pixel's linear illumination
+    const V lum = V::load(c) * V::all(0.2126f) + V::load(c + wp) * V::all(0.7152f) + V::load(c + 2 * wp) * V::all(0.0722f);
     const V rl = V::load(fx + kTile + i) * lum;
     const V nclamp = V::all(0.f) - vmax(V::all(0.f) - vmax(inv_n, V::all(S.inv_nmax)), V::all(-1.f));   // clamp(1/n, 1/n_max, 1)
     const V temporal = rl * rl * nclamp * V::all(S.var_scale);
-    const V box = V::all(1.f / static_cast<float>(S.K2));
-    const V mean = sl * box;
-    const V spatial = vmax(sl2 * box - mean * mean, V::all(0.f));
+    const V fl = f0 * V::all(0.2126f) + f1 * V::all(0.7152f) + f2 * V::all(0.0722f);
+    const V spatial = vmax(sl2 * inv - fl * fl, V::all(0.f));   // sum_j w_j l_j^2 - lum(f)^2
     const V var_in = select_ge(inv_n, V::all(0.999f), spatial, temporal);
     (var_in * (sq * inv * inv)).store(out + 9 * ws + x);
     (ag != nullptr ? V::load(ag + x) : one).store(out + 10 * ws + x);

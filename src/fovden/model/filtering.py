@@ -154,8 +154,8 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
     return num / den
 
 
-def input_variance(lum: torch.Tensor, relstd: torch.Tensor, inv_n: torch.Tensor, k: int, scale: int,
-                   n_max: float) -> torch.Tensor:
+def input_variance(lum: torch.Tensor, relstd: torch.Tensor, inv_n: torch.Tensor, window_var: torch.Tensor,
+                   scale: int, n_max: float) -> torch.Tensor:
     """Per-pixel variance of the noisy luminance a scale's kernel filters (``NetworkConfig.shrink_detail``).
 
     From the accumulated moments, as SVGF estimates it (Schied et al. 2017, Sec. 4.2)::
@@ -168,23 +168,23 @@ def input_variance(lum: torch.Tensor, relstd: torch.Tensor, inv_n: torch.Tensor,
     exponential average after them (9 at SVGF's 0.2; :func:`fovden.model.features.accumulate_input`),
     and 4^(scale - 1) pixels, taken as independent, in each 2x2-averaged pixel of the scale.
     Where every pixel under a scale's pixel has one sample (1 / n >= :data:`ONE_SAMPLE_INV_N`: a
-    first frame, a disocclusion) the moments are 0 and say nothing; there the k x k spatial
-    variance of ``lum`` is used, as SVGF does while a history is short (it includes the signal's
-    own variation there, so it overestimates: the shrinkage it feeds then keeps less detail).
+    first frame, a disocclusion) the moments are 0 and say nothing; there ``window_var``, a spatial
+    variance, is used instead, as SVGF does while a history is short (the caller's: the variance of
+    the luminance under the pixel's own kernel, ``sum_j w_j l_j^2 - (sum_j w_j l_j)^2``, which,
+    like SVGF's edge-stopping weights, leaves out the taps across an edge the kernel does not
+    average; it still holds some of the signal's variation and so overestimates a little).
 
     Args:
         lum: (N, 1, h, w) linear luminance of the scale's (accumulated) input illumination.
         relstd: (N, 1, h, w) the ``accum.relstd`` feature; inv_n: (N, 1, h, w) ``history.length`` (1 / n).
-        k: odd spatial window (the kernel's size, so the fused path reads the same taps).
+        window_var: (N, 1, h, w) the spatial variance for one-sample pixels, >= 0.
         scale: 1 (finest) .. N. n_max: the accumulation's sample count bound (> 0).
 
     Returns:
         (N, 1, h, w) variance, >= 0.
     """
     temporal = (relstd * lum).square() * inv_n.clamp(1.0 / n_max, 1.0) * (0.25 ** (scale - 1))
-    mean = box_blur(lum, k)
-    spatial = (box_blur(lum.square(), k) - mean.square()).clamp_min(0.0)
-    return torch.where(inv_n >= ONE_SAMPLE_INV_N, spatial, temporal)
+    return torch.where(inv_n >= ONE_SAMPLE_INV_N, window_var, temporal)
 
 
 def band_shrinkage(band: torch.Tensor, var: torch.Tensor, lam: float) -> torch.Tensor:

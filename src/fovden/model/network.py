@@ -454,19 +454,21 @@ class MultiScaleDenoiser(nn.Module):
         n1, n2 = k * k, k * k + kh * kh
         shrink = coarse_up is not None and self.config.shrinks
         illum = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)          # (N, 3, h, w) linear
+        x = torch.cat((illum, luminance(illum).square()), dim=1) if shrink else illum   # + l^2 for the shrinkage
         if domain is None:
-            f_lin = apply_kernel(illum, raw[:, :n1], k, energy=shrink)      # Bako et al. 2017
+            f_lin = apply_kernel(x, raw[:, :n1], k, energy=shrink)          # Bako et al. 2017
         else:
-            f_lin = apply_domain_kernel(illum, raw[:, :n1], domain, k, energy=shrink)
+            f_lin = apply_domain_kernel(x, raw[:, :n1], domain, k, energy=shrink)
         if shrink:
             f_lin, w_sq = f_lin
+            f_lin, l2_mean = f_lin[:, :3], f_lin[:, 3:4]                    # F, sum_j w_j l_j^2
         if coarse_up is not None:
             a = torch.sigmoid(raw[:, n2:n2 + 1])
             coarse_lin = torch.expm1(coarse_up).clamp_min(0.0)
             lp = low_pass(f_lin)
             b = band_gain_of(raw[:, n2 + 2:n2 + 3]) if self.config.band_gain else None
             if shrink:
-                g_b, g_a = self._shrink_gains(illum, features, f_lin, lp, coarse_lin, w_sq, scale)
+                g_b, g_a = self._shrink_gains(illum, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale)
                 b = g_b if b is None else b * g_b
                 a = 1.0 - (1.0 - a) * g_a
             if a_gain is not None:
@@ -489,13 +491,15 @@ class MultiScaleDenoiser(nn.Module):
         return ScaleOutput(torch.log1p(result_lin), torch.log1p(f_lin), torch.log1p(c_lin), a, alpha)
 
     def _shrink_gains(self, illum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, lp: torch.Tensor,
-                      coarse_lin: torch.Tensor, w_sq: torch.Tensor, scale: int) -> tuple[torch.Tensor, torch.Tensor]:
+                      coarse_lin: torch.Tensor, w_sq: torch.Tensor, l2_mean: torch.Tensor,
+                      scale: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The band shrinkage's gains ``(g_b, g_a)`` (``NetworkConfig.shrink_detail`` / ``shrink_coarse``).
 
         The filtered result's noise variance is ``var_F = var_in * sum_j w_j^2`` (the input's
         variance at the pixel, :func:`~fovden.model.filtering.input_variance`, taken as constant over
-        the kernel's window), and with the luminances of the detail band ``D = F - low_pass(F)`` and
-        of the coarse difference ``E = low_pass(F) - max(expm1(coarse), 0)``::
+        the kernel's window; for one-sample pixels the variance of the luminance under the kernel,
+        ``sum_j w_j l_j^2 - lum(F)^2``), and with the luminances of the detail band
+        ``D = F - low_pass(F)`` and of the coarse difference ``E = low_pass(F) - max(expm1(coarse), 0)``::
 
             g_b = D^2 / (D^2 + shrink_detail * var_F)      b -> b g_b
             g_a = E^2 / (E^2 + shrink_coarse * var_F)      a -> 1 - (1 - a) g_a
@@ -506,11 +510,13 @@ class MultiScaleDenoiser(nn.Module):
         departure from the coarser result that its noise explains is dropped, one well above it kept.
 
         Args: (N, 3, h, w) illum (the scale's linear input), f_lin, lp = low_pass(f_lin), coarse_lin;
-        features (N, C, h, w); w_sq (N, 1, h, w) the kernel's sum of squared weights; scale (1 = finest).
+        features (N, C, h, w); w_sq, l2_mean (N, 1, h, w) the kernel's sum of squared weights and its
+        mean of the squared input luminance; scale (1 = finest).
         Returns: two (N, 1, h, w) gains in [0, 1].
         """
         c = self.config
-        var = input_variance(luminance(illum), features[:, ch.RELSTD], features[:, ch.LENGTH], c.kernel_size,
+        window_var = (l2_mean - luminance(f_lin).square()).clamp_min(0.0)
+        var = input_variance(luminance(illum), features[:, ch.RELSTD], features[:, ch.LENGTH], window_var,
                              scale, c.shrink_n_max) * w_sq
         one = torch.ones_like(var)
         g_b = band_shrinkage(luminance(f_lin - lp), var, c.shrink_detail) if c.shrink_detail > 0 else one
