@@ -223,8 +223,14 @@ def test_configure_weights_switches_the_shrinkage_on_a_copy(tmp_path):
     assert (b.config.shrink_detail, b.config.shrink_coarse) == (2.0, 4.0) and a.config.shrink_detail == 0.0
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     assert payload["meta"]["name"] == "b" and payload["meta"]["configured_from"]["changes"]["shrink_coarse"] == 4.0
+    win = subprocess.run(script + [str(src), "--out", str(tmp_path / "e.pt"), "--set", "energy_window=5"],
+                         capture_output=True, text=True)
+    assert win.returncode == 0, win.stderr
+    e, _ = load_checkpoint(tmp_path / "e.pt")
+    assert e.config.energy_window == 5 and isinstance(e.config.energy_window, int)
     for args, msg in ((["--set", "widths=3"], "one of"), ([], "nothing to change"),
-                      (["--set", "shrink_detail=-1"], "shrink_detail")):
+                      (["--set", "shrink_detail=-1"], "shrink_detail"), (["--set", "energy_window=4.5"], "integer"),
+                      (["--set", "energy_window=4"], "energy_window")):
         bad = subprocess.run(script + [str(src), "--out", str(tmp_path / "x.pt"), *args], capture_output=True, text=True)
         assert bad.returncode == 2 and msg in bad.stderr and "Traceback" not in bad.stderr
     same = subprocess.run(script + [str(src), "--out", str(src), "--set", "shrink_detail=1"], capture_output=True,
