@@ -63,10 +63,10 @@ def test_one_sample_variance_is_that_under_the_kernel():
     cfg = model.config
     illum = torch.expm1(feats[:, 0:3])
     seen = {}
-    def spy(illum_, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale):
+    def spy(lum_, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale):
         seen["var"] = (l2_mean - f_lin[:, :1].square()).clamp_min(0.0)
         seen["w_sq"] = w_sq
-        return type(model)._shrink_gains(model, illum_, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale)
+        return type(model)._shrink_gains(model, lum_, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale)
     model._shrink_gains = spy
     coarse_up = torch.zeros(1, 3, h, w)
     raw = torch.zeros(1, len(cfg.output_channels), h, w)                       # uniform 5x5 kernels

@@ -1532,7 +1532,7 @@ const float* illum_row(const CombineSetup& S, CombineWork& W, int yy) {
     float* q = d + S.lum * W.wp;
     #pragma omp simd
     for (int x = 0; x < W.wp; ++x) {
-      const float l = q0[x] * 0.2126f + q1[x] * 0.7152f + q2[x] * 0.0722f;
+      const float l = luma(q0[x], q1[x], q2[x]);
       q[x] = l * l;
     }
   }
@@ -1558,6 +1558,11 @@ const float* hist_row(const CombineSetup& S, CombineWork& W, int yy) {
     pad_planes(d, 4, 2, W.wq, S.rh, S.w);
   }
   return d;
+}
+
+// luma on vectors (features.luminance's order).
+template <class V> inline V luma_v(V r, V g, V b) {
+  return (r * V::all(kLumR) + g * V::all(kLumG)) + b * V::all(kLumB);
 }
 
 // filtering.domain_similarity of a tap's domain (e, b) to the centre's (ce, cb):
@@ -1620,11 +1625,11 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   if constexpr (SH) {
     const V inv_n = V::load(fx + i), one = V::all(1.f);
     const float* c = irow[S.r] + S.r + x;   // the centre pixel's linear illumination
-    const V lum = V::load(c) * V::all(0.2126f) + V::load(c + wp) * V::all(0.7152f) + V::load(c + 2 * wp) * V::all(0.0722f);
+    const V lum = luma_v(V::load(c), V::load(c + wp), V::load(c + 2 * wp));
     const V rl = V::load(fx + kTile + i) * lum;
     const V nclamp = V::all(0.f) - vmax(V::all(0.f) - vmax(inv_n, V::all(S.inv_nmax)), V::all(-1.f));   // clamp(1/n, 1/n_max, 1)
     const V temporal = rl * rl * nclamp * V::all(S.var_scale);
-    const V fl = f0 * V::all(0.2126f) + f1 * V::all(0.7152f) + f2 * V::all(0.0722f);
+    const V fl = luma_v(f0, f1, f2);
     const V spatial = vmax(sl2 * inv - fl * fl, V::all(0.f));   // sum_j w_j l_j^2 - lum(f)^2
     const V var_in = select_ge(inv_n, V::all(0.999f), spatial, temporal);
     (var_in * (sq * inv * inv)).store(out + 9 * ws + x);
@@ -1751,9 +1756,8 @@ void shrink_gains(const CombineSetup& S, CombineWork& W, const float* st, const 
     const float p0 = u0[x] * l0 + u1[x] * l1;
     const float p1 = u0[w + x] * l0 + u1[w + x] * l1;
     const float p2 = u0[2 * w + x] * l0 + u1[2 * w + x] * l1;
-    const float d = (f0[x] - p0) * 0.2126f + (f1[x] - p1) * 0.7152f + (f2[x] - p2) * 0.0722f;
-    const float e = (p0 - vmax(expm1_(c0[x]), 0.f)) * 0.2126f + (p1 - vmax(expm1_(c1[x]), 0.f)) * 0.7152f
-                    + (p2 - vmax(expm1_(c2[x]), 0.f)) * 0.0722f;
+    const float d = luma(f0[x] - p0, f1[x] - p1, f2[x] - p2);
+    const float e = luma(p0 - vmax(expm1_(c0[x]), 0.f), p1 - vmax(expm1_(c1[x]), 0.f), p2 - vmax(expm1_(c2[x]), 0.f));
     const float d2 = d * d, e2 = e * e;
     const float g_b = lam_b > 0.f ? d2 / (d2 + lam_b * var[x] + 1e-12f) : 1.f;
     const float g_a = lam_a > 0.f ? e2 / (e2 + lam_a * var[x] + 1e-12f) : 1.f;

@@ -454,7 +454,8 @@ class MultiScaleDenoiser(nn.Module):
         n1, n2 = k * k, k * k + kh * kh
         shrink = coarse_up is not None and self.config.shrinks
         illum = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)          # (N, 3, h, w) linear
-        x = torch.cat((illum, luminance(illum).square()), dim=1) if shrink else illum   # + l^2 for the shrinkage
+        lum = luminance(illum) if shrink else None
+        x = torch.cat((illum, lum.square()), dim=1) if shrink else illum   # + l^2 for the shrinkage
         if domain is None:
             f_lin = apply_kernel(x, raw[:, :n1], k, energy=shrink)          # Bako et al. 2017
         else:
@@ -468,7 +469,7 @@ class MultiScaleDenoiser(nn.Module):
             lp = low_pass(f_lin)
             b = band_gain_of(raw[:, n2 + 2:n2 + 3]) if self.config.band_gain else None
             if shrink:
-                g_b, g_a = self._shrink_gains(illum, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale)
+                g_b, g_a = self._shrink_gains(lum, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale)
                 b = g_b if b is None else b * g_b
                 a = 1.0 - (1.0 - a) * g_a
             if a_gain is not None:
@@ -490,7 +491,7 @@ class MultiScaleDenoiser(nn.Module):
         result_lin = c_lin + alpha * (h_lin - c_lin)
         return ScaleOutput(torch.log1p(result_lin), torch.log1p(f_lin), torch.log1p(c_lin), a, alpha)
 
-    def _shrink_gains(self, illum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, lp: torch.Tensor,
+    def _shrink_gains(self, lum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, lp: torch.Tensor,
                       coarse_lin: torch.Tensor, w_sq: torch.Tensor, l2_mean: torch.Tensor,
                       scale: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The band shrinkage's gains ``(g_b, g_a)`` (``NetworkConfig.shrink_detail`` / ``shrink_coarse``).
@@ -509,14 +510,15 @@ class MultiScaleDenoiser(nn.Module):
         "Where the wall blotches come from"), which the network's b and a keep; a band or a
         departure from the coarser result that its noise explains is dropped, one well above it kept.
 
-        Args: (N, 3, h, w) illum (the scale's linear input), f_lin, lp = low_pass(f_lin), coarse_lin;
+        Args: lum (N, 1, h, w) the luminance of the scale's linear input; (N, 3, h, w) f_lin,
+        lp = low_pass(f_lin), coarse_lin;
         features (N, C, h, w); w_sq, l2_mean (N, 1, h, w) the kernel's sum of squared weights and its
         mean of the squared input luminance; scale (1 = finest).
         Returns: two (N, 1, h, w) gains in [0, 1].
         """
         c = self.config
         window_var = (l2_mean - luminance(f_lin).square()).clamp_min(0.0)
-        var = input_variance(luminance(illum), features[:, ch.RELSTD], features[:, ch.LENGTH], window_var,
+        var = input_variance(lum, features[:, ch.RELSTD], features[:, ch.LENGTH], window_var,
                              scale, c.shrink_n_max) * w_sq
         one = torch.ones_like(var)
         g_b = band_shrinkage(luminance(f_lin - lp), var, c.shrink_detail) if c.shrink_detail > 0 else one
