@@ -21,7 +21,7 @@ from fovden.errors import FovdenError
 from fovden.model.network import MultiScaleDenoiser, NetworkConfig, load_checkpoint, save_checkpoint
 
 #: NetworkConfig fields that need no retraining to change (they do not change the state dict).
-SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "energy_window", "energy_window_coarsest",
+SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "shrink_coarsest", "energy_window", "energy_window_coarsest",
             "energy_ratio_max")
 #: Of those, the integer ones (odd window sizes).
 INTEGER = ("energy_window", "energy_window_coarsest")

@@ -53,7 +53,7 @@ def exports(tmp_path_factory):
     torch.manual_seed(0)
     config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5,
                            energy_window_coarsest=7, band_gain=True, input_std=True, shrink_detail=2.0,
-                           shrink_coarse=4.0)
+                           shrink_coarse=4.0, shrink_coarsest=16.0)
     small = root / "small.pt"
     model = MultiScaleDenoiser(config)
     with torch.no_grad():                 # b = sigmoid(4 logit + 3) about 0.05: the detail band gain matters
@@ -191,18 +191,42 @@ def masked_kernel(x, wts, k, dom, mask, eps, energy=False):
     return (num / den, sq / den ** 2) if energy else num / den
 
 
-def shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq, l2_mean):
-    """The manifest's band shrinkage (network_config.shrink_detail / shrink_coarse): (g_b, g_a).
-    ``l2_mean``: sum_j w'_j lum(L_in)(p_j)^2 under F's normalised weights."""
+def luma(m):
+    """x -> lum(x), the manifest's constants.luminance per pixel."""
+    lum_w = np.asarray(m["constants"]["luminance"], np.float64).reshape(1, 3, 1, 1)
+    return lambda x: (x * lum_w).sum(axis=1, keepdims=True)
+
+
+def noise_var(m, scale, f64, feats, F, w_sq, l2_mean):
+    """The manifest's var_F of a scale's filtered result F. ``l2_mean``: sum_j w'_j lum(L_in)(p_j)^2
+    under F's normalised weights."""
     cst = m["constants"]
-    lum_w = np.asarray(cst["luminance"], np.float64).reshape(1, 3, 1, 1)
-    lum = lambda x: (x * lum_w).sum(axis=1, keepdims=True)          # noqa: E731
+    lum = luma(m)
     l = lum(np.maximum(np.expm1(f64[:, [channel(feats, f"illum.{c}") for c in "RGB"]]), 0.0))
     inv_n = f64[:, [channel(feats, "history.length")]]
     rs = f64[:, [channel(feats, "accum.relstd")]]
     temporal = (rs * l) ** 2 * np.clip(inv_n, 1.0 / cst["shrink_n_max"], 1.0) * 4.0 ** -(scale - 1)
     spatial = np.maximum(l2_mean - lum(F) ** 2, 0.0)
-    var = np.where(inv_n < cst["one_sample_inv_n"], temporal, spatial) * w_sq
+    return np.where(inv_n < cst["one_sample_inv_n"], temporal, spatial) * w_sq
+
+
+def shrink_coarsest(m, scale, f64, feats, F, w_sq, l2_mean, l_in, domain):
+    """The manifest's coarsest-scale shrinkage (network_config.shrink_coarsest): C = T + g_c (F - T)."""
+    cst = m["constants"]
+    assert any("g_c" in step for step in m["combine"]["steps"])
+    k = cst["kernel_size"]
+    s = [np.ones_like(F[:, :1])] * (k * k) if domain is None else [similarity(t, domain) for t in taps(domain, k)]
+    T = sum(sj * t for sj, t in zip(s, taps(l_in, k))) / np.maximum(sum(s), cst.get("domain_kernel_eps", 0.0))
+    var = noise_var(m, scale, f64, feats, F, w_sq, l2_mean)
+    tl = luma(m)(F - T)
+    return T + tl ** 2 / (tl ** 2 + cst["shrink_coarsest"] * var + cst["shrink_eps"]) * (F - T)
+
+
+def shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq, l2_mean):
+    """The manifest's band shrinkage (network_config.shrink_detail / shrink_coarse): (g_b, g_a)."""
+    cst = m["constants"]
+    lum = luma(m)
+    var = noise_var(m, scale, f64, feats, F, w_sq, l2_mean)
     def gain(band, lam):
         return band ** 2 / (band ** 2 + lam * var + cst["shrink_eps"]) if lam > 0 else np.ones_like(var)
     return (gain(lum(F - lp), cst["shrink_detail"]),
@@ -257,6 +281,8 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
         w_sq = (kern ** 2).sum(axis=1, keepdims=True)
         l2_mean = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l2, k)))
     C = F
+    if coarse_up is None and m["constants"].get("shrink_coarsest", 0.0) > 0:
+        C = shrink_coarsest(m, scale, f64, feats, F, w_sq, l2_mean, l_in, domain)
     if coarse_up is not None:
         b = 1.0
         if "compositor.b" in outs:                           # network_config.band_gain

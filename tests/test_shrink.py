@@ -1,4 +1,5 @@
-"""The band shrinkage (NetworkConfig.shrink_detail / shrink_coarse): bands that their noise explains are dropped."""
+"""The band shrinkage (NetworkConfig.shrink_detail / shrink_coarse / shrink_coarsest): bands that their noise
+explains are dropped."""
 
 import dataclasses
 import subprocess
@@ -10,7 +11,8 @@ import torch
 
 from fovden.infer import FoveatedDenoiser
 from fovden.model import MultiScaleDenoiser, NetworkConfig
-from fovden.model.filtering import ONE_SAMPLE_INV_N, band_shrinkage, box_blur, input_variance
+from fovden.model.filtering import (ONE_SAMPLE_INV_N, apply_domain_kernel, apply_kernel, band_shrinkage, box_blur,
+                                     domain_box_mean, input_variance)
 from fovden.model.network import load_checkpoint, save_checkpoint
 from fovden.pyramid import upsample2x
 
@@ -19,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _config(**kw):
     base = dict(accumulate_input=True, input_std=True, band_gain=True, shrink_detail=2.0, shrink_coarse=4.0,
-                widths=(4, 4))
+                shrink_coarsest=16.0, widths=(4, 4))
     return NetworkConfig(**{**base, **kw})
 
 
@@ -114,13 +116,16 @@ def test_noise_is_dropped_and_an_edge_is_kept():
 
 
 def test_off_by_default_and_for_checkpoints_without_the_fields(checkpoint_without):
-    assert not NetworkConfig().shrinks
+    assert not NetworkConfig().shrinks and NetworkConfig().shrink_coarsest == 0.0
     torch.manual_seed(1)
     path = checkpoint_without(MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0)), "shrink_detail")
     loaded, _ = load_checkpoint(path)
     assert loaded.config.shrink_detail == 0.0 and not loaded.config.shrinks
+    path = checkpoint_without(MultiScaleDenoiser(_config(shrink_coarsest=0.0)), "shrink_coarsest")
+    assert load_checkpoint(path)[0].config.shrink_coarsest == 0.0
     for bad in (dict(shrink_detail=-1.0), dict(shrink_coarse=float("nan")), dict(input_std=False, accumulate_input=False),
-                dict(prediction="direct", band_gain=False)):
+                dict(prediction="direct", band_gain=False), dict(shrink_coarsest=-2.0),
+                dict(shrink_detail=0.0, shrink_coarse=0.0, input_std=False)):
         with pytest.raises(Exception, match="shrink"):
             _config(**bad)
 
@@ -166,11 +171,99 @@ def test_fused_combine_equals_the_reference(fused, size, band_gain, lams, domain
                        fused.kernel_combine(raw, feats, None, k, kh, band_gain, dom, None))
 
 
+def test_domain_box_mean_is_the_uniform_domain_kernel():
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(1, 3, 11, 13, generator=g)
+    cls = torch.randint(0, 3, (11, 13), generator=g)
+    dom = torch.stack([(cls == 1).float(), (cls == 2).float()])[None]
+    zeros = torch.zeros(1, 25, 11, 13)
+    assert torch.allclose(domain_box_mean(x, dom, 5), apply_domain_kernel(x, zeros, dom, 5), atol=1e-6)
+    assert torch.allclose(domain_box_mean(x, None, 5), apply_kernel(x, zeros, 5), atol=1e-6)
+    # a pixel alone in its class keeps its own value: nothing of the other classes is averaged in
+    dom = torch.zeros(1, 2, 11, 13)
+    dom[:, 0, 5, 6] = 1.0
+    assert torch.allclose(domain_box_mean(x, dom, 5)[..., 5, 6], x[..., 5, 6])
+
+
+def _coarsest_setup(sigma=0.1, n=4, seed=0):
+    """The flat-and-edge scale as the coarsest one, and one-hot kernels on the centre tap (the kernel
+    keeps the noisy input: what a coarsest UNet trained on denser content does on sparse input)."""
+    feats, _, clean = _flat_and_edge(sigma=sigma, n=n, seed=seed)
+    cfg = _config()
+    raw = torch.zeros(1, len(cfg.output_channels), *feats.shape[-2:])
+    raw[:, cfg.kernel_size ** 2 // 2] = 50.0
+    return feats, clean, cfg, raw
+
+
+def test_coarsest_shrinkage_drops_noise_and_keeps_an_edge():
+    """At the coarsest scale (no coarser result) the kernel's noisy result is taken to the input's box
+    mean where the difference is within its noise; the step between the halves keeps its full height."""
+    feats, clean, cfg, raw = _coarsest_setup()
+    # scale 1: the moments then give this buffer's own noise, sigma^2 (no 4^-(scale - 1) of averaged pixels)
+    on = torch.expm1(MultiScaleDenoiser(cfg)._combine_kernel(raw, feats, None, scale=1).result)
+    off = torch.expm1(MultiScaleDenoiser(_config(shrink_coarsest=0.0))._combine_kernel(raw, feats, None, scale=1).result)
+    noisy = torch.expm1(feats[:, 0:3])
+    assert torch.allclose(off, noisy, atol=1e-5)                      # off: the kernel's result, untouched
+    w = feats.shape[-1]
+    flat = (slice(None), slice(None), slice(4, -4), slice(4, w // 2 - 6))
+    err_on = float((on - clean)[flat].square().mean())
+    err_off = float((off - clean)[flat].square().mean())
+    assert err_on < 0.3 * err_off, (err_on, err_off)
+    # the columns on either side of the step: the 5x5 box mean gives 2.2 / 2.8 there, the shrinkage
+    # keeps them near 1 / 4 (the step is 1.2 / (1.2^2 + 16 sigma^2) = 0.9 of the way back)
+    cols = (Ellipsis, slice(4, -4), slice(w // 2 - 1, w // 2 + 1))
+    edge, box = on[cols].mean(dim=(0, 1, 2)), domain_box_mean(clean, None, 5)[cols].mean(dim=(0, 1, 2))
+    true = torch.tensor([1.0, 4.0])
+    assert torch.allclose(box, torch.tensor([2.2, 2.8]), atol=1e-5)
+    assert torch.all((edge - true).abs() < 0.15 * (box - true).abs()), (edge, box)
+    # scale 1 (a coarser scale exists) is unchanged by lambda_c
+    coarse_up = torch.zeros(1, 3, *feats.shape[-2:])
+    a = MultiScaleDenoiser(cfg)._combine_kernel(raw, feats, coarse_up, scale=1).result
+    b = MultiScaleDenoiser(_config(shrink_coarsest=0.0))._combine_kernel(raw, feats, coarse_up, scale=1).result
+    assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("size", [(37, 53), (2, 3), (9, 150)])
+@pytest.mark.parametrize("domain", [False, True], ids=["plain", "domain"])
+@pytest.mark.parametrize("lam", [16.0, 1.0])
+def test_fused_coarsest_shrinkage_equals_the_reference(fused, size, domain, lam):
+    h, w = size
+    cfg = _config(shrink_coarsest=lam)
+    model = MultiScaleDenoiser(cfg)
+    g = torch.Generator().manual_seed(h * w + int(lam))
+    raw = torch.randn(1, len(cfg.output_channels), h, w, generator=g) * 3
+    feats = torch.randn(1, 12, h, w, generator=g)
+    feats[:, 0:3] = torch.rand(1, 3, h, w, generator=g) * 2
+    feats[:, 6:9] = torch.rand(1, 3, h, w, generator=g) * 2
+    feats[:, 9] = (torch.rand(1, h, w, generator=g) > 0.3).float()
+    inv_n = 1.0 / torch.randint(1, 40, (1, h, w), generator=g).float().clamp_max(32)
+    feats[:, 10] = inv_n
+    feats[:, 11] = torch.rand(1, h, w, generator=g) * 2 * (inv_n < 1)
+    dom = None
+    if domain:
+        cls = torch.randint(0, 3, (h, w), generator=g)
+        dom = torch.stack([(cls == 1).float(), (cls == 2).float()])[None]
+    ref = model._combine_kernel(raw, feats, None, dom, None, 4).result
+    args = (cfg.kernel_size, cfg.history_kernel_size, cfg.band_gain, dom, None, cfg.shrink_detail, cfg.shrink_coarse,
+            0.25 ** 3, cfg.shrink_n_max)
+    got = fused.kernel_combine(raw.contiguous(memory_format=torch.channels_last), feats, None, *args, cfg.shrink_coarsest)
+    diff = (got - ref).abs()
+    # one-sample pixels' variance sum_j w_j l_j^2 - lum(F)^2 cancels (0.0014 out of 6 in the worst pixel
+    # here), and the gain passes its rounding on: 9e-5 in log-illumination at most, 1e-6 on average
+    assert torch.isfinite(got).all() and torch.allclose(got, ref, rtol=1e-5, atol=2e-4), f"max diff {diff.max()}"
+    assert float(diff.mean()) < 2e-6
+    plain = fused.kernel_combine(raw, feats, None, *args)
+    if h * w > 6:
+        assert not torch.allclose(got, plain, atol=1e-3)              # the shrinkage is applied
+
+
 def test_fused_combine_needs_the_moments(fused):
     feats = torch.rand(1, 11, 8, 8)
     raw = torch.randn(1, 36, 8, 8)
     with pytest.raises(RuntimeError, match="relstd"):
         fused.kernel_combine(raw, feats, torch.rand(1, 3, 8, 8), 5, 3, False, None, None, 2.0, 4.0, 1.0, 9.0)
+    with pytest.raises(RuntimeError, match="relstd"):
+        fused.kernel_combine(raw, feats, None, 5, 3, False, None, None, 0.0, 0.0, 1.0, 9.0, 16.0)
 
 
 def _frame(h, w, seed, shift):

@@ -436,9 +436,10 @@ def _constants(c) -> dict[str, Any]:
         out.update(kernel_size=c.kernel_size, history_kernel_size=c.history_kernel_size, masked_kernel_eps=1e-6)
         if c.domain_mask:
             out.update(domain_mask=True, domain_kernel_eps=DOMAIN_KERNEL_EPS, blank_albedo=BLANK_ALBEDO)
-        if c.shrinks:            # the band shrinkage, docs/onnx.md step 4
-            out.update(shrink_detail=c.shrink_detail, shrink_coarse=c.shrink_coarse, shrink_n_max=c.shrink_n_max,
-                       shrink_eps=SHRINK_EPS, one_sample_inv_n=ONE_SAMPLE_INV_N, luminance=list(LUMINANCE))
+        if c.shrinks or c.shrink_coarsest:   # the band shrinkage, docs/onnx.md step 4
+            out.update(shrink_detail=c.shrink_detail, shrink_coarse=c.shrink_coarse, shrink_coarsest=c.shrink_coarsest,
+                       shrink_n_max=c.shrink_n_max, shrink_eps=SHRINK_EPS, one_sample_inv_n=ONE_SAMPLE_INV_N,
+                       luminance=list(LUMINANCE))
     return out
 
 
@@ -643,14 +644,16 @@ def _combine_steps(c) -> dict[str, Any]:
     if c.band_gain:
         band.append(f"b = sigmoid({BAND_GAIN_SCALE:g} * raw[compositor.b] + {BAND_GAIN_OFFSET:g})             "
                     "(scales 1..N-1: the detail band gain)")
-    if c.shrinks:   # MultiScaleDenoiser._shrink_gains, filtering.input_variance / band_shrinkage
+    variance = [   # MultiScaleDenoiser._noise_variance, filtering.input_variance
+        "lum(x) = luminance . x (constants.luminance), per pixel",
+        "inv_n = features[history.length], rs = features[accum.relstd], l = lum(L_in)",
+        "var_in = (rs * l)^2 * clamp(inv_n, 1 / shrink_n_max, 1) * 4^-(i - 1)   where inv_n < one_sample_inv_n, "
+        "else sum_j w'_j l(p_j)^2 - lum(F)^2 clamped >= 0 (the variance of l under F's kernel)",
+        "var_F = var_in * sum_j w'_j^2,  w'_j the normalised weights F was computed with",
+    ]
+    if c.shrinks:   # MultiScaleDenoiser._shrink_gains, filtering.band_shrinkage
         band += [
-            "lum(x) = luminance . x (constants.luminance), per pixel",
-            "inv_n = features[history.length], rs = features[accum.relstd], l = lum(L_in)    "
-            "(scales 1..N-1: the band shrinkage)",
-            "var_in = (rs * l)^2 * clamp(inv_n, 1 / shrink_n_max, 1) * 4^-(i - 1)   where inv_n < one_sample_inv_n, "
-            "else sum_j w'_j l(p_j)^2 - lum(F)^2 clamped >= 0 (the variance of l under F's kernel)",
-            "var_F = var_in * sum_j w'_j^2,  w'_j the normalised weights F was computed with",
+            *(f"{v}   (scales 1..N-1: the band shrinkage)" for v in variance),
             "dl = lum(F - low_pass(F)),  el = lum(low_pass(F) - max(expm1(coarse_up), 0))",
             "g_b = dl^2 / (dl^2 + shrink_detail * var_F + shrink_eps)   (1 if shrink_detail = 0)",
             "g_a = el^2 / (el^2 + shrink_coarse * var_F + shrink_eps)   (1 if shrink_coarse = 0)",
@@ -668,7 +671,7 @@ def _combine_steps(c) -> dict[str, Any]:
             "L_in = max(expm1(features[illum.RGB]), 0)",
             *spatial,
             *band,
-            "C = F                                               (coarsest scale N)",
+            *_coarsest_steps(c, variance),
             "v = features[history.valid]",
             "L_hist = max(expm1(features[history.RGB]), 0)",
             f"wh = softmax(raw[hkernel.*])                       ({kh * kh} taps)",
@@ -680,6 +683,22 @@ def _combine_steps(c) -> dict[str, Any]:
         "kernel_taps": f"kernel.<dy>.<dx> (and hkernel.<dy>.<dx>): row-major, dy then dx, each from -r to r "
                        f"(r = {k // 2}, {kh // 2}); channel j of a kernel is tap (dy, dx) = (j // k - r, j % k - r)",
     }
+
+
+def _coarsest_steps(c, variance: list[str]) -> list[str]:
+    """The coarsest scale's C: F, or with ``shrink_coarsest`` F shrunk towards the input's box mean
+    (MultiScaleDenoiser._shrink_coarsest, filtering.domain_box_mean)."""
+    if not c.shrink_coarsest:
+        return ["C = F                                               (coarsest scale N)"]
+    k = c.kernel_size
+    s = "s(p_j, p)" if c.domain_mask else "1"
+    return [
+        *(f"{v}   (coarsest scale N)" for v in variance),
+        f"T = sum_j {s} L_in(p_j) / max(sum_j {s}, 1e-12)   (coarsest scale N: the input's {k}x{k} box mean over "
+        "the same taps as F" + (", within the pixel's surface domain)" if c.domain_mask else ")"),
+        "tl = lum(F - T),  g_c = tl^2 / (tl^2 + shrink_coarsest * var_F + shrink_eps)",
+        "C = T + g_c * (F - T)                               (coarsest scale N)",
+    ]
 
 
 def _history_state(c) -> dict[str, Any]:

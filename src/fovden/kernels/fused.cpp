@@ -1463,8 +1463,10 @@ struct CombineSetup {
   bool band = false;   // NetworkConfig.band_gain: logit C - 1 is compositor.b
   bool has_domain = false;   // NetworkConfig.domain_mask: taps weighted by filtering.domain_similarity
   bool has_again = false;    // the compositor weight a times a_gain (with the domain, at scales with a coarser one)
-  bool shrink = false;       // NetworkConfig.shrink_detail / shrink_coarse (at scales with a coarser one)
-  float lam_b = 0.f, lam_a = 0.f;   // their lambdas (0: that gain is 1)
+  bool shrink = false;       // var_F is computed: NetworkConfig.shrink_detail / shrink_coarse at scales with a
+                             // coarser one, shrink_coarsest at the coarsest (box)
+  bool box = false;          // the coarsest scale's shrinkage towards the input's box mean (shrink_coarsest)
+  float lam_b = 0.f, lam_a = 0.f, lam_c = 0.f;   // their lambdas (0: that gain is 1)
   float var_scale = 1.f;     // 4^-(scale - 1) (filtering.input_variance)
   float inv_nmax = 1.f;      // 1 / NetworkConfig.shrink_n_max
   int lum = -1;              // with shrink: the illumination ring's plane of the squared luminance
@@ -1586,13 +1588,19 @@ template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
 // accumulated moments (fx: 1 / n and relstd of the tile) or, where 1 / n >= ONE_SAMPLE_INV_N, the
 // variance of the luminance under the kernel, sum_j w_j l_j^2 - lum(f)^2; a = sigmoid alone (plane 7)
 // and a_gain (plane 10).
-template <class V, bool D, bool SH>
+//
+// With BX (the coarsest scale's shrinkage, NetworkConfig.shrink_coarsest; needs SH): also the
+// domain-masked box mean T = sum_j s_j x_j / sum_j s_j of the input over the same k x k taps
+// (filtering.domain_box_mean; s = 1 without the domain), and planes 0-2 get T + g (f - T) instead of f,
+// g = E^2 / (E^2 + lambda_c var_F + 1e-12) of E = lum(f - T) (MultiScaleDenoiser._shrink_coarsest).
+template <class V, bool D, bool SH, bool BX>
 inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, const float* const* irow, int64_t wp,
                          const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag,
                          const float* fx) {
   V m = V::load(L + i);
   for (int j = 1; j < S.K2; ++j) m = vmax(m, V::load(L + j * kTile + i));
   V s = V::all(0.f), sd = s, a0 = s, a1 = s, a2 = s, ce = s, cb = s, sq = s, sl2 = s;
+  V bs = s, b0 = s, b1 = s, b2 = s;   // with BX: the box's sum of s_j and of s_j x_j
   if constexpr (D) {   // the centre pixel's domain (filtering.apply_domain_kernel)
     ce = V::load(irow[S.r] + 3 * wp + S.r + x);
     cb = V::load(irow[S.r] + 4 * wp + S.r + x);
@@ -1603,13 +1611,25 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
     for (int dx = 0; dx < S.k; ++dx) {
       V e = exp_neg_v(V::load(l + dx * kTile) - m);
       s = s + e;
+      const V x0 = V::load(p + dx), x1 = V::load(p + wp + dx), x2 = V::load(p + 2 * wp + dx);
       if constexpr (D) {
-        e = e * domain_sim(V::load(p + 3 * wp + dx), V::load(p + 4 * wp + dx), ce, cb);
+        const V sim = domain_sim(V::load(p + 3 * wp + dx), V::load(p + 4 * wp + dx), ce, cb);
+        e = e * sim;
         sd = sd + e;
+        if constexpr (BX) {
+          bs = bs + sim;
+          b0 = fma_(sim, x0, b0);
+          b1 = fma_(sim, x1, b1);
+          b2 = fma_(sim, x2, b2);
+        }
+      } else if constexpr (BX) {
+        b0 = b0 + x0;
+        b1 = b1 + x1;
+        b2 = b2 + x2;
       }
-      a0 = fma_(e, V::load(p + dx), a0);
-      a1 = fma_(e, V::load(p + wp + dx), a1);
-      a2 = fma_(e, V::load(p + 2 * wp + dx), a2);
+      a0 = fma_(e, x0, a0);
+      a1 = fma_(e, x1, a1);
+      a2 = fma_(e, x2, a2);
       if constexpr (SH) {
         sq = fma_(e, e, sq);
         sl2 = fma_(e, V::load(p + S.lum * wp + dx), sl2);
@@ -1619,9 +1639,11 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   // with the domain: sum(e s x) / max(sum(e s), 1e-12 sum(e)), apply_domain_kernel's clamp
   const V inv = D ? V::all(1.f) / vmax(sd, V::all(1e-12f) * s) : V::all(1.f) / s;
   const V f0 = a0 * inv, f1 = a1 * inv, f2 = a2 * inv;
-  f0.store(out + x);
-  f1.store(out + ws + x);
-  f2.store(out + 2 * ws + x);
+  if constexpr (!BX) {
+    f0.store(out + x);
+    f1.store(out + ws + x);
+    f2.store(out + 2 * ws + x);
+  }
   if constexpr (SH) {
     const V inv_n = V::load(fx + i), one = V::all(1.f);
     const float* c = irow[S.r] + S.r + x;   // the centre pixel's linear illumination
@@ -1632,7 +1654,18 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
     const V fl = luma_v(f0, f1, f2);
     const V spatial = vmax(sl2 * inv - fl * fl, V::all(0.f));   // sum_j w_j l_j^2 - lum(f)^2
     const V var_in = select_ge(inv_n, V::all(0.999f), spatial, temporal);
-    (var_in * (sq * inv * inv)).store(out + 9 * ws + x);
+    const V var_f = var_in * (sq * inv * inv);
+    var_f.store(out + 9 * ws + x);
+    if constexpr (BX) {   // T + g (f - T), the box mean's sum clamped like apply_domain_kernel's
+      const V ib = D ? V::all(1.f) / vmax(bs, V::all(1e-12f)) : V::all(1.f / static_cast<float>(S.K2));
+      const V t0 = b0 * ib, t1 = b1 * ib, t2 = b2 * ib;
+      const V d0 = f0 - t0, d1 = f1 - t1, d2 = f2 - t2;
+      const V e = luma_v(d0, d1, d2), e2 = e * e;
+      const V g = e2 / (e2 + V::all(S.lam_c) * var_f + V::all(1e-12f));
+      fma_(g, d0, t0).store(out + x);
+      fma_(g, d1, t1).store(out + ws + x);
+      fma_(g, d2, t2).store(out + 2 * ws + x);
+    }
     (ag != nullptr ? V::load(ag + x) : one).store(out + 10 * ws + x);
   }
   const float* Lh = L + S.K2 * kTile + i;
@@ -1665,18 +1698,18 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
 }
 
 // Pass 1 of the n pixels of the tile at x0 (logits gathered in L): 16, 8, then 1 at a time.
-template <bool D, bool SH>
+template <bool D, bool SH, bool BX = false>
 void stage_tile(const CombineSetup& S, const float* L, int n, int x0, const float* const* irow, const CombineWork& W,
                 const float* const* hrow, float* out, const float* ag) {
   const float* fx = W.fx.data();
   int i = 0;
 #if defined(__AVX512F__)
-  for (; i + 16 <= n; i += 16) stage_pixels<Lane16, D, SH>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
+  for (; i + 16 <= n; i += 16) stage_pixels<Lane16, D, SH, BX>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
 #endif
 #if defined(__AVX2__) && defined(__FMA__)
-  for (; i + 8 <= n; i += 8) stage_pixels<Lane8, D, SH>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
+  for (; i + 8 <= n; i += 8) stage_pixels<Lane8, D, SH, BX>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
 #endif
-  for (; i < n; ++i) stage_pixels<Lane1, D, SH>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
+  for (; i < n; ++i) stage_pixels<Lane1, D, SH, BX>(S, L, i, x0 + i, irow, W.wp, hrow, W.wq, out, S.w, ag, fx);
 }
 
 // Pass 1 of row y into its stage slot, in tiles of kTile pixels whose logits are first gathered
@@ -1705,7 +1738,9 @@ void combine_stage(const CombineSetup& S, CombineWork& W, int y) {
 #endif
     if (S.shrink) {
       gather_row(S.feat, y, x0, n, 10, 2, W.fx.data(), kTile);   // history.length (1 / n), accum.relstd
-      if (S.has_domain) stage_tile<true, true>(S, L, n, x0, irow, W, hrow, out, ag);
+      if (S.box && S.has_domain) stage_tile<true, true, true>(S, L, n, x0, irow, W, hrow, out, ag);
+      else if (S.box) stage_tile<false, true, true>(S, L, n, x0, irow, W, hrow, out, ag);
+      else if (S.has_domain) stage_tile<true, true>(S, L, n, x0, irow, W, hrow, out, ag);
       else stage_tile<false, true>(S, L, n, x0, irow, W, hrow, out, ag);
     } else if (S.has_domain) {
       stage_tile<true, false>(S, L, n, x0, irow, W, hrow, out, ag);
@@ -1838,7 +1873,7 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
 torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::optional<torch::Tensor> coarse_up,
                              int64_t k, int64_t kh, bool band_gain, c10::optional<torch::Tensor> domain,
                              c10::optional<torch::Tensor> a_gain, double shrink_detail, double shrink_coarse,
-                             double var_scale, double n_max) {
+                             double var_scale, double n_max, double shrink_coarsest) {
   TORCH_CHECK(k >= 1 && k % 2 == 1 && k <= 31 && kh >= 1 && kh % 2 == 1 && kh <= 31,
               "kernel sizes must be odd, 1 .. 31; got ", k, " and ", kh);
   TORCH_CHECK(features.dim() == 4, "features must be (1, C >= 10, h, w), got ", features.sizes());
@@ -1859,14 +1894,16 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
   }
   S.has_again = a_gain.has_value() && a_gain->defined();
   TORCH_CHECK(!S.has_again || S.has_coarse, "kernel_combine: a_gain needs coarse_up (the compositor)");
-  TORCH_CHECK(shrink_detail >= 0.0 && shrink_coarse >= 0.0 && var_scale > 0.0 && n_max > 0.0,
-              "kernel_combine: shrink lambdas must be >= 0, var_scale and n_max > 0");
-  S.shrink = S.has_coarse && (shrink_detail > 0.0 || shrink_coarse > 0.0);
+  TORCH_CHECK(shrink_detail >= 0.0 && shrink_coarse >= 0.0 && shrink_coarsest >= 0.0 && var_scale > 0.0
+              && n_max > 0.0, "kernel_combine: shrink lambdas must be >= 0, var_scale and n_max > 0");
+  S.box = !S.has_coarse && shrink_coarsest > 0.0;
+  S.shrink = S.box || (S.has_coarse && (shrink_detail > 0.0 || shrink_coarse > 0.0));
   if (S.shrink) {
     TORCH_CHECK(features.size(1) >= kFeat + 2, "kernel_combine: the band shrinkage reads history.length and "
                 "accum.relstd (features 10, 11); got ", features.size(1), " feature channels");
     S.lam_b = static_cast<float>(shrink_detail);
     S.lam_a = static_cast<float>(shrink_coarse);
+    S.lam_c = static_cast<float>(shrink_coarsest);
     S.var_scale = static_cast<float>(var_scale);
     S.inv_nmax = static_cast<float>(1.0 / n_max);
     S.lum = S.ip;
@@ -1987,7 +2024,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
         py::arg("a_gain") = py::none(), py::arg("shrink_detail") = 0.0, py::arg("shrink_coarse") = 0.0,
-        py::arg("var_scale") = 1.0, py::arg("n_max") = 9.0,
+        py::arg("var_scale") = 1.0, py::arg("n_max") = 9.0, py::arg("shrink_coarsest") = 0.0,
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");

@@ -154,6 +154,32 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
     return num / den
 
 
+def domain_box_mean(x: torch.Tensor, domain: torch.Tensor | None, k: int) -> torch.Tensor:
+    """The k x k mean of ``x`` over the taps of the centre pixel's surface domain.
+
+    ``sum_j s_j x(p + offset_j) / sum_j s_j`` with ``s_j =`` :func:`domain_similarity` ``(domain(p +
+    offset_j), domain(p))`` (:func:`apply_domain_kernel` with uniform weights; the centre tap has
+    ``s = 1``), replicate-padded; with ``domain`` None the plain box mean. The target of the coarsest
+    scale's shrinkage (``NetworkConfig.shrink_coarsest``, ``MultiScaleDenoiser._shrink_coarsest``).
+
+    Args: x: (N, C, h, w); domain: (N, 2, h, w) or None; k: odd window size.
+    Returns: (N, C, h, w).
+    """
+    if domain is None:
+        num = torch.zeros_like(x)
+        for _, tap in _taps(x, k):
+            num.add_(tap)
+        return num * (1.0 / (k * k))
+    c, nd = x.shape[1], domain.shape[1]
+    num = torch.zeros_like(x)
+    den = torch.zeros_like(domain[:, 0:1])
+    for _, tap in _taps(torch.cat((x, domain), dim=1), k):
+        sj = domain_similarity(tap[:, c:c + nd], domain)
+        num.addcmul_(sj, tap[:, :c])
+        den.add_(sj)
+    return num / den.clamp_min(DOMAIN_KERNEL_EPS)
+
+
 def input_variance(lum: torch.Tensor, relstd: torch.Tensor, inv_n: torch.Tensor, window_var: torch.Tensor,
                    scale: int, n_max: float) -> torch.Tensor:
     """Per-pixel variance of the noisy luminance a scale's kernel filters (``NetworkConfig.shrink_detail``).

@@ -55,7 +55,7 @@ from ..pyramid import downsample2x, low_pass, upsample2x
 from . import channels as ch
 from .features import luminance
 from .filtering import (MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel, band_shrinkage,
-                        domain_similarity, input_variance, renormalise_energy)
+                        domain_box_mean, domain_similarity, input_variance, renormalise_energy)
 from .unet import UNet
 
 #: Format of checkpoint files; bump when the layout of the network changes incompatibly.
@@ -131,6 +131,10 @@ class NetworkConfig:
     shrink_coarse: float = 0.0             # > 0 (lambda_a): the compositor takes the coarser result where the
                                            # difference E = low_pass(F) - coarse is within its noise:
                                            # 1 - a -> (1 - a) E^2 / (E^2 + lambda_a var_F); 0: off
+    shrink_coarsest: float = 0.0           # > 0 (lambda_c): the coarsest scale's filtered result F becomes
+                                           # T + g (F - T), T the input's domain-masked kernel_size^2 box mean,
+                                           # g = E^2 / (E^2 + lambda_c var_F) of E = lum(F - T) (the noise
+                                           # estimate of shrink_detail; same needs); 0: off (the weights before it)
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -163,13 +167,13 @@ class NetworkConfig:
             self.feature_channels = ch.feature_channels(self.history_length, self.input_std)
         if self.band_gain and self.prediction != "kernel":
             raise CheckpointError("band_gain (the detail band gain) needs kernel prediction")
-        for name in ("shrink_detail", "shrink_coarse"):
+        for name in ("shrink_detail", "shrink_coarse", "shrink_coarsest"):
             lam = getattr(self, name)
             if not (lam >= 0.0 and math.isfinite(lam)):
                 raise CheckpointError(f"{name} must be 0 (off) or a finite lambda > 0, got {lam}")
-        if self.shrinks and (self.prediction != "kernel" or not self.input_std):
-            raise CheckpointError("shrink_detail / shrink_coarse (the band shrinkage) need kernel prediction and "
-                                  "input_std (their noise estimate is the accumulated input's spread)")
+        if (self.shrinks or self.shrink_coarsest > 0.0) and (self.prediction != "kernel" or not self.input_std):
+            raise CheckpointError("shrink_detail / shrink_coarse / shrink_coarsest (the band shrinkage) need kernel "
+                                  "prediction and input_std (their noise estimate is the accumulated input's spread)")
         if self.output_channels is None:
             self.output_channels = ch.output_channels(self.prediction, self.kernel_size, self.history_kernel_size,
                                                       self.band_gain)
@@ -356,7 +360,7 @@ class MultiScaleDenoiser(nn.Module):
                 c = self.config
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
                                                c.band_gain, domain, a_gain, c.shrink_detail, c.shrink_coarse,
-                                               0.25 ** (scale - 1), c.shrink_n_max)
+                                               0.25 ** (scale - 1), c.shrink_n_max, c.shrink_coarsest)
                 out = ScaleOutput(result, None, None, None, None)
             else:
                 out = self._combine_kernel(raw, features, coarse_up, domain, a_gain, scale)
@@ -449,10 +453,11 @@ class MultiScaleDenoiser(nn.Module):
         :meth:`_domain_terms`: both kernels' taps are weighted by their domain similarity to the
         centre pixel (:func:`~fovden.model.filtering.apply_domain_kernel`) and the compositor
         weight ``a`` by ``a_gain``; None: the plain kernels (one domain everywhere). ``scale``
-        (1 = finest) sets the band shrinkage's noise estimate (:meth:`_shrink_gains`)."""
+        (1 = finest) sets the band shrinkage's noise estimate (:meth:`_shrink_gains`; at the coarsest
+        scale :meth:`_shrink_coarsest`)."""
         k, kh = self.config.kernel_size, self.config.history_kernel_size
         n1, n2 = k * k, k * k + kh * kh
-        shrink = coarse_up is not None and self.config.shrinks
+        shrink = self.config.shrinks if coarse_up is not None else self.config.shrink_coarsest > 0.0
         illum = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)          # (N, 3, h, w) linear
         lum = luminance(illum) if shrink else None
         x = torch.cat((illum, lum.square()), dim=1) if shrink else illum   # + l^2 for the shrinkage
@@ -481,6 +486,8 @@ class MultiScaleDenoiser(nn.Module):
         else:
             a = torch.zeros_like(raw[:, n2:n2 + 1])
             c_lin = f_lin
+            if shrink:
+                c_lin = self._shrink_coarsest(illum, lum, features, f_lin, w_sq, l2_mean, domain, scale)
         valid = features[:, ch.VALID]
         hist_lin = torch.expm1(features[:, ch.HISTORY]).clamp_min(0.0)
         if domain is None:
@@ -517,13 +524,48 @@ class MultiScaleDenoiser(nn.Module):
         Returns: two (N, 1, h, w) gains in [0, 1].
         """
         c = self.config
-        window_var = (l2_mean - luminance(f_lin).square()).clamp_min(0.0)
-        var = input_variance(lum, features[:, ch.RELSTD], features[:, ch.LENGTH], window_var,
-                             scale, c.shrink_n_max) * w_sq
+        var = self._noise_variance(lum, features, f_lin, w_sq, l2_mean, scale)
         one = torch.ones_like(var)
         g_b = band_shrinkage(luminance(f_lin - lp), var, c.shrink_detail) if c.shrink_detail > 0 else one
         g_a = band_shrinkage(luminance(lp - coarse_lin), var, c.shrink_coarse) if c.shrink_coarse > 0 else one
         return g_b, g_a
+
+    def _noise_variance(self, lum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, w_sq: torch.Tensor,
+                        l2_mean: torch.Tensor, scale: int) -> torch.Tensor:
+        """The (N, 1, h, w) noise variance of a scale's filtered result, ``var_F = var_in * sum_j w_j^2``
+        (:meth:`_shrink_gains`; :func:`~fovden.model.filtering.input_variance`, the one-sample pixels'
+        from the kernel's ``l2_mean = sum_j w_j l_j^2``)."""
+        window_var = (l2_mean - luminance(f_lin).square()).clamp_min(0.0)
+        return input_variance(lum, features[:, ch.RELSTD], features[:, ch.LENGTH], window_var,
+                              scale, self.config.shrink_n_max) * w_sq
+
+    def _shrink_coarsest(self, illum: torch.Tensor, lum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor,
+                         w_sq: torch.Tensor, l2_mean: torch.Tensor, domain: torch.Tensor | None,
+                         scale: int) -> torch.Tensor:
+        """The coarsest scale's shrinkage (``NetworkConfig.shrink_coarsest``, lambda_c)::
+
+            T = domain_box_mean(illum, domain, k)       E = lum(F - T)
+            g = E^2 / (E^2 + lambda_c var_F)            F -> T + g (F - T)
+
+        ``T`` is the k x k (``kernel_size``) mean of the scale's input over the centre pixel's surface
+        domain (:func:`~fovden.model.filtering.domain_box_mean`), the lowest-variance average of the
+        taps the kernel reads; ``var_F`` the filtered result's noise (:meth:`_noise_variance`). Why:
+        the finer scales are shrunk towards the coarser result (:meth:`_shrink_gains`), so the
+        coarsest scale's own noise is the floor of all of them; on sparse 1-spp input (a scene lit
+        through a door) its kernels, trained on denser content, stay close to the identity, and
+        single coarse pixels (8 x 8 frame pixels) stand out as blotches that every finer scale
+        keeps. Where the kernel's result departs from the box mean by what its noise explains, the
+        box mean is taken; an edge or a highlight well above the noise keeps the kernel's result.
+
+        Args: illum (N, 3, h, w) the scale's linear input illumination, lum its luminance; features
+        (N, C, h, w); f_lin (N, 3, h, w) the kernel's result; w_sq, l2_mean (N, 1, h, w) as in
+        :meth:`_shrink_gains`; domain (N, 2, h, w) or None; scale (the coarsest).
+        Returns: (N, 3, h, w), between T and F per pixel.
+        """
+        var = self._noise_variance(lum, features, f_lin, w_sq, l2_mean, scale)
+        t = domain_box_mean(illum, domain, self.config.kernel_size)
+        g = band_shrinkage(luminance(f_lin - t), var, self.config.shrink_coarsest)
+        return t + g * (f_lin - t)
 
     def forward(self, pyramid: list[torch.Tensor], detach_coarse: bool = False,
                 domains: list[torch.Tensor] | None = None) -> list[ScaleOutput]:
