@@ -305,7 +305,8 @@ def test_inference_paths_and_training_agree():
 def test_configure_weights_switches_the_shrinkage_on_a_copy(tmp_path):
     torch.manual_seed(2)
     src = tmp_path / "src.pt"
-    save_checkpoint(src, MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0)), meta={"name": "a"})
+    save_checkpoint(src, MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0, shrink_coarsest=0.0)),
+                    meta={"name": "a"})
     out = tmp_path / "out.pt"
     script = [sys.executable, str(ROOT / "scripts" / "configure_weights.py")]
     run = subprocess.run(script + [str(src), "--out", str(out), "--set", "shrink_detail=2", "--set",
@@ -316,6 +317,10 @@ def test_configure_weights_switches_the_shrinkage_on_a_copy(tmp_path):
     assert (b.config.shrink_detail, b.config.shrink_coarse) == (2.0, 4.0) and a.config.shrink_detail == 0.0
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     assert payload["meta"]["name"] == "b" and payload["meta"]["configured_from"]["changes"]["shrink_coarse"] == 4.0
+    c = subprocess.run(script + [str(src), "--out", str(tmp_path / "c.pt"), "--set", "shrink_coarsest=16"],
+                       capture_output=True, text=True)
+    assert c.returncode == 0, c.stderr
+    assert load_checkpoint(tmp_path / "c.pt")[0].config.shrink_coarsest == 16.0 and a.config.shrink_coarsest == 0.0
     win = subprocess.run(script + [str(src), "--out", str(tmp_path / "e.pt"), "--set", "energy_window=5"],
                          capture_output=True, text=True)
     assert win.returncode == 0, win.stderr
