@@ -211,12 +211,25 @@ def noise_var(m, scale, f64, feats, F, w_sq, l2_mean):
 
 
 def shrink_coarsest(m, scale, f64, feats, F, w_sq, l2_mean, l_in, domain):
-    """The manifest's coarsest-scale shrinkage (network_config.shrink_coarsest): C = T + g_c (F - T)."""
+    """The manifest's coarsest-scale shrinkage (network_config.shrink_coarsest): C = T + g_c (F - T),
+    T the input's edge-stopped box mean."""
     cst = m["constants"]
     assert any("g_c" in step for step in m["combine"]["steps"])
     k = cst["kernel_size"]
-    s = [np.ones_like(F[:, :1])] * (k * k) if domain is None else [similarity(t, domain) for t in taps(domain, k)]
-    T = sum(sj * t for sj, t in zip(s, taps(l_in, k))) / np.maximum(sum(s), cst.get("domain_kernel_eps", 0.0))
+    nx, ny = f64[:, [channel(feats, "normal.X")]], f64[:, [channel(feats, "normal.Y")]]
+    nz = np.sqrt(np.maximum(1.0 - nx ** 2 - ny ** 2, 0.0))
+    z = f64[:, [channel(feats, "depth.Z")]]
+    r = k // 2
+    dtaps = taps(domain, k) if domain is not None else None
+    num, den = 0.0, 0.0
+    for j, (tx, ty, tz, tzz, tl) in enumerate(zip(taps(nx, k), taps(ny, k), taps(nz, k), taps(z, k), taps(l_in, k))):
+        dist = max(abs(j // k - r), abs(j % k - r), 1)
+        e = np.clip(tx * nx + ty * ny + tz * nz, 0.0, 1.0) ** cst["box_normal_power"]
+        e = e * np.exp(-np.abs(tzz - z) / (cst["box_depth_sigma"] * np.maximum(np.abs(z), 1e-4) * dist))
+        if domain is not None:
+            e = e * similarity(dtaps[j], domain)
+        num, den = num + e * tl, den + e
+    T = num / np.maximum(den, 1e-12)
     var = noise_var(m, scale, f64, feats, F, w_sq, l2_mean)
     tl = luma(m)(F - T)
     return T + tl ** 2 / (tl ** 2 + cst["shrink_coarsest"] * var + cst["shrink_eps"]) * (F - T)

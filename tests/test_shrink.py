@@ -12,7 +12,7 @@ import torch
 from fovden.infer import FoveatedDenoiser
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.filtering import (ONE_SAMPLE_INV_N, apply_domain_kernel, apply_kernel, band_shrinkage, box_blur,
-                                     domain_box_mean, input_variance)
+                                     edge_stopped_box_mean, input_variance)
 from fovden.model.network import load_checkpoint, save_checkpoint
 from fovden.pyramid import upsample2x
 
@@ -171,18 +171,35 @@ def test_fused_combine_equals_the_reference(fused, size, band_gain, lams, domain
                        fused.kernel_combine(raw, feats, None, k, kh, band_gain, dom, None))
 
 
-def test_domain_box_mean_is_the_uniform_domain_kernel():
+def test_edge_stopped_box_mean_stays_on_the_surface():
+    """On one plane facing the camera it is the box mean (the uniform domain kernel with a domain); a
+    pixel next to a depth step or a crease only averages its own side; a pixel alone in its class
+    keeps its own value."""
     g = torch.Generator().manual_seed(3)
-    x = torch.rand(1, 3, 11, 13, generator=g)
-    cls = torch.randint(0, 3, (11, 13), generator=g)
+    h, w = 11, 13
+    x = torch.rand(1, 3, h, w, generator=g)
+    flat_n, flat_z = torch.zeros(1, 2, h, w), torch.ones(1, 1, h, w)
+    cls = torch.randint(0, 3, (h, w), generator=g)
     dom = torch.stack([(cls == 1).float(), (cls == 2).float()])[None]
-    zeros = torch.zeros(1, 25, 11, 13)
-    assert torch.allclose(domain_box_mean(x, dom, 5), apply_domain_kernel(x, zeros, dom, 5), atol=1e-6)
-    assert torch.allclose(domain_box_mean(x, None, 5), apply_kernel(x, zeros, 5), atol=1e-6)
-    # a pixel alone in its class keeps its own value: nothing of the other classes is averaged in
-    dom = torch.zeros(1, 2, 11, 13)
+    zeros = torch.zeros(1, 25, h, w)
+    assert torch.allclose(edge_stopped_box_mean(x, flat_n, flat_z, dom, 5), apply_domain_kernel(x, zeros, dom, 5),
+                          atol=1e-6)
+    assert torch.allclose(edge_stopped_box_mean(x, flat_n, flat_z, None, 5), apply_kernel(x, zeros, 5), atol=1e-6)
+    # a depth step of 2x between the column halves, and a crease (normals turned 60 degrees) between rows
+    z = torch.ones(1, 1, h, w)
+    z[..., w // 2:] = 2.0
+    got = edge_stopped_box_mean(x, flat_n, z, None, 5)
+    left = x[..., :, : w // 2]
+    assert torch.allclose(got[..., 5, w // 2 - 1], left[..., 3:8, w // 2 - 3:].mean((-2, -1)),
+                          atol=1e-5)
+    n = torch.zeros(1, 2, h, w)
+    n[:, 0, h // 2:] = 0.866
+    got = edge_stopped_box_mean(x, n, flat_z, None, 5)
+    top = x[..., : h // 2, :]
+    assert torch.allclose(got[..., h // 2 - 1, 6], top[..., h // 2 - 3:, 4:9].mean((-2, -1)), atol=1e-5)
+    dom = torch.zeros(1, 2, h, w)
     dom[:, 0, 5, 6] = 1.0
-    assert torch.allclose(domain_box_mean(x, dom, 5)[..., 5, 6], x[..., 5, 6])
+    assert torch.allclose(edge_stopped_box_mean(x, flat_n, flat_z, dom, 5)[..., 5, 6], x[..., 5, 6])
 
 
 def _coarsest_setup(sigma=0.1, n=4, seed=0):
@@ -212,7 +229,9 @@ def test_coarsest_shrinkage_drops_noise_and_keeps_an_edge():
     # the columns on either side of the step: the 5x5 box mean gives 2.2 / 2.8 there, the shrinkage
     # keeps them near 1 / 4 (the step is 1.2 / (1.2^2 + 16 sigma^2) = 0.9 of the way back)
     cols = (Ellipsis, slice(4, -4), slice(w // 2 - 1, w // 2 + 1))
-    edge, box = on[cols].mean(dim=(0, 1, 2)), domain_box_mean(clean, None, 5)[cols].mean(dim=(0, 1, 2))
+    flat_n, flat_z = torch.zeros(1, 2, *clean.shape[-2:]), torch.ones(1, 1, *clean.shape[-2:])
+    box = edge_stopped_box_mean(clean, flat_n, flat_z, None, 5)[cols].mean(dim=(0, 1, 2))
+    edge = on[cols].mean(dim=(0, 1, 2))
     true = torch.tensor([1.0, 4.0])
     assert torch.allclose(box, torch.tensor([2.2, 2.8]), atol=1e-5)
     assert torch.all((edge - true).abs() < 0.15 * (box - true).abs()), (edge, box)

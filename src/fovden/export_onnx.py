@@ -42,7 +42,7 @@ from .errors import FovdenError
 from .model import channels as ch
 from .model.features import (BLANK_ALBEDO, EXPOSURE_BIN, EXPOSURE_EPS, LUMINANCE, RELSTD_EPS, RELSTD_MAX,
                              domain_pyramid, surface_domain)
-from .model.filtering import DOMAIN_KERNEL_EPS, ONE_SAMPLE_INV_N, SHRINK_EPS
+from .model.filtering import BOX_DEPTH_SIGMA, BOX_NORMAL_POWER, DOMAIN_KERNEL_EPS, ONE_SAMPLE_INV_N, SHRINK_EPS
 from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
 
@@ -440,6 +440,8 @@ def _constants(c) -> dict[str, Any]:
             out.update(shrink_detail=c.shrink_detail, shrink_coarse=c.shrink_coarse, shrink_coarsest=c.shrink_coarsest,
                        shrink_n_max=c.shrink_n_max, shrink_eps=SHRINK_EPS, one_sample_inv_n=ONE_SAMPLE_INV_N,
                        luminance=list(LUMINANCE))
+            if c.shrink_coarsest:
+                out.update(box_depth_sigma=BOX_DEPTH_SIGMA, box_normal_power=BOX_NORMAL_POWER)
     return out
 
 
@@ -686,16 +688,18 @@ def _combine_steps(c) -> dict[str, Any]:
 
 
 def _coarsest_steps(c, variance: list[str]) -> list[str]:
-    """The coarsest scale's C: F, or with ``shrink_coarsest`` F shrunk towards the input's box mean
-    (MultiScaleDenoiser._shrink_coarsest, filtering.domain_box_mean)."""
+    """The coarsest scale's C: F, or with ``shrink_coarsest`` F shrunk towards the input's edge-stopped
+    box mean (MultiScaleDenoiser._shrink_coarsest, filtering.edge_stopped_box_mean)."""
     if not c.shrink_coarsest:
         return ["C = F                                               (coarsest scale N)"]
     k = c.kernel_size
-    s = "s(p_j, p)" if c.domain_mask else "1"
+    dom = " * s(p_j, p)" if c.domain_mask else ""
     return [
         *(f"{v}   (coarsest scale N)" for v in variance),
-        f"T = sum_j {s} L_in(p_j) / max(sum_j {s}, 1e-12)   (coarsest scale N: the input's {k}x{k} box mean over "
-        "the same taps as F" + (", within the pixel's surface domain)" if c.domain_mask else ")"),
+        "n = (nx, ny, sqrt(max(1 - nx^2 - ny^2, 0))),  (nx, ny) = features[normal.X/Y],  z = features[depth.Z]",
+        f"e_j = clamp(n(p_j) . n(p), 0, 1)^{BOX_NORMAL_POWER} * exp(-|z(p_j) - z(p)| / (box_depth_sigma * "
+        f"max(|z(p)|, 1e-4) * max(|dx_j|, |dy_j|, 1))){dom}   (F's {k}x{k} taps)",
+        "T = sum_j e_j L_in(p_j) / max(sum_j e_j, 1e-12)     (coarsest scale N: the input's edge-stopped box mean)",
         "tl = lum(F - T),  g_c = tl^2 / (tl^2 + shrink_coarsest * var_F + shrink_eps)",
         "C = T + g_c * (F - T)                               (coarsest scale N)",
     ]

@@ -1330,6 +1330,8 @@ inline Lane1 vmax(Lane1 a, Lane1 b) { return {vmax(a.v, b.v)}; }
 inline Lane1 fma_(Lane1 a, Lane1 b, Lane1 c) { return {std::fma(a.v, b.v, c.v)}; }
 inline Lane1 exp_v(Lane1 x) { return {exp_(x.v)}; }
 inline Lane1 exp_neg_v(Lane1 x) { return {exp_neg(x.v)}; }
+inline Lane1 sqrt_v(Lane1 x) { return {std::sqrt(x.v)}; }
+inline Lane1 vmin(Lane1 a, Lane1 b) { return {b.v < a.v ? b.v : a.v}; }
 inline Lane1 select_ge(Lane1 x, Lane1 t, Lane1 a, Lane1 b) { return {x.v >= t.v ? a.v : b.v}; }   // x >= t ? a : b
 
 #if defined(__AVX2__) && defined(__FMA__)
@@ -1345,6 +1347,8 @@ inline Lane8 operator*(Lane8 a, Lane8 b) { return {_mm256_mul_ps(a.v, b.v)}; }
 inline Lane8 operator/(Lane8 a, Lane8 b) { return {_mm256_div_ps(a.v, b.v)}; }
 inline Lane8 vmax(Lane8 a, Lane8 b) { return {_mm256_max_ps(b.v, a.v)}; }   // b > a ? b : a
 inline Lane8 fma_(Lane8 a, Lane8 b, Lane8 c) { return {_mm256_fmadd_ps(a.v, b.v, c.v)}; }
+inline Lane8 sqrt_v(Lane8 x) { return {_mm256_sqrt_ps(x.v)}; }
+inline Lane8 vmin(Lane8 a, Lane8 b) { return {_mm256_min_ps(b.v, a.v)}; }   // b < a ? b : a
 inline Lane8 select_ge(Lane8 x, Lane8 t, Lane8 a, Lane8 b) {
   return {_mm256_blendv_ps(b.v, a.v, _mm256_cmp_ps(x.v, t.v, _CMP_GE_OQ))};
 }
@@ -1406,6 +1410,8 @@ inline Lane16 operator*(Lane16 a, Lane16 b) { return {_mm512_mul_ps(a.v, b.v)}; 
 inline Lane16 operator/(Lane16 a, Lane16 b) { return {_mm512_div_ps(a.v, b.v)}; }
 inline Lane16 vmax(Lane16 a, Lane16 b) { return {_mm512_max_ps(b.v, a.v)}; }
 inline Lane16 fma_(Lane16 a, Lane16 b, Lane16 c) { return {_mm512_fmadd_ps(a.v, b.v, c.v)}; }
+inline Lane16 sqrt_v(Lane16 x) { return {_mm512_sqrt_ps(x.v)}; }
+inline Lane16 vmin(Lane16 a, Lane16 b) { return {_mm512_min_ps(b.v, a.v)}; }
 inline Lane16 select_ge(Lane16 x, Lane16 t, Lane16 a, Lane16 b) {
   return {_mm512_mask_blend_ps(_mm512_cmp_ps_mask(x.v, t.v, _CMP_GE_OQ), b.v, a.v)};
 }
@@ -1470,6 +1476,8 @@ struct CombineSetup {
   float var_scale = 1.f;     // 4^-(scale - 1) (filtering.input_variance)
   float inv_nmax = 1.f;      // 1 / NetworkConfig.shrink_n_max
   int lum = -1;              // with shrink: the illumination ring's plane of the squared luminance
+  int geo = -1;              // with box: the ring's planes of normal.X, normal.Y, depth.Z (3)
+  float inv_sz = 1.f;        // with box: 1 / filtering.BOX_DEPTH_SIGMA
   int ip = 3, hp = 4;        // planes of the illumination / history rings: + the 2 domain planes with it
   int h = 0, w = 0, hc = 0, wc = 0;
   int k = 5, kh = 3, r = 2, rh = 1, K2 = 25, KH2 = 9, n2 = 34, C = 36;
@@ -1538,6 +1546,10 @@ const float* illum_row(const CombineSetup& S, CombineWork& W, int yy) {
       q[x] = l * l;
     }
   }
+  if (S.box) {   // the box mean's edge-stopping features: normal.X, normal.Y, depth.Z
+    gather_row(S.feat, yy, 0, S.w, 3, 3, d + S.geo * W.wp + S.r, W.wp);
+    pad_planes(d, S.geo, 3, W.wp, S.r, S.w);
+  }
   return d;
 }
 
@@ -1590,9 +1602,11 @@ template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
 // and a_gain (plane 10).
 //
 // With BX (the coarsest scale's shrinkage, NetworkConfig.shrink_coarsest; needs SH): also the
-// domain-masked box mean T = sum_j s_j x_j / sum_j s_j of the input over the same k x k taps
-// (filtering.domain_box_mean; s = 1 without the domain), and planes 0-2 get T + g (f - T) instead of f,
-// g = E^2 / (E^2 + lambda_c var_F + 1e-12) of E = lum(f - T) (MultiScaleDenoiser._shrink_coarsest).
+// edge-stopped box mean T = sum_j s_j x_j / max(sum_j s_j, 1e-12) of the input over the same k x k taps,
+// s_j = clamp(n_j . n, 0, 1)^64 exp(-|z_j - z| / (sigma_z max(|z|, 1e-4) d_j)) [* the domain similarity]
+// (filtering.edge_stopped_box_mean; d_j the tap's Chebyshev distance, at least 1), and planes 0-2 get
+// T + g (f - T) instead of f, g = E^2 / (E^2 + lambda_c var_F + 1e-12) of E = lum(f - T)
+// (MultiScaleDenoiser._shrink_coarsest).
 template <class V, bool D, bool SH, bool BX>
 inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, const float* const* irow, int64_t wp,
                          const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag,
@@ -1601,6 +1615,15 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   for (int j = 1; j < S.K2; ++j) m = vmax(m, V::load(L + j * kTile + i));
   V s = V::all(0.f), sd = s, a0 = s, a1 = s, a2 = s, ce = s, cb = s, sq = s, sl2 = s;
   V bs = s, b0 = s, b1 = s, b2 = s;   // with BX: the box's sum of s_j and of s_j x_j
+  V gx = s, gy = s, gz = s, gd = s, giz = s;   // with BX: the centre's normal, depth and 1 / (sigma_z |z|)
+  if constexpr (BX) {
+    const float* g = irow[S.r] + S.geo * wp + S.r + x;
+    gx = V::load(g);
+    gy = V::load(g + wp);
+    gz = sqrt_v(vmax(V::all(1.f) - gx * gx - gy * gy, V::all(0.f)));
+    gd = V::load(g + 2 * wp);
+    giz = V::all(S.inv_sz) / vmax(vabs(gd), V::all(1e-4f));
+  }
   if constexpr (D) {   // the centre pixel's domain (filtering.apply_domain_kernel)
     ce = V::load(irow[S.r] + 3 * wp + S.r + x);
     cb = V::load(irow[S.r] + 4 * wp + S.r + x);
@@ -1612,20 +1635,25 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
       V e = exp_neg_v(V::load(l + dx * kTile) - m);
       s = s + e;
       const V x0 = V::load(p + dx), x1 = V::load(p + wp + dx), x2 = V::load(p + 2 * wp + dx);
+      V sim = V::all(1.f);
       if constexpr (D) {
-        const V sim = domain_sim(V::load(p + 3 * wp + dx), V::load(p + 4 * wp + dx), ce, cb);
+        sim = domain_sim(V::load(p + 3 * wp + dx), V::load(p + 4 * wp + dx), ce, cb);
         e = e * sim;
         sd = sd + e;
-        if constexpr (BX) {
-          bs = bs + sim;
-          b0 = fma_(sim, x0, b0);
-          b1 = fma_(sim, x1, b1);
-          b2 = fma_(sim, x2, b2);
-        }
-      } else if constexpr (BX) {
-        b0 = b0 + x0;
-        b1 = b1 + x1;
-        b2 = b2 + x2;
+      }
+      if constexpr (BX) {   // the edge-stopping weight of the tap
+        const float* g = p + S.geo * wp + dx;
+        const V tx = V::load(g), ty = V::load(g + wp);
+        const V tz = sqrt_v(vmax(V::all(1.f) - tx * tx - ty * ty, V::all(0.f)));
+        V wn = vmin(vmax(fma_(tz, gz, fma_(ty, gy, tx * gx)), V::all(0.f)), V::all(1.f));   // clamp(n_j . n, 0, 1)
+        for (int q = 0; q < 6; ++q) wn = wn * wn;   // ^64
+        const float inv_d = 1.f / static_cast<float>(vmax(vmax(dy - S.r, S.r - dy), vmax(vmax(dx - S.r, S.r - dx), 1)));
+        const V wz = exp_neg_v(V::all(0.f) - vabs(V::load(g + 2 * wp) - gd) * giz * V::all(inv_d));
+        const V sb = sim * (wn * wz);
+        bs = bs + sb;
+        b0 = fma_(sb, x0, b0);
+        b1 = fma_(sb, x1, b1);
+        b2 = fma_(sb, x2, b2);
       }
       a0 = fma_(e, x0, a0);
       a1 = fma_(e, x1, a1);
@@ -1657,7 +1685,7 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
     const V var_f = var_in * (sq * inv * inv);
     var_f.store(out + 9 * ws + x);
     if constexpr (BX) {   // T + g (f - T), the box mean's sum clamped like apply_domain_kernel's
-      const V ib = D ? V::all(1.f) / vmax(bs, V::all(1e-12f)) : V::all(1.f / static_cast<float>(S.K2));
+      const V ib = V::all(1.f) / vmax(bs, V::all(1e-12f));
       const V t0 = b0 * ib, t1 = b1 * ib, t2 = b2 * ib;
       const V d0 = f0 - t0, d1 = f1 - t1, d2 = f2 - t2;
       const V e = luma_v(d0, d1, d2), e2 = e * e;
@@ -1873,7 +1901,7 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
 torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::optional<torch::Tensor> coarse_up,
                              int64_t k, int64_t kh, bool band_gain, c10::optional<torch::Tensor> domain,
                              c10::optional<torch::Tensor> a_gain, double shrink_detail, double shrink_coarse,
-                             double var_scale, double n_max, double shrink_coarsest) {
+                             double var_scale, double n_max, double shrink_coarsest, double box_depth_sigma) {
   TORCH_CHECK(k >= 1 && k % 2 == 1 && k <= 31 && kh >= 1 && kh % 2 == 1 && kh <= 31,
               "kernel sizes must be odd, 1 .. 31; got ", k, " and ", kh);
   TORCH_CHECK(features.dim() == 4, "features must be (1, C >= 10, h, w), got ", features.sizes());
@@ -1908,6 +1936,12 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
     S.inv_nmax = static_cast<float>(1.0 / n_max);
     S.lum = S.ip;
     S.ip += 1;
+  }
+  if (S.box) {
+    TORCH_CHECK(box_depth_sigma > 0.0, "kernel_combine: box_depth_sigma must be > 0");
+    S.geo = S.ip;
+    S.ip += 3;
+    S.inv_sz = static_cast<float>(1.0 / box_depth_sigma);
   }
   if (S.has_again) S.again = make_view(*a_gain, "a_gain", 1, h, w, false);
   auto out = torch::empty({1, 3, h, w}, features.options().memory_format(at::MemoryFormat::Contiguous));
@@ -2025,6 +2059,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
         py::arg("a_gain") = py::none(), py::arg("shrink_detail") = 0.0, py::arg("shrink_coarse") = 0.0,
         py::arg("var_scale") = 1.0, py::arg("n_max") = 9.0, py::arg("shrink_coarsest") = 0.0,
+        py::arg("box_depth_sigma") = 0.05,
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");

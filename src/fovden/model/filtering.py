@@ -24,6 +24,11 @@ MASKED_KERNEL_EPS = 1e-6
 #: :func:`band_shrinkage`'s floor of the denominator (the values are in the input exposure's units,
 #: a scene's mean near 0.18: only an exactly flat, noise-free band reaches it, and its gain is then 0).
 SHRINK_EPS = 1e-12
+#: :func:`edge_stopped_box_mean`'s normal weight ``max(n_j . n_p, 0)^(2^BOX_NORMAL_SQUARINGS)`` (64; SVGF's
+#: a-trous filter uses 128 at full resolution) and relative depth scale per pixel of distance.
+BOX_NORMAL_SQUARINGS = 6
+BOX_NORMAL_POWER = 2 ** BOX_NORMAL_SQUARINGS
+BOX_DEPTH_SIGMA = 0.05
 #: :func:`input_variance`: a 1 / n (2x2-averaged to the scale) at or above this means every pixel under
 #: it has one sample (a first frame, a disocclusion), whose accumulated moments say nothing.
 ONE_SAMPLE_INV_N = 0.999
@@ -154,27 +159,45 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
     return num / den
 
 
-def domain_box_mean(x: torch.Tensor, domain: torch.Tensor | None, k: int) -> torch.Tensor:
-    """The k x k mean of ``x`` over the taps of the centre pixel's surface domain.
+def edge_stopped_box_mean(x: torch.Tensor, normal_xy: torch.Tensor, depth: torch.Tensor,
+                          domain: torch.Tensor | None, k: int) -> torch.Tensor:
+    """The k x k mean of ``x`` over the taps on the centre pixel's surface (SVGF's edge-stopping weights).
 
-    ``sum_j s_j x(p + offset_j) / sum_j s_j`` with ``s_j =`` :func:`domain_similarity` ``(domain(p +
-    offset_j), domain(p))`` (:func:`apply_domain_kernel` with uniform weights; the centre tap has
-    ``s = 1``), replicate-padded; with ``domain`` None the plain box mean. The target of the coarsest
-    scale's shrinkage (``NetworkConfig.shrink_coarsest``, ``MultiScaleDenoiser._shrink_coarsest``).
+    ``sum_j s_j x(p + o_j) / max(sum_j s_j, 1e-12)``, replicate-padded, with (Schied et al. 2017,
+    Eq. 3-4, without the luminance term: the shrinkage that uses it tests the luminance itself)::
 
-    Args: x: (N, C, h, w); domain: (N, 2, h, w) or None; k: odd window size.
+        s_j = clamp(n_j . n_p, 0, 1)^BOX_NORMAL_POWER
+              * exp(-|z_j - z_p| / (BOX_DEPTH_SIGMA * max(|z_p|, 1e-4) * d_j))
+              [* domain_similarity(domain_j, domain_p)]
+
+    ``n = (nx, ny, sqrt(max(1 - nx^2 - ny^2, 0)))`` from the camera-space normal's x and y (the
+    features' ``normal.X/Y``), ``z`` the features' ``depth.Z``, ``d_j`` the tap's Chebyshev distance
+    in pixels (at least 1): a relative depth step per pixel, so a plane seen at an angle keeps its
+    taps. The centre tap has ``s = 1``. The target of the coarsest scale's shrinkage
+    (``NetworkConfig.shrink_coarsest``, ``MultiScaleDenoiser._shrink_coarsest``).
+
+    Args: x: (N, C, h, w); normal_xy: (N, 2, h, w); depth: (N, 1, h, w); domain: (N, 2, h, w) or
+    None (no domain term); k: odd window size.
     Returns: (N, C, h, w).
     """
-    if domain is None:
-        num = torch.zeros_like(x)
-        for _, tap in _taps(x, k):
-            num.add_(tap)
-        return num * (1.0 / (k * k))
-    c, nd = x.shape[1], domain.shape[1]
+    nx, ny = normal_xy[:, 0:1], normal_xy[:, 1:2]
+    nz = (1.0 - nx * nx - ny * ny).clamp_min(0.0).sqrt()
+    inv_z = (1.0 / BOX_DEPTH_SIGMA) / depth.abs().clamp_min(1e-4)
+    c = x.shape[1]
+    parts = [x, nx, ny, nz, depth] + ([domain] if domain is not None else [])
     num = torch.zeros_like(x)
-    den = torch.zeros_like(domain[:, 0:1])
-    for _, tap in _taps(torch.cat((x, domain), dim=1), k):
-        sj = domain_similarity(tap[:, c:c + nd], domain)
+    den = torch.zeros_like(depth)
+    r = k // 2
+    for j, tap in _taps(torch.cat(parts, dim=1), k):
+        dy, dx = j // k - r, j % k - r
+        dot = tap[:, c + 2:c + 3] * nz + (tap[:, c + 1:c + 2] * ny + tap[:, c:c + 1] * nx)
+        wn = dot.clamp(0.0, 1.0)      # unit normals give <= 1; the clamp keeps wn^64 finite for any input
+        for _ in range(BOX_NORMAL_SQUARINGS):
+            wn = wn * wn
+        inv_d = 1.0 / max(abs(dy), abs(dx), 1)
+        sj = wn * torch.exp(-((tap[:, c + 3:c + 4] - depth).abs() * inv_z) * inv_d)
+        if domain is not None:
+            sj = domain_similarity(tap[:, c + 4:c + 6], domain) * sj
         num.addcmul_(sj, tap[:, :c])
         den.add_(sj)
     return num / den.clamp_min(DOMAIN_KERNEL_EPS)

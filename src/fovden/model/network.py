@@ -54,8 +54,8 @@ from ..errors import CheckpointError
 from ..pyramid import downsample2x, low_pass, upsample2x
 from . import channels as ch
 from .features import luminance
-from .filtering import (MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel, band_shrinkage,
-                        domain_box_mean, domain_similarity, input_variance, renormalise_energy)
+from .filtering import (BOX_DEPTH_SIGMA, MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel,
+                        band_shrinkage, domain_similarity, edge_stopped_box_mean, input_variance, renormalise_energy)
 from .unet import UNet
 
 #: Format of checkpoint files; bump when the layout of the network changes incompatibly.
@@ -132,7 +132,7 @@ class NetworkConfig:
                                            # difference E = low_pass(F) - coarse is within its noise:
                                            # 1 - a -> (1 - a) E^2 / (E^2 + lambda_a var_F); 0: off
     shrink_coarsest: float = 0.0           # > 0 (lambda_c): the coarsest scale's filtered result F becomes
-                                           # T + g (F - T), T the input's domain-masked kernel_size^2 box mean,
+                                           # T + g (F - T), T the input's edge-stopped kernel_size^2 box mean,
                                            # g = E^2 / (E^2 + lambda_c var_F) of E = lum(F - T) (the noise
                                            # estimate of shrink_detail; same needs); 0: off (the weights before it)
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
@@ -360,7 +360,7 @@ class MultiScaleDenoiser(nn.Module):
                 c = self.config
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
                                                c.band_gain, domain, a_gain, c.shrink_detail, c.shrink_coarse,
-                                               0.25 ** (scale - 1), c.shrink_n_max, c.shrink_coarsest)
+                                               0.25 ** (scale - 1), c.shrink_n_max, c.shrink_coarsest, BOX_DEPTH_SIGMA)
                 out = ScaleOutput(result, None, None, None, None)
             else:
                 out = self._combine_kernel(raw, features, coarse_up, domain, a_gain, scale)
@@ -544,13 +544,14 @@ class MultiScaleDenoiser(nn.Module):
                          scale: int) -> torch.Tensor:
         """The coarsest scale's shrinkage (``NetworkConfig.shrink_coarsest``, lambda_c)::
 
-            T = domain_box_mean(illum, domain, k)       E = lum(F - T)
+            T = edge_stopped_box_mean(illum, normal, depth, domain, k)     E = lum(F - T)
             g = E^2 / (E^2 + lambda_c var_F)            F -> T + g (F - T)
 
-        ``T`` is the k x k (``kernel_size``) mean of the scale's input over the centre pixel's surface
-        domain (:func:`~fovden.model.filtering.domain_box_mean`), the lowest-variance average of the
-        taps the kernel reads; ``var_F`` the filtered result's noise (:meth:`_noise_variance`). Why:
-        the finer scales are shrunk towards the coarser result (:meth:`_shrink_gains`), so the
+        ``T`` is the k x k (``kernel_size``) mean of the scale's input over the taps on the centre pixel's
+        surface (SVGF's normal and depth weights and the surface domain,
+        :func:`~fovden.model.filtering.edge_stopped_box_mean`), the lowest-variance average of the
+        taps the kernel reads that does not cross a geometric edge; ``var_F`` the filtered result's
+        noise (:meth:`_noise_variance`). Why: the finer scales are shrunk towards the coarser result (:meth:`_shrink_gains`), so the
         coarsest scale's own noise is the floor of all of them; on sparse 1-spp input (a scene lit
         through a door) its kernels, trained on denser content, stay close to the identity, and
         single coarse pixels (8 x 8 frame pixels) stand out as blotches that every finer scale
@@ -563,7 +564,8 @@ class MultiScaleDenoiser(nn.Module):
         Returns: (N, 3, h, w), between T and F per pixel.
         """
         var = self._noise_variance(lum, features, f_lin, w_sq, l2_mean, scale)
-        t = domain_box_mean(illum, domain, self.config.kernel_size)
+        t = edge_stopped_box_mean(illum, features[:, ch.NORMAL], features[:, ch.DEPTH], domain,
+                                  self.config.kernel_size)
         g = band_shrinkage(luminance(f_lin - t), var, self.config.shrink_coarsest)
         return t + g * (f_lin - t)
 
