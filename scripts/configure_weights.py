@@ -6,8 +6,8 @@
         --set shrink_detail=2 --set shrink_coarse=4 --name kernel-real-v13
 
 Only the fields that change what is computed around the weights, not the weights' shapes, can be
-set (:data:`SETTABLE`): the input exposure's key, the band shrinkage's lambdas (``shrink_coarsest``
-the coarsest scale's: kernel-real-v14 is kernel-real-v13 with ``--set shrink_coarsest=16``) and the
+set (:data:`SETTABLE`): the input exposure's key, the band shrinkage's lambdas (``shrink_box`` the
+one towards the box mean: kernel-real-v14 is kernel-real-v13 with ``--set shrink_box=32``) and the
 energy renormalisation's windows and bound. The output keeps
 the source's weights and meta record, adds ``meta["configured_from"]`` (the source and the changes)
 and ``meta["name"]``, and never overwrites its source.
@@ -22,7 +22,7 @@ from fovden.errors import FovdenError
 from fovden.model.network import MultiScaleDenoiser, NetworkConfig, load_checkpoint, save_checkpoint
 
 #: NetworkConfig fields that need no retraining to change (they do not change the state dict).
-SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "shrink_coarsest", "energy_window",
+SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "shrink_box", "energy_window",
             "energy_window_coarsest", "energy_ratio_max")
 #: Of those, the integer ones (odd window sizes).
 INTEGER = ("energy_window", "energy_window_coarsest")

@@ -53,7 +53,7 @@ def exports(tmp_path_factory):
     torch.manual_seed(0)
     config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5,
                            energy_window_coarsest=7, band_gain=True, input_std=True, shrink_detail=2.0,
-                           shrink_coarse=4.0, shrink_coarsest=16.0)
+                           shrink_coarse=4.0, shrink_box=32.0)
     small = root / "small.pt"
     model = MultiScaleDenoiser(config)
     with torch.no_grad():                 # b = sigmoid(4 logit + 3) about 0.05: the detail band gain matters
@@ -206,15 +206,15 @@ def noise_var(m, scale, f64, feats, F, w_sq, l2_mean):
     inv_n = f64[:, [channel(feats, "history.length")]]
     rs = f64[:, [channel(feats, "accum.relstd")]]
     temporal = (rs * l) ** 2 * np.clip(inv_n, 1.0 / cst["shrink_n_max"], 1.0) * 4.0 ** -(scale - 1)
-    spatial = np.maximum(l2_mean - lum(F) ** 2, 0.0)
+    spatial = np.maximum(l2_mean - (lum(F) - l) ** 2, 0.0)            # l2_mean: sum_j w'_j (l_j - l)^2
     return np.where(inv_n < cst["one_sample_inv_n"], temporal, spatial) * w_sq
 
 
-def shrink_coarsest(m, scale, f64, feats, F, w_sq, l2_mean, l_in, domain):
-    """The manifest's coarsest-scale shrinkage (network_config.shrink_coarsest): C = T + g_c (F - T),
-    T the input's edge-stopped box mean."""
+def shrink_box(m, f64, feats, F, var, l_in, domain):
+    """The manifest's shrinkage towards the box mean (network_config.shrink_box): F = T + g_t (F - T),
+    T the input's edge-stopped box mean, var the var_F of F before it."""
     cst = m["constants"]
-    assert any("g_c" in step for step in m["combine"]["steps"])
+    assert any("g_t" in step for step in m["combine"]["steps"])
     k = cst["kernel_size"]
     nx, ny = f64[:, [channel(feats, "normal.X")]], f64[:, [channel(feats, "normal.Y")]]
     nz = np.sqrt(np.maximum(1.0 - nx ** 2 - ny ** 2, 0.0))
@@ -230,16 +230,15 @@ def shrink_coarsest(m, scale, f64, feats, F, w_sq, l2_mean, l_in, domain):
             e = e * similarity(dtaps[j], domain)
         num, den = num + e * tl, den + e
     T = num / np.maximum(den, 1e-12)
-    var = noise_var(m, scale, f64, feats, F, w_sq, l2_mean)
     tl = luma(m)(F - T)
-    return T + tl ** 2 / (tl ** 2 + cst["shrink_coarsest"] * var + cst["shrink_eps"]) * (F - T)
+    return T + tl ** 2 / (tl ** 2 + cst["shrink_box"] * var + cst["shrink_eps"]) * (F - T)
 
 
-def shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq, l2_mean):
-    """The manifest's band shrinkage (network_config.shrink_detail / shrink_coarse): (g_b, g_a)."""
+def shrink_gains(m, F, lp, coarse_up, var):
+    """The manifest's band shrinkage (network_config.shrink_detail / shrink_coarse): (g_b, g_a); var:
+    var_F of the kernel's own F."""
     cst = m["constants"]
     lum = luma(m)
-    var = noise_var(m, scale, f64, feats, F, w_sq, l2_mean)
     def gain(band, lam):
         return band ** 2 / (band ** 2 + lam * var + cst["shrink_eps"]) if lam > 0 else np.ones_like(var)
     return (gain(lum(F - lp), cst["shrink_detail"]),
@@ -283,19 +282,23 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
     assert masked == (domain is not None)
     a_gain = 1.0
     lum_w = np.asarray(m["constants"].get("luminance", [0.0, 0.0, 0.0]), np.float64).reshape(1, 3, 1, 1)
-    l2 = (l_in * lum_w).sum(axis=1, keepdims=True) ** 2               # lum(L_in)^2, the shrinkage's
+    lc = (l_in * lum_w).sum(axis=1, keepdims=True)                   # lum(L_in) at the centre
+    dl2 = [(t - lc) ** 2 for t in taps(lc, k)]                        # (l_j - l)^2, the shrinkage's spread
     if masked:
         F, w_sq = masked_kernel(l_in, kern, k, domain, np.ones_like(v), m["constants"]["domain_kernel_eps"], energy=True)
-        l2_mean = masked_kernel(l2, kern, k, domain, np.ones_like(v), m["constants"]["domain_kernel_eps"])
+        wsum = sum(kern[:, j:j + 1] * similarity(td, domain) for j, td in enumerate(taps(domain, k)))
+        l2_mean = sum(kern[:, j:j + 1] * similarity(td, domain) * d for j, (td, d) in enumerate(zip(taps(domain, k), dl2)))
+        l2_mean = l2_mean / np.maximum(wsum, m["constants"]["domain_kernel_eps"])
         if coarse_up is not None:
             a_gain = similarity(up(coarse_domain, (h, w)), domain)
     else:
         F = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l_in, k)))
         w_sq = (kern ** 2).sum(axis=1, keepdims=True)
-        l2_mean = sum(kern[:, j:j + 1] * t for j, t in enumerate(taps(l2, k)))
+        l2_mean = sum(kern[:, j:j + 1] * d for j, d in enumerate(dl2))
+    var = noise_var(m, scale, f64, feats, F, w_sq, l2_mean) if "shrink_detail" in m["constants"] else None
+    if m["constants"].get("shrink_box", 0.0) > 0:           # network_config.shrink_box, every scale
+        F = shrink_box(m, f64, feats, F, var, l_in, domain)
     C = F
-    if coarse_up is None and m["constants"].get("shrink_coarsest", 0.0) > 0:
-        C = shrink_coarsest(m, scale, f64, feats, F, w_sq, l2_mean, l_in, domain)
     if coarse_up is not None:
         b = 1.0
         if "compositor.b" in outs:                           # network_config.band_gain
@@ -304,7 +307,7 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
         lp = low_pass(F)
         if "shrink_detail" in m["constants"]:                # network_config.shrink_detail / shrink_coarse
             assert any("g_b" in step for step in m["combine"]["steps"])
-            g_b, g_a = shrink_gains(m, scale, f64, feats, F, lp, coarse_up, w_sq, l2_mean)
+            g_b, g_a = shrink_gains(m, F, lp, coarse_up, var)
             a, b = 1.0 - (1.0 - a) * g_a, b * g_b
         a = a * a_gain
         C = np.maximum(F - a * lp + a * np.maximum(np.expm1(coarse_up), 0.0) - (1.0 - b) * (F - lp), 0.0)

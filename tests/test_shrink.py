@@ -1,4 +1,4 @@
-"""The band shrinkage (NetworkConfig.shrink_detail / shrink_coarse / shrink_coarsest): bands that their noise
+"""The band shrinkage (NetworkConfig.shrink_detail / shrink_coarse / shrink_box): bands that their noise
 explains are dropped."""
 
 import dataclasses
@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _config(**kw):
     base = dict(accumulate_input=True, input_std=True, band_gain=True, shrink_detail=2.0, shrink_coarse=4.0,
-                shrink_coarsest=16.0, widths=(4, 4))
+                shrink_box=32.0, widths=(4, 4))
     return NetworkConfig(**{**base, **kw})
 
 
@@ -61,21 +61,25 @@ def test_one_sample_variance_is_that_under_the_kernel():
     feats = torch.zeros(1, 12, h, w)
     feats[:, 0:3] = torch.rand(1, 1, h, w, generator=g).expand(1, 3, h, w)   # grey: lum = the value
     feats[:, 10] = 1.0                                                       # one sample everywhere
-    model = MultiScaleDenoiser(_config(shrink_coarse=0.0))
+    model = MultiScaleDenoiser(_config(shrink_coarse=0.0, shrink_box=0.0))
     cfg = model.config
     illum = torch.expm1(feats[:, 0:3])
     seen = {}
-    def spy(lum_, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale):
-        seen["var"] = (l2_mean - f_lin[:, :1].square()).clamp_min(0.0)
+    def spy(lum_, features, f_lin, w_sq, l_spread, scale):
+        seen["var"] = (l_spread - (f_lin[:, :1] - lum_).square()).clamp_min(0.0)
         seen["w_sq"] = w_sq
-        return type(model)._shrink_gains(model, lum_, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale)
-    model._shrink_gains = spy
+        return type(model)._noise_variance(model, lum_, features, f_lin, w_sq, l_spread, scale)
+    model._noise_variance = spy
     coarse_up = torch.zeros(1, 3, h, w)
     raw = torch.zeros(1, len(cfg.output_channels), h, w)                       # uniform 5x5 kernels
     model._combine_kernel(raw, feats, coarse_up)
     l = illum[:, :1]
     assert torch.allclose(seen["var"], (box_blur(l ** 2, 5) - box_blur(l, 5) ** 2).clamp_min(0), atol=1e-6)
     assert torch.allclose(seen["w_sq"], torch.full_like(l, 1 / 25))
+    flat = feats.clone()
+    flat[:, 0:3] = 0.7                                                         # a flat window: no spread at all
+    model._combine_kernel(raw, flat, coarse_up)
+    assert float(seen["var"].max()) == 0.0
     raw[:, 12] = 50.0                                                          # one-hot on the centre tap
     model._combine_kernel(raw, feats, coarse_up)
     assert float(seen["var"].max()) < 1e-5 and float(seen["w_sq"].min()) > 0.999
@@ -101,10 +105,11 @@ def test_noise_is_dropped_and_an_edge_is_kept():
     """Uniform kernels, no history: with the shrinkage the flat noisy half is nearer its clean value
     and the step between the halves is unchanged."""
     feats, coarse_up, clean = _flat_and_edge()
-    cfg = _config()
+    cfg = _config(shrink_box=0.0)
     raw = torch.zeros(1, len(cfg.output_channels), *feats.shape[-2:])
     on = MultiScaleDenoiser(cfg)._combine_kernel(raw, feats, coarse_up, scale=1).result
-    off = MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0))._combine_kernel(raw, feats, coarse_up).result
+    off = MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0, shrink_box=0.0))._combine_kernel(
+        raw, feats, coarse_up).result
     w = feats.shape[-1]
     flat = (slice(None), slice(None), slice(4, -4), slice(4, w // 2 - 6))
     err_on = float((torch.expm1(on) - clean)[flat].square().mean())
@@ -116,15 +121,15 @@ def test_noise_is_dropped_and_an_edge_is_kept():
 
 
 def test_off_by_default_and_for_checkpoints_without_the_fields(checkpoint_without):
-    assert not NetworkConfig().shrinks and NetworkConfig().shrink_coarsest == 0.0
+    assert not NetworkConfig().shrinks and NetworkConfig().shrink_box == 0.0
     torch.manual_seed(1)
     path = checkpoint_without(MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0)), "shrink_detail")
     loaded, _ = load_checkpoint(path)
     assert loaded.config.shrink_detail == 0.0 and not loaded.config.shrinks
-    path = checkpoint_without(MultiScaleDenoiser(_config(shrink_coarsest=0.0)), "shrink_coarsest")
-    assert load_checkpoint(path)[0].config.shrink_coarsest == 0.0
+    path = checkpoint_without(MultiScaleDenoiser(_config(shrink_box=0.0)), "shrink_box")
+    assert load_checkpoint(path)[0].config.shrink_box == 0.0
     for bad in (dict(shrink_detail=-1.0), dict(shrink_coarse=float("nan")), dict(input_std=False, accumulate_input=False),
-                dict(prediction="direct", band_gain=False), dict(shrink_coarsest=-2.0),
+                dict(prediction="direct", band_gain=False), dict(shrink_box=-2.0),
                 dict(shrink_detail=0.0, shrink_coarse=0.0, input_std=False)):
         with pytest.raises(Exception, match="shrink"):
             _config(**bad)
@@ -137,7 +142,7 @@ def test_off_by_default_and_for_checkpoints_without_the_fields(checkpoint_withou
 @pytest.mark.parametrize("scale", [1, 3])
 def test_fused_combine_equals_the_reference(fused, size, band_gain, lams, domain, scale):
     h, w = size
-    cfg = _config(band_gain=band_gain, shrink_detail=lams[0], shrink_coarse=lams[1])
+    cfg = _config(band_gain=band_gain, shrink_detail=lams[0], shrink_coarse=lams[1], shrink_box=0.0)
     model = MultiScaleDenoiser(cfg)
     k, kh = cfg.kernel_size, cfg.history_kernel_size
     g = torch.Generator().manual_seed(h * w + scale)
@@ -202,23 +207,23 @@ def test_edge_stopped_box_mean_stays_on_the_surface():
     assert torch.allclose(edge_stopped_box_mean(x, flat_n, flat_z, dom, 5)[..., 5, 6], x[..., 5, 6])
 
 
-def _coarsest_setup(sigma=0.1, n=4, seed=0):
-    """The flat-and-edge scale as the coarsest one, and one-hot kernels on the centre tap (the kernel
-    keeps the noisy input: what a coarsest UNet trained on denser content does on sparse input)."""
+def _box_setup(sigma=0.1, n=4, seed=0):
+    """The flat-and-edge scale, lambda_t 16, and one-hot kernels on the centre tap (the kernel keeps the
+    noisy input: what a UNet trained on denser content does on sparse input)."""
     feats, _, clean = _flat_and_edge(sigma=sigma, n=n, seed=seed)
-    cfg = _config()
+    cfg = _config(shrink_box=16.0)
     raw = torch.zeros(1, len(cfg.output_channels), *feats.shape[-2:])
     raw[:, cfg.kernel_size ** 2 // 2] = 50.0
     return feats, clean, cfg, raw
 
 
-def test_coarsest_shrinkage_drops_noise_and_keeps_an_edge():
+def test_box_shrinkage_drops_noise_and_keeps_an_edge():
     """At the coarsest scale (no coarser result) the kernel's noisy result is taken to the input's box
     mean where the difference is within its noise; the step between the halves keeps its full height."""
-    feats, clean, cfg, raw = _coarsest_setup()
+    feats, clean, cfg, raw = _box_setup()
     # scale 1: the moments then give this buffer's own noise, sigma^2 (no 4^-(scale - 1) of averaged pixels)
     on = torch.expm1(MultiScaleDenoiser(cfg)._combine_kernel(raw, feats, None, scale=1).result)
-    off = torch.expm1(MultiScaleDenoiser(_config(shrink_coarsest=0.0))._combine_kernel(raw, feats, None, scale=1).result)
+    off = torch.expm1(MultiScaleDenoiser(_config(shrink_box=0.0))._combine_kernel(raw, feats, None, scale=1).result)
     noisy = torch.expm1(feats[:, 0:3])
     assert torch.allclose(off, noisy, atol=1e-5)                      # off: the kernel's result, untouched
     w = feats.shape[-1]
@@ -235,43 +240,53 @@ def test_coarsest_shrinkage_drops_noise_and_keeps_an_edge():
     true = torch.tensor([1.0, 4.0])
     assert torch.allclose(box, torch.tensor([2.2, 2.8]), atol=1e-5)
     assert torch.all((edge - true).abs() < 0.15 * (box - true).abs()), (edge, box)
-    # scale 1 (a coarser scale exists) is unchanged by lambda_c
+    # at a scale with a coarser one the kernel's result is shrunk the same way before the compositor
+    # (a = 0 here: the coarser result is not blended in, so the output is F itself)
     coarse_up = torch.zeros(1, 3, *feats.shape[-2:])
-    a = MultiScaleDenoiser(cfg)._combine_kernel(raw, feats, coarse_up, scale=1).result
-    b = MultiScaleDenoiser(_config(shrink_coarsest=0.0))._combine_kernel(raw, feats, coarse_up, scale=1).result
-    assert torch.equal(a, b)
+    raw[:, cfg.kernel_size ** 2 + cfg.history_kernel_size ** 2] = -50.0
+    raw[:, -1] = 50.0                                                  # b = 1: the detail band kept
+    plain = dataclasses.replace(cfg, shrink_detail=0.0, shrink_coarse=0.0)
+    fine = torch.expm1(MultiScaleDenoiser(plain)._combine_kernel(raw, feats, coarse_up, scale=1).result)
+    assert torch.allclose(fine, on, atol=1e-4)
 
 
 @pytest.mark.parametrize("size", [(37, 53), (2, 3), (9, 150)])
 @pytest.mark.parametrize("domain", [False, True], ids=["plain", "domain"])
-@pytest.mark.parametrize("lam", [16.0, 1.0])
-def test_fused_coarsest_shrinkage_equals_the_reference(fused, size, domain, lam):
+@pytest.mark.parametrize("lam", [32.0, 1.0])
+@pytest.mark.parametrize("scale", [1, 4], ids=["fine", "coarsest"])
+def test_fused_box_shrinkage_equals_the_reference(fused, size, domain, lam, scale):
     h, w = size
-    cfg = _config(shrink_coarsest=lam)
+    cfg = _config(shrink_box=lam)
     model = MultiScaleDenoiser(cfg)
-    g = torch.Generator().manual_seed(h * w + int(lam))
+    g = torch.Generator().manual_seed(h * w + int(lam) + scale)
     raw = torch.randn(1, len(cfg.output_channels), h, w, generator=g) * 3
     feats = torch.randn(1, 12, h, w, generator=g)
     feats[:, 0:3] = torch.rand(1, 3, h, w, generator=g) * 2
+    feats[:, 3:5] = torch.rand(1, 2, h, w, generator=g) - 0.5             # normals within the unit disc
+    feats[:, 5] = torch.rand(1, h, w, generator=g) + 0.5                   # depth
     feats[:, 6:9] = torch.rand(1, 3, h, w, generator=g) * 2
     feats[:, 9] = (torch.rand(1, h, w, generator=g) > 0.3).float()
     inv_n = 1.0 / torch.randint(1, 40, (1, h, w), generator=g).float().clamp_max(32)
     feats[:, 10] = inv_n
     feats[:, 11] = torch.rand(1, h, w, generator=g) * 2 * (inv_n < 1)
-    dom = None
+    coarse_up = None if scale == 4 else upsample2x(torch.rand(1, 3, (h + 1) // 2, (w + 1) // 2, generator=g) * 2,
+                                                   size=(h, w))
+    dom = a_gain = None
     if domain:
         cls = torch.randint(0, 3, (h, w), generator=g)
         dom = torch.stack([(cls == 1).float(), (cls == 2).float()])[None]
-    ref = model._combine_kernel(raw, feats, None, dom, None, 4).result
-    args = (cfg.kernel_size, cfg.history_kernel_size, cfg.band_gain, dom, None, cfg.shrink_detail, cfg.shrink_coarse,
-            0.25 ** 3, cfg.shrink_n_max)
-    got = fused.kernel_combine(raw.contiguous(memory_format=torch.channels_last), feats, None, *args, cfg.shrink_coarsest)
+        a_gain = None if coarse_up is None else torch.rand(1, 1, h, w, generator=g)
+    ref = model._combine_kernel(raw, feats, coarse_up, dom, a_gain, scale).result
+    args = (cfg.kernel_size, cfg.history_kernel_size, cfg.band_gain, dom, a_gain, cfg.shrink_detail, cfg.shrink_coarse,
+            0.25 ** (scale - 1), cfg.shrink_n_max)
+    got = fused.kernel_combine(raw.contiguous(memory_format=torch.channels_last), feats, coarse_up, *args,
+                               cfg.shrink_box)
     diff = (got - ref).abs()
-    # one-sample pixels' variance sum_j w_j l_j^2 - lum(F)^2 cancels (0.0014 out of 6 in the worst pixel
-    # here), and the gain passes its rounding on: 9e-5 in log-illumination at most, 1e-6 on average
-    assert torch.isfinite(got).all() and torch.allclose(got, ref, rtol=1e-5, atol=2e-4), f"max diff {diff.max()}"
-    assert float(diff.mean()) < 2e-6
-    plain = fused.kernel_combine(raw, feats, None, *args)
+    # (the one-sample variance is taken about the centre's luminance: with sum w l^2 - lum(F)^2 it cancelled
+    # in float32 and the gain passed that rounding on, 9e-5 here and 0.06 against a float64 rebuild)
+    assert torch.isfinite(got).all() and torch.allclose(got, ref, rtol=1e-5, atol=5e-5), f"max diff {diff.max()}"
+    assert float(diff.mean()) < 1e-6
+    plain = fused.kernel_combine(raw, feats, coarse_up, *args)
     if h * w > 6:
         assert not torch.allclose(got, plain, atol=1e-3)              # the shrinkage is applied
 
@@ -324,7 +339,7 @@ def test_inference_paths_and_training_agree():
 def test_configure_weights_switches_the_shrinkage_on_a_copy(tmp_path):
     torch.manual_seed(2)
     src = tmp_path / "src.pt"
-    save_checkpoint(src, MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0, shrink_coarsest=0.0)),
+    save_checkpoint(src, MultiScaleDenoiser(_config(shrink_detail=0.0, shrink_coarse=0.0, shrink_box=0.0)),
                     meta={"name": "a"})
     out = tmp_path / "out.pt"
     script = [sys.executable, str(ROOT / "scripts" / "configure_weights.py")]
@@ -336,10 +351,10 @@ def test_configure_weights_switches_the_shrinkage_on_a_copy(tmp_path):
     assert (b.config.shrink_detail, b.config.shrink_coarse) == (2.0, 4.0) and a.config.shrink_detail == 0.0
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     assert payload["meta"]["name"] == "b" and payload["meta"]["configured_from"]["changes"]["shrink_coarse"] == 4.0
-    c = subprocess.run(script + [str(src), "--out", str(tmp_path / "c.pt"), "--set", "shrink_coarsest=16"],
+    c = subprocess.run(script + [str(src), "--out", str(tmp_path / "c.pt"), "--set", "shrink_box=32"],
                        capture_output=True, text=True)
     assert c.returncode == 0, c.stderr
-    assert load_checkpoint(tmp_path / "c.pt")[0].config.shrink_coarsest == 16.0 and a.config.shrink_coarsest == 0.0
+    assert load_checkpoint(tmp_path / "c.pt")[0].config.shrink_box == 32.0 and a.config.shrink_box == 0.0
     win = subprocess.run(script + [str(src), "--out", str(tmp_path / "e.pt"), "--set", "energy_window=5"],
                          capture_output=True, text=True)
     assert win.returncode == 0, win.stderr

@@ -436,11 +436,11 @@ def _constants(c) -> dict[str, Any]:
         out.update(kernel_size=c.kernel_size, history_kernel_size=c.history_kernel_size, masked_kernel_eps=1e-6)
         if c.domain_mask:
             out.update(domain_mask=True, domain_kernel_eps=DOMAIN_KERNEL_EPS, blank_albedo=BLANK_ALBEDO)
-        if c.shrinks or c.shrink_coarsest:   # the band shrinkage, docs/onnx.md step 4
-            out.update(shrink_detail=c.shrink_detail, shrink_coarse=c.shrink_coarse, shrink_coarsest=c.shrink_coarsest,
+        if c.shrinks or c.shrink_box:   # the band shrinkage, docs/onnx.md step 4
+            out.update(shrink_detail=c.shrink_detail, shrink_coarse=c.shrink_coarse, shrink_box=c.shrink_box,
                        shrink_n_max=c.shrink_n_max, shrink_eps=SHRINK_EPS, one_sample_inv_n=ONE_SAMPLE_INV_N,
                        luminance=list(LUMINANCE))
-            if c.shrink_coarsest:
+            if c.shrink_box:
                 out.update(box_depth_sigma=BOX_DEPTH_SIGMA, box_normal_power=BOX_NORMAL_POWER)
     return out
 
@@ -650,12 +650,15 @@ def _combine_steps(c) -> dict[str, Any]:
         "lum(x) = luminance . x (constants.luminance), per pixel",
         "inv_n = features[history.length], rs = features[accum.relstd], l = lum(L_in)",
         "var_in = (rs * l)^2 * clamp(inv_n, 1 / shrink_n_max, 1) * 4^-(i - 1)   where inv_n < one_sample_inv_n, "
-        "else sum_j w'_j l(p_j)^2 - lum(F)^2 clamped >= 0 (the variance of l under F's kernel)",
+        "else sum_j w'_j (l(p_j) - l)^2 - (lum(F) - l)^2 clamped >= 0 (the variance of l under F's kernel, "
+        "about the centre's l: 0 on a flat window)",
         "var_F = var_in * sum_j w'_j^2,  w'_j the normalised weights F was computed with",
     ]
     if c.shrinks:   # MultiScaleDenoiser._shrink_gains, filtering.band_shrinkage
+        noise = ([f"{v}   (scales 1..N-1: the band shrinkage)" for v in variance] if not c.shrink_box else
+                 ["var_F: as computed before the box step, of the kernel's own F   (scales 1..N-1: the band shrinkage)"])
         band += [
-            *(f"{v}   (scales 1..N-1: the band shrinkage)" for v in variance),
+            *noise,
             "dl = lum(F - low_pass(F)),  el = lum(low_pass(F) - max(expm1(coarse_up), 0))",
             "g_b = dl^2 / (dl^2 + shrink_detail * var_F + shrink_eps)   (1 if shrink_detail = 0)",
             "g_a = el^2 / (el^2 + shrink_coarse * var_F + shrink_eps)   (1 if shrink_coarse = 0)",
@@ -672,8 +675,9 @@ def _combine_steps(c) -> dict[str, Any]:
         "steps": [
             "L_in = max(expm1(features[illum.RGB]), 0)",
             *spatial,
+            *_box_steps(c, variance),
             *band,
-            *_coarsest_steps(c, variance),
+            "C = F                                               (coarsest scale N)",
             "v = features[history.valid]",
             "L_hist = max(expm1(features[history.RGB]), 0)",
             f"wh = softmax(raw[hkernel.*])                       ({kh * kh} taps)",
@@ -687,21 +691,22 @@ def _combine_steps(c) -> dict[str, Any]:
     }
 
 
-def _coarsest_steps(c, variance: list[str]) -> list[str]:
-    """The coarsest scale's C: F, or with ``shrink_coarsest`` F shrunk towards the input's edge-stopped
-    box mean (MultiScaleDenoiser._shrink_coarsest, filtering.edge_stopped_box_mean)."""
-    if not c.shrink_coarsest:
-        return ["C = F                                               (coarsest scale N)"]
+def _box_steps(c, variance: list[str]) -> list[str]:
+    """With ``shrink_box``: F shrunk towards the input's edge-stopped box mean at every scale
+    (MultiScaleDenoiser._shrink_box, filtering.edge_stopped_box_mean), var_F of F before it."""
+    if not c.shrink_box:
+        return []
     k = c.kernel_size
     dom = " * s(p_j, p)" if c.domain_mask else ""
     return [
-        *(f"{v}   (coarsest scale N)" for v in variance),
+        *(f"{v}   (every scale: of F as the kernel gives it)" for v in variance),
         "n = (nx, ny, sqrt(max(1 - nx^2 - ny^2, 0))),  (nx, ny) = features[normal.X/Y],  z = features[depth.Z]",
         f"e_j = clamp(n(p_j) . n(p), 0, 1)^{BOX_NORMAL_POWER} * exp(-|z(p_j) - z(p)| / (box_depth_sigma * "
         f"max(|z(p)|, 1e-4) * max(|dx_j|, |dy_j|, 1))){dom}   (F's {k}x{k} taps)",
-        "T = sum_j e_j L_in(p_j) / max(sum_j e_j, 1e-12)     (coarsest scale N: the input's edge-stopped box mean)",
-        "tl = lum(F - T),  g_c = tl^2 / (tl^2 + shrink_coarsest * var_F + shrink_eps)",
-        "C = T + g_c * (F - T)                               (coarsest scale N)",
+        "T = sum_j e_j L_in(p_j) / max(sum_j e_j, 1e-12)     (the input's edge-stopped box mean)",
+        "tl = lum(F - T),  g_t = tl^2 / (tl^2 + shrink_box * var_F + shrink_eps)",
+        "F = T + g_t * (F - T)                               (every scale; the steps below read this F, "
+        "and var_F as computed above)",
     ]
 
 

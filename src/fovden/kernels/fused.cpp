@@ -1470,12 +1470,12 @@ struct CombineSetup {
   bool has_domain = false;   // NetworkConfig.domain_mask: taps weighted by filtering.domain_similarity
   bool has_again = false;    // the compositor weight a times a_gain (with the domain, at scales with a coarser one)
   bool shrink = false;       // var_F is computed: NetworkConfig.shrink_detail / shrink_coarse at scales with a
-                             // coarser one, shrink_coarsest at the coarsest (box)
-  bool box = false;          // the coarsest scale's shrinkage towards the input's box mean (shrink_coarsest)
-  float lam_b = 0.f, lam_a = 0.f, lam_c = 0.f;   // their lambdas (0: that gain is 1)
+                             // coarser one, shrink_box at every scale
+  bool box = false;          // the shrinkage towards the input's edge-stopped box mean (shrink_box)
+  float lam_b = 0.f, lam_a = 0.f, lam_t = 0.f;   // their lambdas (0: that gain is 1)
   float var_scale = 1.f;     // 4^-(scale - 1) (filtering.input_variance)
   float inv_nmax = 1.f;      // 1 / NetworkConfig.shrink_n_max
-  int lum = -1;              // with shrink: the illumination ring's plane of the squared luminance
+  int lum = -1;              // with shrink: the illumination ring's plane of the luminance
   int geo = -1;              // with box: the ring's planes of normal.X, normal.Y, depth.Z (3)
   float inv_sz = 1.f;        // with box: 1 / filtering.BOX_DEPTH_SIGMA
   int ip = 3, hp = 4;        // planes of the illumination / history rings: + the 2 domain planes with it
@@ -1537,14 +1537,11 @@ const float* illum_row(const CombineSetup& S, CombineWork& W, int yy) {
     gather_row(S.dom, yy, 0, S.w, 0, 2, d + 3 * W.wp + S.r, W.wp);
     pad_planes(d, 3, 2, W.wp, S.r, S.w);
   }
-  if (S.shrink) {   // features.luminance of the linear illumination, squared, as the reference's order
+  if (S.shrink) {   // features.luminance of the linear illumination, as the reference's order
     const float *q0 = d, *q1 = d + W.wp, *q2 = d + 2 * W.wp;
     float* q = d + S.lum * W.wp;
     #pragma omp simd
-    for (int x = 0; x < W.wp; ++x) {
-      const float l = luma(q0[x], q1[x], q2[x]);
-      q[x] = l * l;
-    }
+    for (int x = 0; x < W.wp; ++x) q[x] = luma(q0[x], q1[x], q2[x]);
   }
   if (S.box) {   // the box mean's edge-stopping features: normal.X, normal.Y, depth.Z
     gather_row(S.feat, yy, 0, S.w, 3, 3, d + S.geo * W.wp + S.r, W.wp);
@@ -1601,12 +1598,12 @@ template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
 // variance of the luminance under the kernel, sum_j w_j l_j^2 - lum(f)^2; a = sigmoid alone (plane 7)
 // and a_gain (plane 10).
 //
-// With BX (the coarsest scale's shrinkage, NetworkConfig.shrink_coarsest; needs SH): also the
+// With BX (the shrinkage towards the box mean, NetworkConfig.shrink_box; needs SH): also the
 // edge-stopped box mean T = sum_j s_j x_j / max(sum_j s_j, 1e-12) of the input over the same k x k taps,
 // s_j = clamp(n_j . n, 0, 1)^64 exp(-|z_j - z| / (sigma_z max(|z|, 1e-4) d_j)) [* the domain similarity]
 // (filtering.edge_stopped_box_mean; d_j the tap's Chebyshev distance, at least 1), and planes 0-2 get
-// T + g (f - T) instead of f, g = E^2 / (E^2 + lambda_c var_F + 1e-12) of E = lum(f - T)
-// (MultiScaleDenoiser._shrink_coarsest).
+// T + g (f - T) instead of f, g = E^2 / (E^2 + lambda_t var_F + 1e-12) of E = lum(f - T), var_F that
+// of f itself (plane 9; MultiScaleDenoiser._shrink_box).
 template <class V, bool D, bool SH, bool BX>
 inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, const float* const* irow, int64_t wp,
                          const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag,
@@ -1615,6 +1612,8 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   for (int j = 1; j < S.K2; ++j) m = vmax(m, V::load(L + j * kTile + i));
   V s = V::all(0.f), sd = s, a0 = s, a1 = s, a2 = s, ce = s, cb = s, sq = s, sl2 = s;
   V bs = s, b0 = s, b1 = s, b2 = s;   // with BX: the box's sum of s_j and of s_j x_j
+  V lc = s;   // with SH: the centre's luminance (the spread sum_j w_j (l_j - l_c)^2 is taken about it)
+  if constexpr (SH) lc = V::load(irow[S.r] + S.lum * wp + S.r + x);
   V gx = s, gy = s, gz = s, gd = s, giz = s;   // with BX: the centre's normal, depth and 1 / (sigma_z |z|)
   if constexpr (BX) {
     const float* g = irow[S.r] + S.geo * wp + S.r + x;
@@ -1660,7 +1659,8 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
       a2 = fma_(e, x2, a2);
       if constexpr (SH) {
         sq = fma_(e, e, sq);
-        sl2 = fma_(e, V::load(p + S.lum * wp + dx), sl2);
+        const V dl = V::load(p + S.lum * wp + dx) - lc;
+        sl2 = fma_(e, dl * dl, sl2);
       }
     }
   }
@@ -1680,7 +1680,8 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
     const V nclamp = V::all(0.f) - vmax(V::all(0.f) - vmax(inv_n, V::all(S.inv_nmax)), V::all(-1.f));   // clamp(1/n, 1/n_max, 1)
     const V temporal = rl * rl * nclamp * V::all(S.var_scale);
     const V fl = luma_v(f0, f1, f2);
-    const V spatial = vmax(sl2 * inv - fl * fl, V::all(0.f));   // sum_j w_j l_j^2 - lum(f)^2
+    const V fc = fl - lc;
+    const V spatial = vmax(sl2 * inv - fc * fc, V::all(0.f));   // sum_j w_j (l_j - l_c)^2 - (lum(f) - l_c)^2
     const V var_in = select_ge(inv_n, V::all(0.999f), spatial, temporal);
     const V var_f = var_in * (sq * inv * inv);
     var_f.store(out + 9 * ws + x);
@@ -1689,7 +1690,7 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
       const V t0 = b0 * ib, t1 = b1 * ib, t2 = b2 * ib;
       const V d0 = f0 - t0, d1 = f1 - t1, d2 = f2 - t2;
       const V e = luma_v(d0, d1, d2), e2 = e * e;
-      const V g = e2 / (e2 + V::all(S.lam_c) * var_f + V::all(1e-12f));
+      const V g = e2 / (e2 + V::all(S.lam_t) * var_f + V::all(1e-12f));
       fma_(g, d0, t0).store(out + x);
       fma_(g, d1, t1).store(out + ws + x);
       fma_(g, d2, t2).store(out + 2 * ws + x);
@@ -1901,7 +1902,7 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
 torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::optional<torch::Tensor> coarse_up,
                              int64_t k, int64_t kh, bool band_gain, c10::optional<torch::Tensor> domain,
                              c10::optional<torch::Tensor> a_gain, double shrink_detail, double shrink_coarse,
-                             double var_scale, double n_max, double shrink_coarsest, double box_depth_sigma) {
+                             double var_scale, double n_max, double shrink_box, double box_depth_sigma) {
   TORCH_CHECK(k >= 1 && k % 2 == 1 && k <= 31 && kh >= 1 && kh % 2 == 1 && kh <= 31,
               "kernel sizes must be odd, 1 .. 31; got ", k, " and ", kh);
   TORCH_CHECK(features.dim() == 4, "features must be (1, C >= 10, h, w), got ", features.sizes());
@@ -1922,16 +1923,16 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
   }
   S.has_again = a_gain.has_value() && a_gain->defined();
   TORCH_CHECK(!S.has_again || S.has_coarse, "kernel_combine: a_gain needs coarse_up (the compositor)");
-  TORCH_CHECK(shrink_detail >= 0.0 && shrink_coarse >= 0.0 && shrink_coarsest >= 0.0 && var_scale > 0.0
+  TORCH_CHECK(shrink_detail >= 0.0 && shrink_coarse >= 0.0 && shrink_box >= 0.0 && var_scale > 0.0
               && n_max > 0.0, "kernel_combine: shrink lambdas must be >= 0, var_scale and n_max > 0");
-  S.box = !S.has_coarse && shrink_coarsest > 0.0;
+  S.box = shrink_box > 0.0;
   S.shrink = S.box || (S.has_coarse && (shrink_detail > 0.0 || shrink_coarse > 0.0));
   if (S.shrink) {
     TORCH_CHECK(features.size(1) >= kFeat + 2, "kernel_combine: the band shrinkage reads history.length and "
                 "accum.relstd (features 10, 11); got ", features.size(1), " feature channels");
     S.lam_b = static_cast<float>(shrink_detail);
     S.lam_a = static_cast<float>(shrink_coarse);
-    S.lam_c = static_cast<float>(shrink_coarsest);
+    S.lam_t = static_cast<float>(shrink_box);
     S.var_scale = static_cast<float>(var_scale);
     S.inv_nmax = static_cast<float>(1.0 / n_max);
     S.lum = S.ip;
@@ -2058,7 +2059,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
         py::arg("a_gain") = py::none(), py::arg("shrink_detail") = 0.0, py::arg("shrink_coarse") = 0.0,
-        py::arg("var_scale") = 1.0, py::arg("n_max") = 9.0, py::arg("shrink_coarsest") = 0.0,
+        py::arg("var_scale") = 1.0, py::arg("n_max") = 9.0, py::arg("shrink_box") = 0.0,
         py::arg("box_depth_sigma") = 0.05,
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");

@@ -46,7 +46,7 @@ def _taps(x: torch.Tensor, k: int):
             j += 1
 
 
-def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int, energy: bool = False):
+def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int, energy: bool = False, spread: int | None = None):
     """``sum_j softmax(logits)_j * x(p + offset_j)``: a per-pixel convex filter.
 
     Args:
@@ -56,19 +56,28 @@ def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int, energy: bool = F
         k: odd window size.
         energy: also return ``sum_j w_j^2``, the factor by which the filter scales the variance
             of independent inputs of equal variance (:func:`band_shrinkage`'s noise estimate).
+        spread: with ``energy``, a channel index c: also return ``sum_j w_j (x_c(p + o_j) - x_c(p))^2``,
+            the second moment of channel c under the kernel about the centre pixel's value (taken
+            about the centre, not as ``sum w x^2 - (sum w x)^2``, so a flat window gives 0, not
+            float32 rounding).
 
     Returns:
         (N, C, h, w); every output lies between the window's smallest and largest input. With
-        ``energy``, ``(filtered, (N, 1, h, w) sum of squared weights)``.
+        ``energy``, ``(filtered, (N, 1, h, w) sum of squared weights)``, and with ``spread`` also
+        the (N, 1, h, w) second moment about the centre.
     """
     if logits.shape[1] != k * k:
         raise ValueError(f"kernel logits have {logits.shape[1]} channels, expected {k * k}")
     wts = torch.softmax(logits, dim=1)                       # (N, k*k, h, w), >= 0, sums to 1
     out = torch.zeros_like(x)
+    sp = None if spread is None else torch.zeros_like(x[:, :1])
     for j, tap in _taps(x, k):
         out.addcmul_(wts[:, j:j + 1], tap)                   # in place: half the memory traffic
+        if sp is not None:
+            sp.addcmul_(wts[:, j:j + 1], (tap[:, spread:spread + 1] - x[:, spread:spread + 1]).square())
     if energy:
-        return out, wts.square().sum(dim=1, keepdim=True)
+        sq = wts.square().sum(dim=1, keepdim=True)
+        return (out, sq) if sp is None else (out, sq, sp)
     return out
 
 
@@ -117,7 +126,8 @@ def domain_similarity(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
 
 
 def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Tensor, k: int,
-                        mask: torch.Tensor | None = None, eps: float = DOMAIN_KERNEL_EPS, energy: bool = False):
+                        mask: torch.Tensor | None = None, eps: float = DOMAIN_KERNEL_EPS, energy: bool = False,
+                        spread: int | None = None):
     """A per-pixel convex filter whose taps stay within the centre pixel's surface domain.
 
     Weights are ``softmax(logits)_j * s_j [* mask(p + offset_j)]``, renormalised (with a mask
@@ -145,6 +155,7 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
     num = torch.zeros_like(x)                                      # apply_masked_kernel
     den = torch.zeros_like(domain[:, 0:1])
     sq = torch.zeros_like(den) if energy else None
+    sp = torch.zeros_like(den) if energy and spread is not None else None
     for j, tap in _taps(torch.cat(parts, dim=1), k):
         wj = wts[:, j:j + 1] * domain_similarity(tap[:, c:c + nd], domain)
         if mask is not None:
@@ -153,9 +164,11 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
         den.add_(wj)
         if energy:
             sq.addcmul_(wj, wj)
+        if sp is not None:   # about the centre pixel's value (apply_kernel's spread)
+            sp.addcmul_(wj, (tap[:, spread:spread + 1] - x[:, spread:spread + 1]).square())
     den = den.clamp_min(eps)
     if energy:
-        return num / den, sq / den.square()
+        return (num / den, sq / den.square()) if sp is None else (num / den, sq / den.square(), sp / den)
     return num / den
 
 
@@ -173,8 +186,8 @@ def edge_stopped_box_mean(x: torch.Tensor, normal_xy: torch.Tensor, depth: torch
     ``n = (nx, ny, sqrt(max(1 - nx^2 - ny^2, 0)))`` from the camera-space normal's x and y (the
     features' ``normal.X/Y``), ``z`` the features' ``depth.Z``, ``d_j`` the tap's Chebyshev distance
     in pixels (at least 1): a relative depth step per pixel, so a plane seen at an angle keeps its
-    taps. The centre tap has ``s = 1``. The target of the coarsest scale's shrinkage
-    (``NetworkConfig.shrink_coarsest``, ``MultiScaleDenoiser._shrink_coarsest``).
+    taps. The centre tap has ``s = 1``. The target of the shrinkage towards the box mean
+    (``NetworkConfig.shrink_box``, ``MultiScaleDenoiser._shrink_box``).
 
     Args: x: (N, C, h, w); normal_xy: (N, 2, h, w); depth: (N, 1, h, w); domain: (N, 2, h, w) or
     None (no domain term); k: odd window size.

@@ -131,9 +131,9 @@ class NetworkConfig:
     shrink_coarse: float = 0.0             # > 0 (lambda_a): the compositor takes the coarser result where the
                                            # difference E = low_pass(F) - coarse is within its noise:
                                            # 1 - a -> (1 - a) E^2 / (E^2 + lambda_a var_F); 0: off
-    shrink_coarsest: float = 0.0           # > 0 (lambda_c): the coarsest scale's filtered result F becomes
+    shrink_box: float = 0.0                # > 0 (lambda_t): at every scale the filtered result F becomes
                                            # T + g (F - T), T the input's edge-stopped kernel_size^2 box mean,
-                                           # g = E^2 / (E^2 + lambda_c var_F) of E = lum(F - T) (the noise
+                                           # g = E^2 / (E^2 + lambda_t var_F) of E = lum(F - T) (the noise
                                            # estimate of shrink_detail; same needs); 0: off (the weights before it)
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
@@ -167,12 +167,12 @@ class NetworkConfig:
             self.feature_channels = ch.feature_channels(self.history_length, self.input_std)
         if self.band_gain and self.prediction != "kernel":
             raise CheckpointError("band_gain (the detail band gain) needs kernel prediction")
-        for name in ("shrink_detail", "shrink_coarse", "shrink_coarsest"):
+        for name in ("shrink_detail", "shrink_coarse", "shrink_box"):
             lam = getattr(self, name)
             if not (lam >= 0.0 and math.isfinite(lam)):
                 raise CheckpointError(f"{name} must be 0 (off) or a finite lambda > 0, got {lam}")
-        if (self.shrinks or self.shrink_coarsest > 0.0) and (self.prediction != "kernel" or not self.input_std):
-            raise CheckpointError("shrink_detail / shrink_coarse / shrink_coarsest (the band shrinkage) need kernel "
+        if (self.shrinks or self.shrink_box > 0.0) and (self.prediction != "kernel" or not self.input_std):
+            raise CheckpointError("shrink_detail / shrink_coarse / shrink_box (the band shrinkage) need kernel "
                                   "prediction and input_std (their noise estimate is the accumulated input's spread)")
         if self.output_channels is None:
             self.output_channels = ch.output_channels(self.prediction, self.kernel_size, self.history_kernel_size,
@@ -360,7 +360,7 @@ class MultiScaleDenoiser(nn.Module):
                 c = self.config
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
                                                c.band_gain, domain, a_gain, c.shrink_detail, c.shrink_coarse,
-                                               0.25 ** (scale - 1), c.shrink_n_max, c.shrink_coarsest, BOX_DEPTH_SIGMA)
+                                               0.25 ** (scale - 1), c.shrink_n_max, c.shrink_box, BOX_DEPTH_SIGMA)
                 out = ScaleOutput(result, None, None, None, None)
             else:
                 out = self._combine_kernel(raw, features, coarse_up, domain, a_gain, scale)
@@ -453,28 +453,33 @@ class MultiScaleDenoiser(nn.Module):
         :meth:`_domain_terms`: both kernels' taps are weighted by their domain similarity to the
         centre pixel (:func:`~fovden.model.filtering.apply_domain_kernel`) and the compositor
         weight ``a`` by ``a_gain``; None: the plain kernels (one domain everywhere). ``scale``
-        (1 = finest) sets the band shrinkage's noise estimate (:meth:`_shrink_gains`; at the coarsest
-        scale :meth:`_shrink_coarsest`)."""
+        (1 = finest) sets the band shrinkage's noise estimate (:meth:`_noise_variance`), which
+        :meth:`_shrink_box` and :meth:`_shrink_gains` use."""
         k, kh = self.config.kernel_size, self.config.history_kernel_size
         n1, n2 = k * k, k * k + kh * kh
-        shrink = self.config.shrinks if coarse_up is not None else self.config.shrink_coarsest > 0.0
+        c = self.config
+        shrink = (c.shrinks and coarse_up is not None) or c.shrink_box > 0.0
         illum = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)          # (N, 3, h, w) linear
         lum = luminance(illum) if shrink else None
-        x = torch.cat((illum, lum.square()), dim=1) if shrink else illum   # + l^2 for the shrinkage
+        x = torch.cat((illum, lum), dim=1) if shrink else illum           # + l for the shrinkage
+        kw = dict(energy=True, spread=3) if shrink else {}
         if domain is None:
-            f_lin = apply_kernel(x, raw[:, :n1], k, energy=shrink)          # Bako et al. 2017
+            f_lin = apply_kernel(x, raw[:, :n1], k, **kw)                   # Bako et al. 2017
         else:
-            f_lin = apply_domain_kernel(x, raw[:, :n1], domain, k, energy=shrink)
+            f_lin = apply_domain_kernel(x, raw[:, :n1], domain, k, **kw)
         if shrink:
-            f_lin, w_sq = f_lin
-            f_lin, l2_mean = f_lin[:, :3], f_lin[:, 3:4]                    # F, sum_j w_j l_j^2
+            f_lin, w_sq, l_spread = f_lin                                   # sum_j w_j (l_j - l)^2
+            f_lin = f_lin[:, :3]
+            var = self._noise_variance(lum, features, f_lin, w_sq, l_spread, scale)   # var_F, of F itself
+            if c.shrink_box > 0.0:
+                f_lin = self._shrink_box(illum, features, f_lin, var, domain)
         if coarse_up is not None:
             a = torch.sigmoid(raw[:, n2:n2 + 1])
             coarse_lin = torch.expm1(coarse_up).clamp_min(0.0)
             lp = low_pass(f_lin)
             b = band_gain_of(raw[:, n2 + 2:n2 + 3]) if self.config.band_gain else None
             if shrink:
-                g_b, g_a = self._shrink_gains(lum, features, f_lin, lp, coarse_lin, w_sq, l2_mean, scale)
+                g_b, g_a = self._shrink_gains(f_lin, lp, coarse_lin, var)
                 b = g_b if b is None else b * g_b
                 a = 1.0 - (1.0 - a) * g_a
             if a_gain is not None:
@@ -486,8 +491,6 @@ class MultiScaleDenoiser(nn.Module):
         else:
             a = torch.zeros_like(raw[:, n2:n2 + 1])
             c_lin = f_lin
-            if shrink:
-                c_lin = self._shrink_coarsest(illum, lum, features, f_lin, w_sq, l2_mean, domain, scale)
         valid = features[:, ch.VALID]
         hist_lin = torch.expm1(features[:, ch.HISTORY]).clamp_min(0.0)
         if domain is None:
@@ -498,9 +501,8 @@ class MultiScaleDenoiser(nn.Module):
         result_lin = c_lin + alpha * (h_lin - c_lin)
         return ScaleOutput(torch.log1p(result_lin), torch.log1p(f_lin), torch.log1p(c_lin), a, alpha)
 
-    def _shrink_gains(self, lum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, lp: torch.Tensor,
-                      coarse_lin: torch.Tensor, w_sq: torch.Tensor, l2_mean: torch.Tensor,
-                      scale: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _shrink_gains(self, f_lin: torch.Tensor, lp: torch.Tensor, coarse_lin: torch.Tensor,
+                      var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The band shrinkage's gains ``(g_b, g_a)`` (``NetworkConfig.shrink_detail`` / ``shrink_coarse``).
 
         The filtered result's noise variance is ``var_F = var_in * sum_j w_j^2`` (the input's
@@ -517,56 +519,52 @@ class MultiScaleDenoiser(nn.Module):
         "Where the wall blotches come from"), which the network's b and a keep; a band or a
         departure from the coarser result that its noise explains is dropped, one well above it kept.
 
-        Args: lum (N, 1, h, w) the luminance of the scale's linear input; (N, 3, h, w) f_lin,
-        lp = low_pass(f_lin), coarse_lin;
-        features (N, C, h, w); w_sq, l2_mean (N, 1, h, w) the kernel's sum of squared weights and its
-        mean of the squared input luminance; scale (1 = finest).
+        Args: (N, 3, h, w) f_lin (after :meth:`_shrink_box` where it is on), lp = low_pass(f_lin),
+        coarse_lin; var (N, 1, h, w) var_F (:meth:`_noise_variance`, of the kernel's own result).
         Returns: two (N, 1, h, w) gains in [0, 1].
         """
         c = self.config
-        var = self._noise_variance(lum, features, f_lin, w_sq, l2_mean, scale)
         one = torch.ones_like(var)
         g_b = band_shrinkage(luminance(f_lin - lp), var, c.shrink_detail) if c.shrink_detail > 0 else one
         g_a = band_shrinkage(luminance(lp - coarse_lin), var, c.shrink_coarse) if c.shrink_coarse > 0 else one
         return g_b, g_a
 
     def _noise_variance(self, lum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, w_sq: torch.Tensor,
-                        l2_mean: torch.Tensor, scale: int) -> torch.Tensor:
+                        l_spread: torch.Tensor, scale: int) -> torch.Tensor:
         """The (N, 1, h, w) noise variance of a scale's filtered result, ``var_F = var_in * sum_j w_j^2``
         (:meth:`_shrink_gains`; :func:`~fovden.model.filtering.input_variance`, the one-sample pixels'
-        from the kernel's ``l2_mean = sum_j w_j l_j^2``)."""
-        window_var = (l2_mean - luminance(f_lin).square()).clamp_min(0.0)
+        the variance of the luminance under the kernel, ``sum_j w_j (l_j - l)^2 - (lum(F) - l)^2``, about
+        the centre's ``l`` so that a flat window gives 0; ``l_spread`` is the first sum)."""
+        window_var = (l_spread - (luminance(f_lin) - lum).square()).clamp_min(0.0)
         return input_variance(lum, features[:, ch.RELSTD], features[:, ch.LENGTH], window_var,
                               scale, self.config.shrink_n_max) * w_sq
 
-    def _shrink_coarsest(self, illum: torch.Tensor, lum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor,
-                         w_sq: torch.Tensor, l2_mean: torch.Tensor, domain: torch.Tensor | None,
-                         scale: int) -> torch.Tensor:
-        """The coarsest scale's shrinkage (``NetworkConfig.shrink_coarsest``, lambda_c)::
+    def _shrink_box(self, illum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, var: torch.Tensor,
+                    domain: torch.Tensor | None) -> torch.Tensor:
+        """The shrinkage towards the input's edge-stopped box mean (``NetworkConfig.shrink_box``, lambda_t)::
 
             T = edge_stopped_box_mean(illum, normal, depth, domain, k)     E = lum(F - T)
-            g = E^2 / (E^2 + lambda_c var_F)            F -> T + g (F - T)
+            g = E^2 / (E^2 + lambda_t var_F)            F -> T + g (F - T)
 
-        ``T`` is the k x k (``kernel_size``) mean of the scale's input over the taps on the centre pixel's
-        surface (SVGF's normal and depth weights and the surface domain,
-        :func:`~fovden.model.filtering.edge_stopped_box_mean`), the lowest-variance average of the
-        taps the kernel reads that does not cross a geometric edge; ``var_F`` the filtered result's
-        noise (:meth:`_noise_variance`). Why: the finer scales are shrunk towards the coarser result (:meth:`_shrink_gains`), so the
-        coarsest scale's own noise is the floor of all of them; on sparse 1-spp input (a scene lit
-        through a door) its kernels, trained on denser content, stay close to the identity, and
-        single coarse pixels (8 x 8 frame pixels) stand out as blotches that every finer scale
-        keeps. Where the kernel's result departs from the box mean by what its noise explains, the
-        box mean is taken; an edge or a highlight well above the noise keeps the kernel's result.
+        at every scale, before the compositor. ``T`` is the k x k (``kernel_size``) mean of the scale's
+        input over the taps on the centre pixel's surface (SVGF's normal and depth weights and the
+        surface domain, :func:`~fovden.model.filtering.edge_stopped_box_mean`): the lowest-variance
+        average of the taps the kernel reads that does not cross a geometric edge. ``var_F`` is the
+        kernel result's noise (:meth:`_noise_variance`). Why: on sparse 1-spp input (a scene lit
+        through a door) the kernels, trained on denser content, stay close to the identity, and at
+        the coarsest scale single coarse pixels (8 x 8 frame pixels) stand out as blotches that every
+        finer scale keeps (the band shrinkage takes them to the coarser result, whose own noise is
+        then the floor). Where the kernel's result departs from the box mean by what its noise
+        explains, the box mean is taken; an edge or a highlight well above the noise keeps the
+        kernel's result.
 
-        Args: illum (N, 3, h, w) the scale's linear input illumination, lum its luminance; features
-        (N, C, h, w); f_lin (N, 3, h, w) the kernel's result; w_sq, l2_mean (N, 1, h, w) as in
-        :meth:`_shrink_gains`; domain (N, 2, h, w) or None; scale (the coarsest).
+        Args: illum (N, 3, h, w) the scale's linear input illumination; features (N, C, h, w); f_lin
+        (N, 3, h, w) the kernel's result; var (N, 1, h, w) its var_F; domain (N, 2, h, w) or None.
         Returns: (N, 3, h, w), between T and F per pixel.
         """
-        var = self._noise_variance(lum, features, f_lin, w_sq, l2_mean, scale)
         t = edge_stopped_box_mean(illum, features[:, ch.NORMAL], features[:, ch.DEPTH], domain,
                                   self.config.kernel_size)
-        g = band_shrinkage(luminance(f_lin - t), var, self.config.shrink_coarsest)
+        g = band_shrinkage(luminance(f_lin - t), var, self.config.shrink_box)
         return t + g * (f_lin - t)
 
     def forward(self, pyramid: list[torch.Tensor], detach_coarse: bool = False,
