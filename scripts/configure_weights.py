@@ -7,7 +7,7 @@
 
 Only the fields that change what is computed around the weights, not the weights' shapes, can be
 set (:data:`SETTABLE`): the input exposure's key, the band shrinkage's lambdas (``shrink_box`` the
-one towards the box mean: kernel-real-v14 is kernel-real-v13 with ``--set shrink_box=32``) and the
+one towards the box mean: session 17's candidate is kernel-real-v13 with ``--set shrink_box=32``) and the
 energy renormalisation's windows and bound. The output keeps
 the source's weights and meta record, adds ``meta["configured_from"]`` (the source and the changes)
 and ``meta["name"]``, and never overwrites its source.

@@ -14,9 +14,7 @@ kernel-real-v11 0.217, kernel-real-v12 0.244 (its input exposure costs these dim
 of relMSE; the factor was 0.5 before it); in session 16, kernel-real-v13 0.290 against 0.470 for
 the untrained network with its band shrinkage (which flattens some real detail of sparse bright
 paths in these dim scenes; BENCHMARKS.md, "Band shrinkage (session 16)"), a ratio of 0.62, so the
-factor is 0.7: a trained network still has to take off 30 % of what untrained kernels leave; in
-session 17, kernel-real-v14 (the coarsest scale's shrinkage too) 0.295 against 0.472 untrained, 0.62
-(v13 0.300 in the same run)."""
+factor is 0.7: a trained network still has to take off 30 % of what untrained kernels leave."""
 
 from __future__ import annotations
 
