@@ -1461,7 +1461,8 @@ inline Lane16 exp_neg_v(Lane16 x) {
 // torch.sigmoid's CPU form, 1 / (1 + exp(-x)): exactly 0 and 1 at the extremes.
 template <class V> inline V sigmoid_v(V x) { return V::all(1.f) / (V::all(1.f) + exp_v(V::all(0.f) - x)); }
 
-constexpr int kTile = 64;   // pixels per logit tile: (36, 64) floats, 9 KB, stays in L1
+constexpr int kTile = 64;
+constexpr int kBoxNormalSquarings = 6;   // filtering.BOX_NORMAL_SQUARINGS: the box's normal weight (n_j . n)^64   // pixels per logit tile: (36, 64) floats, 9 KB, stays in L1
 
 struct CombineSetup {
   View raw, feat, coarse, dom, again;
@@ -1595,7 +1596,8 @@ template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
 // With SH (NetworkConfig.shrink_detail / shrink_coarse, filtering.input_variance): also the
 // filtered result's noise variance var_F = var_in * sum_j w_j^2 (plane 9), var_in from the
 // accumulated moments (fx: 1 / n and relstd of the tile) or, where 1 / n >= ONE_SAMPLE_INV_N, the
-// variance of the luminance under the kernel, sum_j w_j l_j^2 - lum(f)^2; a = sigmoid alone (plane 7)
+// variance of the luminance under the kernel about the centre's l_c, sum_j w_j (l_j - l_c)^2 - (lum(f) - l_c)^2;
+// a = sigmoid alone (plane 7)
 // and a_gain (plane 10).
 //
 // With BX (the shrinkage towards the box mean, NetworkConfig.shrink_box; needs SH): also the
@@ -1645,7 +1647,7 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
         const V tx = V::load(g), ty = V::load(g + wp);
         const V tz = sqrt_v(vmax(V::all(1.f) - tx * tx - ty * ty, V::all(0.f)));
         V wn = vmin(vmax(fma_(tz, gz, fma_(ty, gy, tx * gx)), V::all(0.f)), V::all(1.f));   // clamp(n_j . n, 0, 1)
-        for (int q = 0; q < 6; ++q) wn = wn * wn;   // ^64
+        for (int q = 0; q < kBoxNormalSquarings; ++q) wn = wn * wn;   // ^64
         const float inv_d = 1.f / static_cast<float>(vmax(vmax(dy - S.r, S.r - dy), vmax(vmax(dx - S.r, S.r - dx), 1)));
         const V wz = exp_neg_v(V::all(0.f) - vabs(V::load(g + 2 * wp) - gd) * giz * V::all(inv_d));
         const V sb = sim * (wn * wz);
@@ -1674,9 +1676,7 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
   }
   if constexpr (SH) {
     const V inv_n = V::load(fx + i), one = V::all(1.f);
-    const float* c = irow[S.r] + S.r + x;   // the centre pixel's linear illumination
-    const V lum = luma_v(V::load(c), V::load(c + wp), V::load(c + 2 * wp));
-    const V rl = V::load(fx + kTile + i) * lum;
+    const V rl = V::load(fx + kTile + i) * lc;   // relstd * the centre's luminance
     const V nclamp = V::all(0.f) - vmax(V::all(0.f) - vmax(inv_n, V::all(S.inv_nmax)), V::all(-1.f));   // clamp(1/n, 1/n_max, 1)
     const V temporal = rl * rl * nclamp * V::all(S.var_scale);
     const V fl = luma_v(f0, f1, f2);

@@ -71,10 +71,11 @@ def apply_kernel(x: torch.Tensor, logits: torch.Tensor, k: int, energy: bool = F
     wts = torch.softmax(logits, dim=1)                       # (N, k*k, h, w), >= 0, sums to 1
     out = torch.zeros_like(x)
     sp = None if spread is None else torch.zeros_like(x[:, :1])
+    centre = None if spread is None else x[:, spread:spread + 1]
     for j, tap in _taps(x, k):
         out.addcmul_(wts[:, j:j + 1], tap)                   # in place: half the memory traffic
         if sp is not None:
-            sp.addcmul_(wts[:, j:j + 1], (tap[:, spread:spread + 1] - x[:, spread:spread + 1]).square())
+            sp.addcmul_(wts[:, j:j + 1], (tap[:, spread:spread + 1] - centre).square())
     if energy:
         sq = wts.square().sum(dim=1, keepdim=True)
         return (out, sq) if sp is None else (out, sq, sp)
@@ -156,6 +157,7 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
     den = torch.zeros_like(domain[:, 0:1])
     sq = torch.zeros_like(den) if energy else None
     sp = torch.zeros_like(den) if energy and spread is not None else None
+    centre = None if sp is None else x[:, spread:spread + 1]
     for j, tap in _taps(torch.cat(parts, dim=1), k):
         wj = wts[:, j:j + 1] * domain_similarity(tap[:, c:c + nd], domain)
         if mask is not None:
@@ -165,7 +167,7 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
         if energy:
             sq.addcmul_(wj, wj)
         if sp is not None:   # about the centre pixel's value (apply_kernel's spread)
-            sp.addcmul_(wj, (tap[:, spread:spread + 1] - x[:, spread:spread + 1]).square())
+            sp.addcmul_(wj, (tap[:, spread:spread + 1] - centre).square())
     den = den.clamp_min(eps)
     if energy:
         return (num / den, sq / den.square()) if sp is None else (num / den, sq / den.square(), sp / den)
@@ -232,7 +234,9 @@ def input_variance(lum: torch.Tensor, relstd: torch.Tensor, inv_n: torch.Tensor,
     Where every pixel under a scale's pixel has one sample (1 / n >= :data:`ONE_SAMPLE_INV_N`: a
     first frame, a disocclusion) the moments are 0 and say nothing; there ``window_var``, a spatial
     variance, is used instead, as SVGF does while a history is short (the caller's: the variance of
-    the luminance under the pixel's own kernel, ``sum_j w_j l_j^2 - (sum_j w_j l_j)^2``, which,
+    the luminance under the pixel's own kernel, ``sum_j w_j (l_j - l)^2 - (sum_j w_j l_j - l)^2`` about
+    the centre's ``l`` (the same value as ``sum_j w_j l_j^2 - (sum_j w_j l_j)^2``, without its float32
+    cancellation on flat windows), which,
     like SVGF's edge-stopping weights, leaves out the taps across an edge the kernel does not
     average; it still holds some of the signal's variation and so overestimates a little).
 

@@ -455,9 +455,9 @@ class MultiScaleDenoiser(nn.Module):
         weight ``a`` by ``a_gain``; None: the plain kernels (one domain everywhere). ``scale``
         (1 = finest) sets the band shrinkage's noise estimate (:meth:`_noise_variance`), which
         :meth:`_shrink_box` and :meth:`_shrink_gains` use."""
-        k, kh = self.config.kernel_size, self.config.history_kernel_size
-        n1, n2 = k * k, k * k + kh * kh
         c = self.config
+        k, kh = c.kernel_size, c.history_kernel_size
+        n1, n2 = k * k, k * k + kh * kh
         shrink = (c.shrinks and coarse_up is not None) or c.shrink_box > 0.0
         illum = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)          # (N, 3, h, w) linear
         lum = luminance(illum) if shrink else None
@@ -477,7 +477,7 @@ class MultiScaleDenoiser(nn.Module):
             a = torch.sigmoid(raw[:, n2:n2 + 1])
             coarse_lin = torch.expm1(coarse_up).clamp_min(0.0)
             lp = low_pass(f_lin)
-            b = band_gain_of(raw[:, n2 + 2:n2 + 3]) if self.config.band_gain else None
+            b = band_gain_of(raw[:, n2 + 2:n2 + 3]) if c.band_gain else None
             if shrink:
                 g_b, g_a = self._shrink_gains(f_lin, lp, coarse_lin, var)
                 b = g_b if b is None else b * g_b
@@ -508,7 +508,7 @@ class MultiScaleDenoiser(nn.Module):
         The filtered result's noise variance is ``var_F = var_in * sum_j w_j^2`` (the input's
         variance at the pixel, :func:`~fovden.model.filtering.input_variance`, taken as constant over
         the kernel's window; for one-sample pixels the variance of the luminance under the kernel,
-        ``sum_j w_j l_j^2 - lum(F)^2``), and with the luminances of the detail band
+        :meth:`_noise_variance`), and with the luminances of the detail band
         ``D = F - low_pass(F)`` and of the coarse difference ``E = low_pass(F) - max(expm1(coarse), 0)``::
 
             g_b = D^2 / (D^2 + shrink_detail * var_F)      b -> b g_b
