@@ -210,11 +210,12 @@ def noise_var(m, scale, f64, feats, F, w_sq, l2_mean):
     return np.where(inv_n < cst["one_sample_inv_n"], temporal, spatial) * w_sq
 
 
-def shrink_box(m, f64, feats, F, var, l_in, domain):
+def shrink_box(m, f64, feats, F, var, l_in, domain, coarse_up):
     """The manifest's shrinkage towards the box mean (network_config.shrink_box): F = T + g_t (F - T),
-    T the input's edge-stopped box mean, var the var_F of F before it."""
+    T the input's edge-stopped box mean capped at max(F, U), var the var_F of F before it."""
     cst = m["constants"]
     assert any("g_t" in step for step in m["combine"]["steps"])
+    assert any("min(T, max(F, U))" in step for step in m["combine"]["steps"])
     k = cst["kernel_size"]
     nx, ny = f64[:, [channel(feats, "normal.X")]], f64[:, [channel(feats, "normal.Y")]]
     nz = np.sqrt(np.maximum(1.0 - nx ** 2 - ny ** 2, 0.0))
@@ -230,6 +231,8 @@ def shrink_box(m, f64, feats, F, var, l_in, domain):
             e = e * similarity(dtaps[j], domain)
         num, den = num + e * tl, den + e
     T = num / np.maximum(den, 1e-12)
+    U = cst["box_cap"] * (l_in if coarse_up is None else np.maximum(np.expm1(coarse_up), 0.0))
+    T = np.minimum(T, np.maximum(F, U))
     tl = luma(m)(F - T)
     return T + tl ** 2 / (tl ** 2 + cst["shrink_box"] * var + cst["shrink_eps"]) * (F - T)
 
@@ -297,7 +300,7 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
         l2_mean = sum(kern[:, j:j + 1] * d for j, d in enumerate(dl2))
     var = noise_var(m, scale, f64, feats, F, w_sq, l2_mean) if "shrink_detail" in m["constants"] else None
     if m["constants"].get("shrink_box", 0.0) > 0:           # network_config.shrink_box, every scale
-        F = shrink_box(m, f64, feats, F, var, l_in, domain)
+        F = shrink_box(m, f64, feats, F, var, l_in, domain, coarse_up)
     C = F
     if coarse_up is not None:
         b = 1.0

@@ -11,7 +11,8 @@ import torch
 
 from fovden.infer import FoveatedDenoiser
 from fovden.model import MultiScaleDenoiser, NetworkConfig
-from fovden.model.filtering import (ONE_SAMPLE_INV_N, apply_domain_kernel, apply_kernel, band_shrinkage, box_blur,
+from fovden.model import network
+from fovden.model.filtering import (BOX_CAP, BOX_DEPTH_SIGMA, ONE_SAMPLE_INV_N, apply_domain_kernel, apply_kernel, band_shrinkage, box_blur,
                                      edge_stopped_box_mean, input_variance)
 from fovden.model.network import load_checkpoint, save_checkpoint
 from fovden.pyramid import upsample2x
@@ -217,6 +218,51 @@ def _box_setup(sigma=0.1, n=4, seed=0):
     return feats, clean, cfg, raw
 
 
+def _firefly_scale(h=15, w=15):
+    """One plane facing the camera, illumination 1, with a 3 x 3 firefly of 100 that the accumulated input
+    still holds; the kernel's result 1 (it weighed the firefly down), its var_F large (the window's spread)."""
+    illum = torch.ones(1, 3, h, w)
+    illum[..., 6:9, 6:9] = 100.0
+    feats = torch.zeros(1, 12, h, w)
+    feats[:, 0:3] = torch.log1p(illum)
+    feats[:, 5] = 1.0
+    return illum, feats, torch.ones(1, 3, h, w), torch.full((1, 1, h, w), 1e4)
+
+
+def test_box_cap_keeps_out_a_firefly_the_kernel_rejected():
+    """With g near 0 (var_F inflated by the firefly) the box mean would be taken: it is capped at
+    max(F, BOX_CAP * coarse), so the firefly the kernel and the coarser scale rejected does not come back."""
+    illum, feats, f_lin, var = _firefly_scale()
+    model = MultiScaleDenoiser(_config())
+    coarse = torch.ones_like(illum)
+    capped = model._shrink_box(illum, feats, f_lin, var, None, BOX_CAP * coarse)
+    uncapped = model._shrink_box(illum, feats, f_lin, var, None, torch.full_like(illum, float("inf")))
+    assert float(uncapped.max()) > 30.0                                 # the box mean alone brings it back
+    assert float(capped.max()) <= BOX_CAP * 1.0 + 1e-6
+    assert torch.allclose(capped[..., 0, 0], torch.ones(3))          # far from it: the box mean, 1
+
+
+def test_box_cap_at_the_coarsest_scale_carries_no_light_into_black_pixels():
+    """At the coarsest scale the cap is BOX_CAP times the pixel's own input: a pixel whose input is 0 (the
+    escaped pixels at a frame's edge) is not lifted above the kernel's result by the box's outer taps."""
+    feats, clean, cfg, raw = _box_setup(sigma=0.0)
+    w = feats.shape[-1]
+    feats[:, 0:3, :, : w // 2] = 0.0                                   # black left half, 4 on the right
+    feats[:, 10], feats[:, 11] = 1.0, 0.0                              # one sample: the window's variance
+    raw[:, cfg.kernel_size ** 2 // 2] = 4.0                            # a kernel that mostly keeps the centre
+    kernel_only = torch.expm1(MultiScaleDenoiser(_config(shrink_box=0.0))._combine_kernel(raw, feats, None,
+                                                                                         scale=4).result)
+    model = MultiScaleDenoiser(cfg)
+    on = torch.expm1(model._combine_kernel(raw, feats, None, scale=4).result)
+    capped = model._shrink_box                                          # without the cap the box lifts them
+    model._shrink_box = lambda *a: capped(*a[:-1], torch.full_like(a[-1], float("inf")))
+    off = torch.expm1(model._combine_kernel(raw, feats, None, scale=4).result)
+    black = (Ellipsis, slice(None), slice(w // 2 - 2, w // 2))
+    assert float(kernel_only[black].min()) > 0.1                      # the kernel itself spreads a little
+    assert torch.all(on[black] <= kernel_only[black] + 1e-5)
+    assert float((off - kernel_only)[black].min()) > 0.3
+
+
 def test_box_shrinkage_drops_noise_and_keeps_an_edge():
     """At the coarsest scale (no coarser result) the kernel's noisy result is taken to the input's box
     mean where the difference is within its noise; the step between the halves keeps its full height."""
@@ -241,8 +287,9 @@ def test_box_shrinkage_drops_noise_and_keeps_an_edge():
     assert torch.allclose(box, torch.tensor([2.2, 2.8]), atol=1e-5)
     assert torch.all((edge - true).abs() < 0.15 * (box - true).abs()), (edge, box)
     # at a scale with a coarser one the kernel's result is shrunk the same way before the compositor
-    # (a = 0 here: the coarser result is not blended in, so the output is F itself)
-    coarse_up = torch.zeros(1, 3, *feats.shape[-2:])
+    # (a = 0 here: the coarser result is not blended in, so the output is F itself; the coarser result is
+    # the input, so the box's cap BOX_CAP * coarse is the coarsest scale's BOX_CAP * input)
+    coarse_up = feats[:, 0:3].clone()
     raw[:, cfg.kernel_size ** 2 + cfg.history_kernel_size ** 2] = -50.0
     raw[:, -1] = 50.0                                                  # b = 1: the detail band kept
     plain = dataclasses.replace(cfg, shrink_detail=0.0, shrink_coarse=0.0)
@@ -254,14 +301,17 @@ def test_box_shrinkage_drops_noise_and_keeps_an_edge():
 @pytest.mark.parametrize("domain", [False, True], ids=["plain", "domain"])
 @pytest.mark.parametrize("lam", [32.0, 1.0])
 @pytest.mark.parametrize("scale", [1, 4], ids=["fine", "coarsest"])
-def test_fused_box_shrinkage_equals_the_reference(fused, size, domain, lam, scale):
+def test_fused_box_shrinkage_equals_the_reference(fused, size, domain, lam, scale, monkeypatch):
     h, w = size
     cfg = _config(shrink_box=lam)
     model = MultiScaleDenoiser(cfg)
     g = torch.Generator().manual_seed(h * w + int(lam) + scale)
     raw = torch.randn(1, len(cfg.output_channels), h, w, generator=g) * 3
     feats = torch.randn(1, 12, h, w, generator=g)
-    feats[:, 0:3] = torch.rand(1, 3, h, w, generator=g) * 2
+    # illumination with colour, but its channels varying together, as light does: random channels let the
+    # luminance of F - T cancel to ~1e-3 where var_F is ~1e-7, and the gain then passes on the fused
+    # exp's float rounding 100-fold (2e-4 here against a float64 rebuild, 4e-5 for the reference)
+    feats[:, 0:3] = torch.rand(1, 1, h, w, generator=g) * 2 * (0.7 + 0.6 * torch.rand(1, 3, h, w, generator=g))
     feats[:, 3:5] = torch.rand(1, 2, h, w, generator=g) - 0.5             # normals within the unit disc
     feats[:, 5] = torch.rand(1, h, w, generator=g) + 0.5                   # depth
     feats[:, 6:9] = torch.rand(1, 3, h, w, generator=g) * 2
@@ -280,7 +330,7 @@ def test_fused_box_shrinkage_equals_the_reference(fused, size, domain, lam, scal
     args = (cfg.kernel_size, cfg.history_kernel_size, cfg.band_gain, dom, a_gain, cfg.shrink_detail, cfg.shrink_coarse,
             0.25 ** (scale - 1), cfg.shrink_n_max)
     got = fused.kernel_combine(raw.contiguous(memory_format=torch.channels_last), feats, coarse_up, *args,
-                               cfg.shrink_box)
+                               cfg.shrink_box, BOX_DEPTH_SIGMA, BOX_CAP)
     diff = (got - ref).abs()
     # (the one-sample variance is taken about the centre's luminance: with sum w l^2 - lum(F)^2 it cancelled
     # in float32 and the gain passed that rounding on, 9e-5 here and 0.06 against a float64 rebuild)
@@ -289,6 +339,13 @@ def test_fused_box_shrinkage_equals_the_reference(fused, size, domain, lam, scal
     plain = fused.kernel_combine(raw, feats, coarse_up, *args)
     if h * w > 6:
         assert not torch.allclose(got, plain, atol=1e-3)              # the shrinkage is applied
+    # the box's cap (filtering.BOX_CAP) binds here, and both paths read it the same way
+    monkeypatch.setattr(network, "BOX_CAP", 0.25)
+    ref_low = model._combine_kernel(raw, feats, coarse_up, dom, a_gain, scale).result
+    low = fused.kernel_combine(raw, feats, coarse_up, *args, cfg.shrink_box, BOX_DEPTH_SIGMA, 0.25)
+    assert torch.allclose(low, ref_low, rtol=1e-5, atol=5e-5), f"max diff {(low - ref_low).abs().max()}"
+    if h * w > 6:
+        assert not torch.allclose(low, got, atol=1e-3)
 
 
 def test_fused_combine_needs_the_moments(fused):

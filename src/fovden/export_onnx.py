@@ -42,7 +42,7 @@ from .errors import FovdenError
 from .model import channels as ch
 from .model.features import (BLANK_ALBEDO, EXPOSURE_BIN, EXPOSURE_EPS, LUMINANCE, RELSTD_EPS, RELSTD_MAX,
                              domain_pyramid, surface_domain)
-from .model.filtering import BOX_DEPTH_SIGMA, BOX_NORMAL_POWER, DOMAIN_KERNEL_EPS, ONE_SAMPLE_INV_N, SHRINK_EPS
+from .model.filtering import BOX_CAP, BOX_DEPTH_SIGMA, BOX_NORMAL_POWER, DOMAIN_KERNEL_EPS, ONE_SAMPLE_INV_N, SHRINK_EPS
 from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
 
@@ -441,7 +441,7 @@ def _constants(c) -> dict[str, Any]:
                        shrink_n_max=c.shrink_n_max, shrink_eps=SHRINK_EPS, one_sample_inv_n=ONE_SAMPLE_INV_N,
                        luminance=list(LUMINANCE))
             if c.shrink_box:
-                out.update(box_depth_sigma=BOX_DEPTH_SIGMA, box_normal_power=BOX_NORMAL_POWER)
+                out.update(box_depth_sigma=BOX_DEPTH_SIGMA, box_normal_power=BOX_NORMAL_POWER, box_cap=BOX_CAP)
     return out
 
 
@@ -704,6 +704,8 @@ def _box_steps(c, variance: list[str]) -> list[str]:
         f"e_j = clamp(n(p_j) . n(p), 0, 1)^{BOX_NORMAL_POWER} * exp(-|z(p_j) - z(p)| / (box_depth_sigma * "
         f"max(|z(p)|, 1e-4) * max(|dx_j|, |dy_j|, 1))){dom}   (F's {k}x{k} taps)",
         "T = sum_j e_j L_in(p_j) / max(sum_j e_j, 1e-12)     (the input's edge-stopped box mean)",
+        "U = box_cap * max(expm1(coarse_up), 0)   (scales 1..N-1);  U = box_cap * L_in   (scale N)",
+        "T = min(T, max(F, U))                               (per channel: the box's cap)",
         "tl = lum(F - T),  g_t = tl^2 / (tl^2 + shrink_box * var_F + shrink_eps)",
         "F = T + g_t * (F - T)                               (every scale; the steps below read this F, "
         "and var_F as computed above)",

@@ -1479,6 +1479,8 @@ struct CombineSetup {
   int lum = -1;              // with shrink: the illumination ring's plane of the luminance
   int geo = -1;              // with box: the ring's planes of normal.X, normal.Y, depth.Z (3)
   float inv_sz = 1.f;        // with box: 1 / filtering.BOX_DEPTH_SIGMA
+  float box_cap = 2.f;       // with box: filtering.BOX_CAP, T <= max(f, box_cap * max(expm1(coarse), 0)),
+                             // at the coarsest scale max(f, box_cap * the input)
   int ip = 3, hp = 4;        // planes of the illumination / history rings: + the 2 domain planes with it
   int h = 0, w = 0, hc = 0, wc = 0;
   int k = 5, kh = 3, r = 2, rh = 1, K2 = 25, KH2 = 9, n2 = 34, C = 36;
@@ -1499,13 +1501,14 @@ struct CombineWork {
         itag(ni, -1), htag(nh, -1), stage(4 * kStagePlanes * static_cast<size_t>(S.w)), up(2 * 3 * static_cast<size_t>(S.w)),
         down(3 * static_cast<size_t>(S.wc) + 8), coarse(3 * static_cast<size_t>(S.w)),
         L(static_cast<size_t>(S.C) * kTile), ag(S.has_again ? static_cast<size_t>(S.w) : 0),
-        fx(S.shrink ? 2 * static_cast<size_t>(kTile) : 0), gb(S.shrink ? static_cast<size_t>(S.w) : 0),
+        fx(S.shrink ? (S.box && S.has_coarse ? 5 : 2) * static_cast<size_t>(kTile) : 0), gb(S.shrink ? static_cast<size_t>(S.w) : 0),
         ga(S.shrink ? static_cast<size_t>(S.w) : 0) {}
   int wp, wq, ni, nh;
   std::vector<float> illum, hist;
   std::vector<int> itag, htag;
   std::vector<float> stage, up, down, coarse, L, ag;
-  std::vector<float> fx, gb, ga;   // with shrink: a tile's 1 / n and relstd; a row's effective b and a
+  std::vector<float> fx, gb, ga;   // with shrink: a tile's 1 / n and relstd (with box and a coarser scale then
+                                  // the box's cap, box_cap * max(expm1(coarse), 0), RGB); a row's effective b and a
   float* stage_row(const CombineSetup& S, int y) {
     return stage.data() + static_cast<size_t>(y & 3) * kStagePlanes * S.w;
   }
@@ -1605,7 +1608,8 @@ template <class V> inline V domain_sim(V e, V b, V ce, V cb) {
 // s_j = clamp(n_j . n, 0, 1)^64 exp(-|z_j - z| / (sigma_z max(|z|, 1e-4) d_j)) [* the domain similarity]
 // (filtering.edge_stopped_box_mean; d_j the tap's Chebyshev distance, at least 1), and planes 0-2 get
 // T + g (f - T) instead of f, g = E^2 / (E^2 + lambda_t var_F + 1e-12) of E = lum(f - T), var_F that
-// of f itself (plane 9; MultiScaleDenoiser._shrink_box).
+// of f itself (plane 9; MultiScaleDenoiser._shrink_box); T first capped per channel at max(f, U), U the
+// tile's box_cap * max(expm1(coarse), 0) (fx planes 2-4) or, at the coarsest scale, box_cap * the centre's input.
 template <class V, bool D, bool SH, bool BX>
 inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, const float* const* irow, int64_t wp,
                          const float* const* hrow, int64_t wq, float* out, int64_t ws, const float* ag,
@@ -1687,7 +1691,18 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
     var_f.store(out + 9 * ws + x);
     if constexpr (BX) {   // T + g (f - T), the box mean's sum clamped like apply_domain_kernel's
       const V ib = V::all(1.f) / vmax(bs, V::all(1e-12f));
-      const V t0 = b0 * ib, t1 = b1 * ib, t2 = b2 * ib;
+      V u0 = V::all(0.f), u1 = u0, u2 = u0;   // the cap U (filtering.BOX_CAP)
+      if (S.has_coarse) {
+        u0 = V::load(fx + 2 * kTile + i);
+        u1 = V::load(fx + 3 * kTile + i);
+        u2 = V::load(fx + 4 * kTile + i);
+      } else {
+        const float* c = irow[S.r] + S.r + x;   // box_cap * the centre's input
+        u0 = V::all(S.box_cap) * V::load(c);
+        u1 = V::all(S.box_cap) * V::load(c + wp);
+        u2 = V::all(S.box_cap) * V::load(c + 2 * wp);
+      }
+      const V t0 = vmin(b0 * ib, vmax(f0, u0)), t1 = vmin(b1 * ib, vmax(f1, u1)), t2 = vmin(b2 * ib, vmax(f2, u2));
       const V d0 = f0 - t0, d1 = f1 - t1, d2 = f2 - t2;
       const V e = luma_v(d0, d1, d2), e2 = e * e;
       const V g = e2 / (e2 + V::all(S.lam_t) * var_f + V::all(1e-12f));
@@ -1767,6 +1782,12 @@ void combine_stage(const CombineSetup& S, CombineWork& W, int y) {
 #endif
     if (S.shrink) {
       gather_row(S.feat, y, x0, n, 10, 2, W.fx.data(), kTile);   // history.length (1 / n), accum.relstd
+      if (S.box && S.has_coarse) {   // the box's cap, box_cap * max(expm1(coarse), 0)
+        float* u = W.fx.data() + 2 * kTile;
+        gather_row(S.coarse, y, x0, n, 0, 3, u, kTile);
+        for (int c = 0; c < 3; ++c)
+          for (int j = 0; j < n; ++j) u[c * kTile + j] = S.box_cap * vmax(expm1_(u[c * kTile + j]), 0.f);
+      }
       if (S.box && S.has_domain) stage_tile<true, true, true>(S, L, n, x0, irow, W, hrow, out, ag);
       else if (S.box) stage_tile<false, true, true>(S, L, n, x0, irow, W, hrow, out, ag);
       else if (S.has_domain) stage_tile<true, true>(S, L, n, x0, irow, W, hrow, out, ag);
@@ -1902,7 +1923,8 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
 torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::optional<torch::Tensor> coarse_up,
                              int64_t k, int64_t kh, bool band_gain, c10::optional<torch::Tensor> domain,
                              c10::optional<torch::Tensor> a_gain, double shrink_detail, double shrink_coarse,
-                             double var_scale, double n_max, double shrink_box, double box_depth_sigma) {
+                             double var_scale, double n_max, double shrink_box, double box_depth_sigma,
+                             double box_cap) {
   TORCH_CHECK(k >= 1 && k % 2 == 1 && k <= 31 && kh >= 1 && kh % 2 == 1 && kh <= 31,
               "kernel sizes must be odd, 1 .. 31; got ", k, " and ", kh);
   TORCH_CHECK(features.dim() == 4, "features must be (1, C >= 10, h, w), got ", features.sizes());
@@ -1943,6 +1965,8 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
     S.geo = S.ip;
     S.ip += 3;
     S.inv_sz = static_cast<float>(1.0 / box_depth_sigma);
+    TORCH_CHECK(box_cap >= 0.0, "kernel_combine: box_cap must be >= 0");
+    S.box_cap = static_cast<float>(box_cap);
   }
   if (S.has_again) S.again = make_view(*a_gain, "a_gain", 1, h, w, false);
   auto out = torch::empty({1, 3, h, w}, features.options().memory_format(at::MemoryFormat::Contiguous));
@@ -2060,7 +2084,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
         py::arg("a_gain") = py::none(), py::arg("shrink_detail") = 0.0, py::arg("shrink_coarse") = 0.0,
         py::arg("var_scale") = 1.0, py::arg("n_max") = 9.0, py::arg("shrink_box") = 0.0,
-        py::arg("box_depth_sigma") = 0.05,
+        py::arg("box_depth_sigma") = 0.05, py::arg("box_cap") = 2.0,
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");

@@ -29,6 +29,10 @@ SHRINK_EPS = 1e-12
 BOX_NORMAL_SQUARINGS = 6
 BOX_NORMAL_POWER = 2 ** BOX_NORMAL_SQUARINGS
 BOX_DEPTH_SIGMA = 0.05
+#: ``MultiScaleDenoiser._shrink_box``'s cap on the box mean: ``T <= max(F, BOX_CAP * coarse)`` per channel at
+#: scales with a coarser one (the coarsest: ``T <= max(F, BOX_CAP * input)``), so that the box does not bring
+#: back light (a firefly held by the accumulated input) that the kernel and the coarser scales rejected.
+BOX_CAP = 2.0
 #: :func:`input_variance`: a 1 / n (2x2-averaged to the scale) at or above this means every pixel under
 #: it has one sample (a first frame, a disocclusion), whose accumulated moments say nothing.
 ONE_SAMPLE_INV_N = 0.999

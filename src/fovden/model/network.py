@@ -54,7 +54,7 @@ from ..errors import CheckpointError
 from ..pyramid import downsample2x, low_pass, upsample2x
 from . import channels as ch
 from .features import luminance
-from .filtering import (BOX_DEPTH_SIGMA, MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel,
+from .filtering import (BOX_CAP, BOX_DEPTH_SIGMA, MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel,
                         band_shrinkage, domain_similarity, edge_stopped_box_mean, input_variance, renormalise_energy)
 from .unet import UNet
 
@@ -360,7 +360,8 @@ class MultiScaleDenoiser(nn.Module):
                 c = self.config
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
                                                c.band_gain, domain, a_gain, c.shrink_detail, c.shrink_coarse,
-                                               0.25 ** (scale - 1), c.shrink_n_max, c.shrink_box, BOX_DEPTH_SIGMA)
+                                               0.25 ** (scale - 1), c.shrink_n_max, c.shrink_box, BOX_DEPTH_SIGMA,
+                                               BOX_CAP)
                 out = ScaleOutput(result, None, None, None, None)
             else:
                 out = self._combine_kernel(raw, features, coarse_up, domain, a_gain, scale)
@@ -460,6 +461,7 @@ class MultiScaleDenoiser(nn.Module):
         n1, n2 = k * k, k * k + kh * kh
         shrink = (c.shrinks and coarse_up is not None) or c.shrink_box > 0.0
         illum = torch.expm1(features[:, ch.ILLUM]).clamp_min(0.0)          # (N, 3, h, w) linear
+        coarse_lin = None if coarse_up is None else torch.expm1(coarse_up).clamp_min(0.0)
         lum = luminance(illum) if shrink else None
         x = torch.cat((illum, lum), dim=1) if shrink else illum           # + l for the shrinkage
         kw = dict(energy=True, spread=3) if shrink else {}
@@ -472,10 +474,10 @@ class MultiScaleDenoiser(nn.Module):
             f_lin = f_lin[:, :3]
             var = self._noise_variance(lum, features, f_lin, w_sq, l_spread, scale)   # var_F, of F itself
             if c.shrink_box > 0.0:
-                f_lin = self._shrink_box(illum, features, f_lin, var, domain)
+                cap = BOX_CAP * (illum if coarse_lin is None else coarse_lin)   # U
+                f_lin = self._shrink_box(illum, features, f_lin, var, domain, cap)
         if coarse_up is not None:
             a = torch.sigmoid(raw[:, n2:n2 + 1])
-            coarse_lin = torch.expm1(coarse_up).clamp_min(0.0)
             lp = low_pass(f_lin)
             b = band_gain_of(raw[:, n2 + 2:n2 + 3]) if c.band_gain else None
             if shrink:
@@ -540,11 +542,11 @@ class MultiScaleDenoiser(nn.Module):
                               scale, self.config.shrink_n_max) * w_sq
 
     def _shrink_box(self, illum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, var: torch.Tensor,
-                    domain: torch.Tensor | None) -> torch.Tensor:
+                    domain: torch.Tensor | None, cap: torch.Tensor) -> torch.Tensor:
         """The shrinkage towards the input's edge-stopped box mean (``NetworkConfig.shrink_box``, lambda_t)::
 
-            T = edge_stopped_box_mean(illum, normal, depth, domain, k)     E = lum(F - T)
-            g = E^2 / (E^2 + lambda_t var_F)            F -> T + g (F - T)
+            T = min(edge_stopped_box_mean(illum, normal, depth, domain, k), max(F, U))   (per channel)
+            E = lum(F - T)     g = E^2 / (E^2 + lambda_t var_F)     F -> T + g (F - T)
 
         at every scale, before the compositor. ``T`` is the k x k (``kernel_size``) mean of the scale's
         input over the taps on the centre pixel's surface (SVGF's normal and depth weights and the
@@ -558,12 +560,25 @@ class MultiScaleDenoiser(nn.Module):
         explains, the box mean is taken; an edge or a highlight well above the noise keeps the
         kernel's result.
 
+        The cap ``U`` is ``BOX_CAP`` (2) times the coarser scale's result, at the coarsest scale times
+        the scale's own input: the box may lift a pixel above the kernel's result only up to twice
+        what the coarser, already filtered scale (or the pixel's own 8 x 8 average) holds there. Why: the accumulated input keeps a firefly for
+        many frames (a 1-spp sample of 6274 against a reference of 3 in the selection set's 1920 x
+        1080 dining room, frame 0), the kernels learned to weigh it down, but its window's variance
+        makes ``var_F`` large, so ``g`` went to 0 and the box mean brought it back (frame 2: 3.19x
+        the peak bound); and at the coarsest scale the box's 5 x 5 taps (40 frame pixels) carried
+        light 20 px into black escaped pixels (5.83x, foveated). With the cap 0.88 / 0.81, under
+        kernel-real-v13's own 0.90 / 0.82, and the selection set's six-key mean JOD 5.943 against
+        5.933 without it (BENCHMARKS.md, session 18).
+
         Args: illum (N, 3, h, w) the scale's linear input illumination; features (N, C, h, w); f_lin
-        (N, 3, h, w) the kernel's result; var (N, 1, h, w) its var_F; domain (N, 2, h, w) or None.
+        (N, 3, h, w) the kernel's result; var (N, 1, h, w) its var_F; domain (N, 2, h, w) or None;
+        cap (N, 3, h, w) ``U``, linear.
         Returns: (N, 3, h, w), between T and F per pixel.
         """
         t = edge_stopped_box_mean(illum, features[:, ch.NORMAL], features[:, ch.DEPTH], domain,
                                   self.config.kernel_size)
+        t = torch.minimum(t, torch.maximum(f_lin, cap))
         g = band_shrinkage(luminance(f_lin - t), var, self.config.shrink_box)
         return t + g * (f_lin - t)
 
