@@ -235,7 +235,7 @@ def test_box_cap_keeps_out_a_firefly_the_kernel_rejected():
     illum, feats, f_lin, var = _firefly_scale()
     model = MultiScaleDenoiser(_config())
     coarse = torch.ones_like(illum)
-    capped = model._shrink_box(illum, feats, f_lin, var, None, BOX_CAP * coarse)
+    capped = model._shrink_box(illum, feats, f_lin, var, None, coarse)
     uncapped = model._shrink_box(illum, feats, f_lin, var, None, torch.full_like(illum, float("inf")))
     assert float(uncapped.max()) > 30.0                                 # the box mean alone brings it back
     assert float(capped.max()) <= BOX_CAP * 1.0 + 1e-6
@@ -255,7 +255,7 @@ def test_box_cap_at_the_coarsest_scale_carries_no_light_into_black_pixels():
     model = MultiScaleDenoiser(cfg)
     on = torch.expm1(model._combine_kernel(raw, feats, None, scale=4).result)
     capped = model._shrink_box                                          # without the cap the box lifts them
-    model._shrink_box = lambda *a: capped(*a[:-1], torch.full_like(a[-1], float("inf")))
+    model._shrink_box = lambda *a: capped(*a[:-1], torch.full_like(a[0], float("inf")))
     off = torch.expm1(model._combine_kernel(raw, feats, None, scale=4).result)
     black = (Ellipsis, slice(None), slice(w // 2 - 2, w // 2))
     assert float(kernel_only[black].min()) > 0.1                      # the kernel itself spreads a little

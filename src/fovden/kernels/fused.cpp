@@ -1461,8 +1461,8 @@ inline Lane16 exp_neg_v(Lane16 x) {
 // torch.sigmoid's CPU form, 1 / (1 + exp(-x)): exactly 0 and 1 at the extremes.
 template <class V> inline V sigmoid_v(V x) { return V::all(1.f) / (V::all(1.f) + exp_v(V::all(0.f) - x)); }
 
-constexpr int kTile = 64;
-constexpr int kBoxNormalSquarings = 6;   // filtering.BOX_NORMAL_SQUARINGS: the box's normal weight (n_j . n)^64   // pixels per logit tile: (36, 64) floats, 9 KB, stays in L1
+constexpr int kTile = 64;   // pixels per logit tile: (36, 64) floats, 9 KB, stays in L1
+constexpr int kBoxNormalSquarings = 6;   // filtering.BOX_NORMAL_SQUARINGS: the box's normal weight (n_j . n)^64
 
 struct CombineSetup {
   View raw, feat, coarse, dom, again;
@@ -1691,17 +1691,11 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
     var_f.store(out + 9 * ws + x);
     if constexpr (BX) {   // T + g (f - T), the box mean's sum clamped like apply_domain_kernel's
       const V ib = V::all(1.f) / vmax(bs, V::all(1e-12f));
-      V u0 = V::all(0.f), u1 = u0, u2 = u0;   // the cap U (filtering.BOX_CAP)
-      if (S.has_coarse) {
-        u0 = V::load(fx + 2 * kTile + i);
-        u1 = V::load(fx + 3 * kTile + i);
-        u2 = V::load(fx + 4 * kTile + i);
-      } else {
-        const float* c = irow[S.r] + S.r + x;   // box_cap * the centre's input
-        u0 = V::all(S.box_cap) * V::load(c);
-        u1 = V::all(S.box_cap) * V::load(c + wp);
-        u2 = V::all(S.box_cap) * V::load(c + 2 * wp);
-      }
+      // the cap U (filtering.BOX_CAP): the tile's box_cap * max(expm1(coarse), 0), or box_cap * the centre's input
+      const float* u = S.has_coarse ? fx + 2 * kTile + i : irow[S.r] + S.r + x;
+      const int64_t us = S.has_coarse ? kTile : wp;
+      const V uk = V::all(S.has_coarse ? 1.f : S.box_cap);
+      const V u0 = uk * V::load(u), u1 = uk * V::load(u + us), u2 = uk * V::load(u + 2 * us);
       const V t0 = vmin(b0 * ib, vmax(f0, u0)), t1 = vmin(b1 * ib, vmax(f1, u1)), t2 = vmin(b2 * ib, vmax(f2, u2));
       const V d0 = f0 - t0, d1 = f1 - t1, d2 = f2 - t2;
       const V e = luma_v(d0, d1, d2), e2 = e * e;

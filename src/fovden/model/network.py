@@ -474,8 +474,7 @@ class MultiScaleDenoiser(nn.Module):
             f_lin = f_lin[:, :3]
             var = self._noise_variance(lum, features, f_lin, w_sq, l_spread, scale)   # var_F, of F itself
             if c.shrink_box > 0.0:
-                cap = BOX_CAP * (illum if coarse_lin is None else coarse_lin)   # U
-                f_lin = self._shrink_box(illum, features, f_lin, var, domain, cap)
+                f_lin = self._shrink_box(illum, features, f_lin, var, domain, coarse_lin)
         if coarse_up is not None:
             a = torch.sigmoid(raw[:, n2:n2 + 1])
             lp = low_pass(f_lin)
@@ -542,7 +541,7 @@ class MultiScaleDenoiser(nn.Module):
                               scale, self.config.shrink_n_max) * w_sq
 
     def _shrink_box(self, illum: torch.Tensor, features: torch.Tensor, f_lin: torch.Tensor, var: torch.Tensor,
-                    domain: torch.Tensor | None, cap: torch.Tensor) -> torch.Tensor:
+                    domain: torch.Tensor | None, coarse_lin: torch.Tensor | None) -> torch.Tensor:
         """The shrinkage towards the input's edge-stopped box mean (``NetworkConfig.shrink_box``, lambda_t)::
 
             T = min(edge_stopped_box_mean(illum, normal, depth, domain, k), max(F, U))   (per channel)
@@ -562,8 +561,8 @@ class MultiScaleDenoiser(nn.Module):
 
         The cap ``U`` is ``BOX_CAP`` (2) times the coarser scale's result, at the coarsest scale times
         the scale's own input: the box may lift a pixel above the kernel's result only up to twice
-        what the coarser, already filtered scale (or the pixel's own 8 x 8 average) holds there. Why: the accumulated input keeps a firefly for
-        many frames (a 1-spp sample of 6274 against a reference of 3 in the selection set's 1920 x
+        what the coarser, already filtered scale (or the pixel's own 8 x 8 average) holds there.
+        Why: the accumulated input keeps a firefly for many frames (a 1-spp sample of 6274 against a reference of 3 in the selection set's 1920 x
         1080 dining room, frame 0), the kernels learned to weigh it down, but its window's variance
         makes ``var_F`` large, so ``g`` went to 0 and the box mean brought it back (frame 2: 3.19x
         the peak bound); and at the coarsest scale the box's 5 x 5 taps (40 frame pixels) carried
@@ -573,11 +572,12 @@ class MultiScaleDenoiser(nn.Module):
 
         Args: illum (N, 3, h, w) the scale's linear input illumination; features (N, C, h, w); f_lin
         (N, 3, h, w) the kernel's result; var (N, 1, h, w) its var_F; domain (N, 2, h, w) or None;
-        cap (N, 3, h, w) ``U``, linear.
+        coarse_lin (N, 3, h, w) the upsampled coarser result, linear, or None at the coarsest scale.
         Returns: (N, 3, h, w), between T and F per pixel.
         """
         t = edge_stopped_box_mean(illum, features[:, ch.NORMAL], features[:, ch.DEPTH], domain,
                                   self.config.kernel_size)
+        cap = BOX_CAP * (illum if coarse_lin is None else coarse_lin)                          # U
         t = torch.minimum(t, torch.maximum(f_lin, cap))
         g = band_shrinkage(luminance(f_lin - t), var, self.config.shrink_box)
         return t + g * (f_lin - t)
