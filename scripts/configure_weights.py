@@ -8,7 +8,9 @@
 Only the fields that change what is computed around the weights, not the weights' shapes, can be
 set (:data:`SETTABLE`): the input exposure's key, the band shrinkage's lambdas (``shrink_box`` the
 one towards the box mean: session 17's candidate is kernel-real-v13 with ``--set shrink_box=32``) and the
-energy renormalisation's windows and bound. The output keeps
+energy renormalisation's windows and bound, the accumulated input's ``accumulate_alpha_min`` and the
+geometry-aware coarse term ``coarse_geometry`` (true / false: kernel-real-v15 is kernel-real-v14 with
+``--set coarse_geometry=true``). The output keeps
 the source's weights and meta record, adds ``meta["configured_from"]`` (the source and the changes)
 and ``meta["name"]``, and never overwrites its source.
 """
@@ -23,17 +25,24 @@ from fovden.model.network import MultiScaleDenoiser, NetworkConfig, load_checkpo
 
 #: NetworkConfig fields that need no retraining to change (they do not change the state dict).
 SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "shrink_box", "energy_window",
-            "energy_window_coarsest", "energy_ratio_max")
+            "energy_window_coarsest", "energy_ratio_max", "accumulate_alpha_min", "coarse_geometry")
 #: Of those, the integer ones (odd window sizes).
 INTEGER = ("energy_window", "energy_window_coarsest")
+#: Of those, the switches (``true`` / ``false``, also ``1`` / ``0``).
+BOOLEAN = ("coarse_geometry",)
+BOOLEAN_VALUES = {"true": True, "1": True, "false": False, "0": False}
 
 
-def parse_assignment(text: str) -> tuple[str, float | int]:
-    """``"name=value"`` -> (name, value: int for :data:`INTEGER`, else float); FovdenError for another
-    field or a bad value."""
+def parse_assignment(text: str) -> tuple[str, float | int | bool]:
+    """``"name=value"`` -> (name, value: int for :data:`INTEGER`, bool for :data:`BOOLEAN`, else float);
+    FovdenError for another field or a bad value."""
     name, sep, value = text.partition("=")
     if not sep or name not in SETTABLE:
         raise FovdenError(f"--set {text!r}: expected NAME=VALUE with NAME one of {', '.join(SETTABLE)}")
+    if name in BOOLEAN:
+        if value.lower() not in BOOLEAN_VALUES:
+            raise FovdenError(f"--set {text!r}: {value!r} is not true or false")
+        return name, BOOLEAN_VALUES[value.lower()]
     try:
         return name, int(value) if name in INTEGER else float(value)
     except ValueError:
@@ -41,7 +50,7 @@ def parse_assignment(text: str) -> tuple[str, float | int]:
         raise FovdenError(f"--set {text!r}: {value!r} is not {kind}") from None
 
 
-def configure(source: str, out: str, changes: dict[str, float | int], name: str | None) -> Path:
+def configure(source: str, out: str, changes: dict[str, float | int | bool], name: str | None) -> Path:
     """Write ``source``'s weights with ``changes`` applied to its config to ``out``; returns ``out``."""
     if Path(out).resolve() == Path(source).resolve():
         raise FovdenError(f"{out}: the output would overwrite its source; give another --out")

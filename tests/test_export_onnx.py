@@ -53,7 +53,7 @@ def exports(tmp_path_factory):
     torch.manual_seed(0)
     config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5,
                            energy_window_coarsest=7, band_gain=True, input_std=True, shrink_detail=2.0,
-                           shrink_coarse=4.0, shrink_box=32.0)
+                           shrink_coarse=4.0, shrink_box=32.0, coarse_geometry=True)
     small = root / "small.pt"
     model = MultiScaleDenoiser(config)
     with torch.no_grad():                 # b = sigmoid(4 logit + 3) about 0.05: the detail band gain matters
@@ -299,8 +299,16 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
         w_sq = (kern ** 2).sum(axis=1, keepdims=True)
         l2_mean = sum(kern[:, j:j + 1] * d for j, d in enumerate(dl2))
     var = noise_var(m, scale, f64, feats, F, w_sq, l2_mean) if "shrink_detail" in m["constants"] else None
+    geo = coarse_up is not None and m["constants"].get("coarse_geometry", False)   # network_config.coarse_geometry
+    if geo:
+        assert any(step.startswith("G = min(J,") for step in m["combine"]["steps"])
+        J = joint_bilateral(m, f64, feats, coarse.astype(np.float64), domain, coarse_domain)
+        F_kernel = F
     if m["constants"].get("shrink_box", 0.0) > 0:           # network_config.shrink_box, every scale
         F = shrink_box(m, f64, feats, F, var, l_in, domain, coarse_up)
+    if geo:   # the compositor and the band shrinkage read G (the box's cap read the plain coarse_up)
+        G = np.minimum(J, np.maximum(np.maximum(np.expm1(coarse_up), 0.0), m["constants"]["box_cap"] * F_kernel))
+        coarse_up = np.log1p(G)
     C = F
     if coarse_up is not None:
         b = 1.0
@@ -322,6 +330,55 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
         den = sum(hkern[:, j:j + 1] * t for j, t in enumerate(taps(v, kh)))
         H = num / np.maximum(den, m["constants"]["masked_kernel_eps"])
     return renormalised(m, np.log1p(C + alpha * (H - C)), illum, coarse, (h, w))
+
+
+def joint_bilateral(m, f64, feats, coarse, domain, coarse_domain):
+    """The manifest's joint bilateral upsampling J of the coarser result (network_config.coarse_geometry):
+    (N, 3, h, w), linear; ``domain`` / ``coarse_domain`` the surface domains (None without the mask)."""
+    cst = m["constants"]
+    nxy = f64[:, [channel(feats, "normal.X"), channel(feats, "normal.Y")]]
+    z = f64[:, [channel(feats, "depth.Z")]]
+    h, w = z.shape[-2:]
+    geo = np.concatenate((nxy, z), axis=1)
+    geo = np.pad(geo, ((0, 0), (0, 0), (0, h % 2), (0, w % 2)), mode="edge")
+    geo = 0.25 * (geo[..., 0::2, 0::2] + geo[..., 1::2, 0::2] + geo[..., 0::2, 1::2] + geo[..., 1::2, 1::2])
+    if domain is not None:
+        geo = np.concatenate((geo, coarse_domain.astype(np.float64)), axis=1)
+    c_lin = np.maximum(np.expm1(coarse), 0.0)
+
+    def unit(n):
+        return n[:, 0:1], n[:, 1:2], np.sqrt(np.maximum(1.0 - n[:, 0:1] ** 2 - n[:, 1:2] ** 2, 0.0))
+
+    def minmod(a, b):
+        return np.where(a * b > 0, np.where(np.abs(a) < np.abs(b), a, b), 0.0)
+
+    zp = np.pad(z, ((0, 0), (0, 0), (1, 1), (1, 1)), mode="edge")
+    gx = minmod(zp[..., 1:-1, 2:] - z, z - zp[..., 1:-1, :-2])
+    gy = minmod(zp[..., 2:, 1:-1] - z, z - zp[..., :-2, 1:-1])
+
+    def axis_taps(n, nc):
+        src = np.maximum((np.arange(n) + 0.5) * 0.5 - 0.5, 0.0)
+        i0 = np.floor(src)
+        return [(i0.astype(int), 1.0 - (src - i0)), (np.minimum(i0 + 1, nc - 1).astype(int), src - i0)]
+
+    nx, ny, nz = unit(nxy)
+    num, den = 0.0, 0.0
+    for iy, wy in axis_taps(h, geo.shape[-2]):
+        for ix, wx in axis_taps(w, geo.shape[-1]):
+            tg = geo[:, :, iy][:, :, :, ix]
+            tc = c_lin[:, :, iy][:, :, :, ix]
+            b = wy.reshape(1, 1, h, 1) * wx.reshape(1, 1, 1, w)
+            oy = (2.0 * iy + 0.5 - np.arange(h)).reshape(1, 1, h, 1)
+            ox = (2.0 * ix + 0.5 - np.arange(w)).reshape(1, 1, 1, w)
+            tx, ty, tz = unit(tg[:, 0:2])
+            e = np.clip(tx * nx + ty * ny + tz * nz, 0.0, 1.0) ** cst["box_normal_power"]
+            e = e * np.exp(-np.abs(tg[:, 2:3] - (z + gx * ox + gy * oy))
+                           / (cst["box_depth_sigma"] * np.maximum(np.abs(z), 1e-4)))
+            if domain is not None:
+                e = e * similarity(tg[:, 3:5], domain)
+            wj = b * (e + cst["jbu_floor"])
+            num, den = num + wj * tc, den + wj
+    return num / den
 
 
 def box(x, k):

@@ -384,6 +384,11 @@ def test_inference_paths_and_training_agree():
         a, b = ref(f).radiance, fast(f).radiance
         assert torch.allclose(a, rec.radiance, rtol=1e-4, atol=1e-5), f"frame {t}: inference differs from training"
         assert torch.allclose(b, a, rtol=1e-4, atol=1e-4), f"frame {t}: the fused path differs"
+    assert_crops_match_full(model)
+
+
+def assert_crops_match_full(model):
+    """A foveated layer's crop (with the network's halo) equals the full run inside it, on both paths."""
     frame = _frame(216, 384, seed=5, shift=0.0)
     for use_fused in (False, True):
         fov = FoveatedDenoiser(model=model, halo=model.halo, fused=use_fused)(frame, gaze=(150.3, 100.7))

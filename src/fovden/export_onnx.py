@@ -42,7 +42,8 @@ from .errors import FovdenError
 from .model import channels as ch
 from .model.features import (BLANK_ALBEDO, EXPOSURE_BIN, EXPOSURE_EPS, LUMINANCE, RELSTD_EPS, RELSTD_MAX,
                              domain_pyramid, surface_domain)
-from .model.filtering import BOX_CAP, BOX_DEPTH_SIGMA, BOX_NORMAL_POWER, DOMAIN_KERNEL_EPS, ONE_SAMPLE_INV_N, SHRINK_EPS
+from .model.filtering import (BOX_CAP, BOX_DEPTH_SIGMA, BOX_NORMAL_POWER, DOMAIN_KERNEL_EPS, JBU_FLOOR, ONE_SAMPLE_INV_N,
+                              SHRINK_EPS)
 from .model.network import BAND_GAIN_OFFSET, BAND_GAIN_SCALE, MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .warp import DEPTH_REL_TOL, NORMAL_COS_TOL
 
@@ -442,6 +443,9 @@ def _constants(c) -> dict[str, Any]:
                        luminance=list(LUMINANCE))
             if c.shrink_box:
                 out.update(box_depth_sigma=BOX_DEPTH_SIGMA, box_normal_power=BOX_NORMAL_POWER, box_cap=BOX_CAP)
+        if c.coarse_geometry:   # joint bilateral upsampling of the coarser result, docs/onnx.md step 4
+            out.update(coarse_geometry=True, box_depth_sigma=BOX_DEPTH_SIGMA, box_normal_power=BOX_NORMAL_POWER,
+                       box_cap=BOX_CAP, jbu_floor=JBU_FLOOR)
     return out
 
 
@@ -675,6 +679,7 @@ def _combine_steps(c) -> dict[str, Any]:
         "steps": [
             "L_in = max(expm1(features[illum.RGB]), 0)",
             *spatial,
+            *_geometry_steps(c),
             *_box_steps(c, variance),
             *band,
             "C = F                                               (coarsest scale N)",
@@ -689,6 +694,30 @@ def _combine_steps(c) -> dict[str, Any]:
         "kernel_taps": f"kernel.<dy>.<dx> (and hkernel.<dy>.<dx>): row-major, dy then dx, each from -r to r "
                        f"(r = {k // 2}, {kh // 2}); channel j of a kernel is tap (dy, dx) = (j // k - r, j % k - r)",
     }
+
+
+def _geometry_steps(c) -> list[str]:
+    """With ``coarse_geometry``: the coarser result's joint bilateral upsampling, read by the compositor
+    and the band shrinkage within a cap (filtering.joint_bilateral_upsample2x, MultiScaleDenoiser._geometry_cap)."""
+    if not c.coarse_geometry:
+        return []
+    dom = " * s(D_(i+1)(tap j), D_i(p))" if c.domain_mask else ""
+    return [
+        "J = joint bilateral upsampling of max(expm1(result_(i+1)), 0)   (scales 1..N-1), where:",
+        "  c_j = max(expm1(result_(i+1)), 0) at the 4 taps j of up (per axis: src = max((x + 0.5) / 2 - 0.5, 0), "
+        "taps floor(src) and min(floor(src) + 1, n - 1), weights 1 - frac(src) and frac(src); b_j their products)",
+        "  (nx_j, ny_j, z_j) = 2x2 means of features_i[normal.X, normal.Y, depth.Z] at tap j (scale i's own "
+        "features, replicate-padded to even sizes)",
+        "  gx = minmod(z(x + 1) - z(x), z(x) - z(x - 1)),  gy likewise   (minmod: the argument of smaller "
+        "magnitude, 0 where the signs differ; replicate borders)",
+        f"  s_j = clamp(n_j . n(p), 0, 1)^{BOX_NORMAL_POWER} * exp(-|z_j - (z(p) + gx * ox_j + gy * oy_j)| / "
+        f"(box_depth_sigma * max(|z(p)|, 1e-4))){dom},  (ox_j, oy_j) = (2 tx_j + 0.5 - x, 2 ty_j + 0.5 - y), "
+        "(tx_j, ty_j) tap j's coarse pixel",
+        "  J = sum_j b_j (s_j + jbu_floor) c_j / sum_j b_j (s_j + jbu_floor)",
+        "F_kernel = F as the kernel gives it (before the box step below)",
+        "G = min(J, max(max(expm1(coarse_up), 0), box_cap * F_kernel))   (per channel; scales 1..N-1: the band "
+        "shrinkage's el and the compositor's C read G in place of max(expm1(coarse_up), 0); the box's U does not)",
+    ]
 
 
 def _box_steps(c, variance: list[str]) -> list[str]:

@@ -1465,11 +1465,14 @@ constexpr int kTile = 64;   // pixels per logit tile: (36, 64) floats, 9 KB, sta
 constexpr int kBoxNormalSquarings = 6;   // filtering.BOX_NORMAL_SQUARINGS: the box's normal weight (n_j . n)^64
 
 struct CombineSetup {
-  View raw, feat, coarse, dom, again;
+  View raw, feat, coarse, dom, again, cgeo;
   bool has_coarse = false;
   bool band = false;   // NetworkConfig.band_gain: logit C - 1 is compositor.b
   bool has_domain = false;   // NetworkConfig.domain_mask: taps weighted by filtering.domain_similarity
   bool has_again = false;    // the compositor weight a times a_gain (with the domain, at scales with a coarser one)
+  bool has_geo = false;      // NetworkConfig.coarse_geometry: the compositor and the band shrinkage read
+                             // min(J, max(coarse, box_cap * f_kernel)), J the joint bilateral upsampling of the
+                             // coarser result (cgeo), f_kernel the kernel's result before the box step
   bool shrink = false;       // var_F is computed: NetworkConfig.shrink_detail / shrink_coarse at scales with a
                              // coarser one, shrink_box at every scale
   bool box = false;          // the shrinkage towards the input's edge-stopped box mean (shrink_box)
@@ -1490,9 +1493,10 @@ struct CombineSetup {
 // Per-thread row buffers. Rings keyed by row index (tag = the row a slot holds): the linear
 // illumination (3 planes, replicate-padded by r; then the domain's 2 with has_domain), the masked
 // history (hist * valid RGB and valid, padded by rh; then the domain's 2 with has_domain), the per-row results of pass 1 (f RGB, h RGB, alpha, a, and sigmoid of
-// compositor.b with the band gain; with shrink a is sigmoid alone, then var_F and a_gain;
-// kStagePlanes) and the column-upsampled rows of down(f) (3 planes).
-constexpr int kStagePlanes = 11;
+// compositor.b with the band gain; with shrink a is sigmoid alone, then var_F and a_gain; with the box
+// and has_geo the kernel's f before the box step, RGB; kStagePlanes) and the column-upsampled rows of
+// down(f) (3 planes).
+constexpr int kStagePlanes = 14;
 
 struct CombineWork {
   explicit CombineWork(const CombineSetup& S)
@@ -1502,12 +1506,12 @@ struct CombineWork {
         down(3 * static_cast<size_t>(S.wc) + 8), coarse(3 * static_cast<size_t>(S.w)),
         L(static_cast<size_t>(S.C) * kTile), ag(S.has_again ? static_cast<size_t>(S.w) : 0),
         fx(S.shrink ? (S.box && S.has_coarse ? 5 : 2) * static_cast<size_t>(kTile) : 0), gb(S.shrink ? static_cast<size_t>(S.w) : 0),
-        ga(S.shrink ? static_cast<size_t>(S.w) : 0) {}
+        ga(S.shrink ? static_cast<size_t>(S.w) : 0), cg(S.has_geo ? 3 * static_cast<size_t>(S.w) : 0) {}
   int wp, wq, ni, nh;
   std::vector<float> illum, hist;
   std::vector<int> itag, htag;
   std::vector<float> stage, up, down, coarse, L, ag;
-  std::vector<float> fx, gb, ga;   // with shrink: a tile's 1 / n and relstd (with box and a coarser scale then
+  std::vector<float> fx, gb, ga, cg;   // cg: a row's J (has_geo); with shrink: a tile's 1 / n and relstd (with box and a coarser scale then
                                   // the box's cap, box_cap * max(expm1(coarse), 0), RGB); a row's effective b and a
   float* stage_row(const CombineSetup& S, int y) {
     return stage.data() + static_cast<size_t>(y & 3) * kStagePlanes * S.w;
@@ -1697,6 +1701,11 @@ inline void stage_pixels(const CombineSetup& S, const float* L, int i, int x, co
       const V uk = V::all(S.has_coarse ? 1.f : S.box_cap);
       const V u0 = uk * V::load(u), u1 = uk * V::load(u + us), u2 = uk * V::load(u + 2 * us);
       const V t0 = vmin(b0 * ib, vmax(f0, u0)), t1 = vmin(b1 * ib, vmax(f1, u1)), t2 = vmin(b2 * ib, vmax(f2, u2));
+      if (S.has_geo) {   // the kernel's own f, which caps the geometry-aware coarse term (combine_finish)
+        f0.store(out + 11 * ws + x);
+        f1.store(out + 12 * ws + x);
+        f2.store(out + 13 * ws + x);
+      }
       const V d0 = f0 - t0, d1 = f1 - t1, d2 = f2 - t2;
       const V e = luma_v(d0, d1, d2), e2 = e * e;
       const V g = e2 / (e2 + V::all(S.lam_t) * var_f + V::all(1e-12f));
@@ -1848,6 +1857,8 @@ void shrink_gains(const CombineSetup& S, CombineWork& W, const float* st, const 
 // Pass 2 of row y: the compositor max(f - a low_pass(f) + a max(expm1(coarse), 0), 0) (f itself at
 // the coarsest scale; with the band gain b = sigmoid(4 logit + 3) minus (1 - b)(f - low_pass(f))
 // before the max), the temporal blend c + alpha (h - c) and log1p, into out (3 planes of h x w).
+// With has_geo the coarse row becomes min(J, max(coarse, box_cap * f_kernel)) per channel first
+// (linear; kept as log1p for the readers), f_kernel the kernel's result before the box step.
 void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
   const int64_t w = S.w, plane = static_cast<int64_t>(S.h) * w;
   const float* st = W.stage_row(S, y);
@@ -1858,6 +1869,19 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
   float l0 = 0.f, l1 = 0.f;
   if (S.has_coarse) {
     gather_row(S.coarse, y, 0, S.w, 0, 3, W.coarse.data(), w);
+    if (S.has_geo) {
+      gather_row(S.cgeo, y, 0, S.w, 0, 3, W.cg.data(), w);
+      const float* fk = S.box ? st + 11 * w : st;
+      const float cap = S.box_cap;
+      for (int c = 0; c < 3; ++c) {
+        float* cu = W.coarse.data() + c * w;
+        const float* jg = W.cg.data() + c * w;
+        const float* f = fk + c * w;
+        #pragma omp simd
+        for (int64_t x = 0; x < w; ++x)
+          cu[x] = log1p_pos(vmin(vmax(expm1_(jg[x]), 0.f), vmax(vmax(expm1_(cu[x]), 0.f), cap * f[x])));
+      }
+    }
     const int i0 = S.rows.off[y], i1 = i0 + S.rows.step[y];
     u0 = W.up_row(S, i0);
     u1 = W.up_row(S, i1);
@@ -1911,14 +1935,16 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
 // features: (1, C >= 10, h, w) (channels 0-2 and 6-9 are read); coarse_up: (1, 3, h, w) upsampled coarser result, or None / empty at the
 // coarsest scale; domain: (1, 2, h, w) surface domain (features.surface_domain at this scale) of a
 // network with domain_mask, or None: both kernels' taps weighted by filtering.domain_similarity
-// (apply_domain_kernel); a_gain: (1, 1, h, w) factor of the compositor weight a, or None. Any
+// (apply_domain_kernel); a_gain: (1, 1, h, w) factor of the compositor weight a, or None; coarse_geo:
+// (1, 3, h, w) log1p of the joint bilateral upsampling of the coarser result (NetworkConfig.coarse_geometry;
+// the box's cap still reads coarse_up), or None. Any
 // strides (NCHW and channels-last are read fastest); float32. Returns the (1, 3, h, w) NCHW
 // log-illumination log1p(result).
 torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::optional<torch::Tensor> coarse_up,
                              int64_t k, int64_t kh, bool band_gain, c10::optional<torch::Tensor> domain,
                              c10::optional<torch::Tensor> a_gain, double shrink_detail, double shrink_coarse,
                              double var_scale, double n_max, double shrink_box, double box_depth_sigma,
-                             double box_cap) {
+                             double box_cap, c10::optional<torch::Tensor> coarse_geo) {
   TORCH_CHECK(k >= 1 && k % 2 == 1 && k <= 31 && kh >= 1 && kh % 2 == 1 && kh <= 31,
               "kernel sizes must be odd, 1 .. 31; got ", k, " and ", kh);
   TORCH_CHECK(features.dim() == 4, "features must be (1, C >= 10, h, w), got ", features.sizes());
@@ -1939,6 +1965,13 @@ torch::Tensor kernel_combine(torch::Tensor raw, torch::Tensor features, c10::opt
   }
   S.has_again = a_gain.has_value() && a_gain->defined();
   TORCH_CHECK(!S.has_again || S.has_coarse, "kernel_combine: a_gain needs coarse_up (the compositor)");
+  S.has_geo = coarse_geo.has_value() && coarse_geo->defined();
+  TORCH_CHECK(!S.has_geo || S.has_coarse, "kernel_combine: coarse_geo needs coarse_up (the compositor)");
+  if (S.has_geo) {
+    S.cgeo = make_view(*coarse_geo, "coarse_geo", 3, h, w, false);
+    TORCH_CHECK(box_cap >= 0.0, "kernel_combine: box_cap must be >= 0");
+    S.box_cap = static_cast<float>(box_cap);
+  }
   TORCH_CHECK(shrink_detail >= 0.0 && shrink_coarse >= 0.0 && shrink_box >= 0.0 && var_scale > 0.0
               && n_max > 0.0, "kernel_combine: shrink lambdas must be >= 0, var_scale and n_max > 0");
   S.box = shrink_box > 0.0;
@@ -2065,6 +2098,154 @@ torch::Tensor expm1_tensor(torch::Tensor x) {
   return y;
 }
 
+// filtering.joint_bilateral_upsample2x (NetworkConfig.coarse_geometry), returned as log1p(J): the
+// coarser result c (log-illumination, (1, 3, hc, wc)) upsampled 2x with each bilinear tap j weighted
+// by b_j (s_j + floor), s_j = clamp(n_j . n, 0, 1)^64 exp(-|z_j - (z + gx ox_j + gy oy_j)| /
+// (sigma_z max(|z|, 1e-4))) [* domain_similarity], (n_j, z_j) the 2x2 means of the fine features'
+// normal.X/Y and depth.Z under coarse pixel j (replicated at an odd edge), (gx, gy) the minmod of the
+// fine depth's one-sided differences. One pass over the coarse pixels (their linear value, geometry
+// and domain), then one over the fine rows (at::parallel_for). features: (1, C >= 6, h, w), any
+// strides; domain: (1, 2, h, w) or None; coarse_domain: (1, 2, hc, wc) or None (then the 2x2 means of
+// domain). Returns (1, 3, h, w) NCHW.
+torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c10::optional<torch::Tensor> domain,
+                                 c10::optional<torch::Tensor> coarse_domain, double depth_sigma, double floor_w) {
+  TORCH_CHECK(features.dim() == 4 && coarse.dim() == 4, "joint_bilateral_up: 4-d tensors expected");
+  const int64_t h = features.size(2), w = features.size(3);
+  const int64_t hc = (h + 1) / 2, wc = (w + 1) / 2;
+  const View F = make_view(features, "features", 6, h, w, true);
+  const View C = make_view(coarse, "coarse", 3, hc, wc, false);
+  const bool dom = domain.has_value() && domain->defined();
+  View D, DC;
+  const bool has_dc = dom && coarse_domain.has_value() && coarse_domain->defined();
+  if (dom) D = make_view(*domain, "domain", 2, h, w, false);
+  if (has_dc) DC = make_view(*coarse_domain, "coarse_domain", 2, hc, wc, false);
+  TORCH_CHECK(depth_sigma > 0.0 && floor_w >= 0.0, "joint_bilateral_up: depth_sigma > 0, floor >= 0");
+  auto out = torch::empty({1, 3, h, w}, features.options().memory_format(at::MemoryFormat::Contiguous));
+  if (h == 0 || w == 0) return out;
+  auto at = [](const View& v, int c, int64_t y, int64_t x) { return v.p[c * v.sc + y * v.sy + x * v.sx]; };
+  // coarse planes: linear RGB, nx, ny, nz, z, [domain e, b]
+  const int np = dom ? 9 : 7;
+  std::vector<float> cp(static_cast<size_t>(np) * hc * wc);
+  const int64_t cpl = hc * wc;
+  at::parallel_for(0, hc, 16, [&](int64_t b0, int64_t e0) {
+    for (int64_t cy = b0; cy < e0; ++cy) {
+      const int64_t y0 = 2 * cy, y1 = std::min<int64_t>(2 * cy + 1, h - 1);
+      for (int64_t cx = 0; cx < wc; ++cx) {
+        const int64_t x0 = 2 * cx, x1 = std::min<int64_t>(2 * cx + 1, w - 1);
+        const int64_t o = cy * wc + cx;
+        for (int c = 0; c < 3; ++c) cp[c * cpl + o] = vmax(expm1_(at(C, c, cy, cx)), 0.f);
+        float g[3];
+        for (int q = 0; q < 3; ++q) {   // normal.X, normal.Y, depth.Z: features 3, 4, 5
+          const int c = 3 + q;
+          g[q] = 0.5f * (0.5f * at(F, c, y0, x0) + 0.5f * at(F, c, y0, x1)) + 0.5f * (0.5f * at(F, c, y1, x0) + 0.5f * at(F, c, y1, x1));
+        }
+        cp[3 * cpl + o] = g[0];
+        cp[4 * cpl + o] = g[1];
+        cp[5 * cpl + o] = std::sqrt(vmax(1.f - g[0] * g[0] - g[1] * g[1], 0.f));
+        cp[6 * cpl + o] = g[2];
+        if (dom) {
+          for (int q = 0; q < 2; ++q)
+            cp[(7 + q) * cpl + o] = has_dc ? at(DC, q, cy, cx)
+                : 0.5f * (0.5f * at(D, q, y0, x0) + 0.5f * at(D, q, y0, x1)) + 0.5f * (0.5f * at(D, q, y1, x0) + 0.5f * at(D, q, y1, x1));
+        }
+      }
+    }
+  });
+  // the bilinear taps per axis (pyramid.upsample2x: src = max((i + 0.5) / 2 - 0.5, 0))
+  auto taps = [](int64_t n, int64_t nc, std::vector<int>& t0, std::vector<int>& t1, std::vector<float>& fr) {
+    t0.resize(n); t1.resize(n); fr.resize(n);
+    for (int64_t i = 0; i < n; ++i) {
+      const float src = vmax((static_cast<float>(i) + 0.5f) * 0.5f - 0.5f, 0.f);
+      const float f0 = std::floor(src);
+      t0[i] = static_cast<int>(f0);
+      t1[i] = static_cast<int>(std::min<int64_t>(t0[i] + 1, nc - 1));
+      fr[i] = src - f0;
+    }
+  };
+  std::vector<int> ty0, ty1, tx0, tx1;
+  std::vector<float> fy, fx;
+  taps(h, hc, ty0, ty1, fy);
+  taps(w, wc, tx0, tx1, fx);
+  const float inv_sigma = static_cast<float>(1.0 / depth_sigma), fl = static_cast<float>(floor_w);
+  float* o = out.data_ptr<float>();
+  const int64_t plane = h * w;
+  at::parallel_for(0, h, 8, [&](int64_t b0, int64_t e0) {
+    // the row's fine geometry, then each of the 4 taps over the row in one vectorisable loop
+    std::vector<float> rnx(w), rny(w), rnz(w), rz(w), rgx(w), rgy(w), riz(w), rde(w), rdb(w), rox0(w), rox1(w),
+        n0(w), n1(w), n2(w), den(w);
+    std::vector<int> rq0(w), rq1(w);
+    for (int64_t x = 0; x < w; ++x) {
+      rox0[x] = 2.f * static_cast<float>(tx0[x]) + 0.5f - static_cast<float>(x);
+      rox1[x] = 2.f * static_cast<float>(tx1[x]) + 0.5f - static_cast<float>(x);
+    }
+    for (int64_t y = b0; y < e0; ++y) {
+      const int64_t ya = std::max<int64_t>(y - 1, 0), yb = std::min<int64_t>(y + 1, h - 1);
+      for (int64_t x = 0; x < w; ++x) {
+        const int64_t xa = std::max<int64_t>(x - 1, 0), xb = std::min<int64_t>(x + 1, w - 1);
+        const float nx = at(F, 3, y, x), ny = at(F, 4, y, x), z = at(F, 5, y, x);
+        rnx[x] = nx;
+        rny[x] = ny;
+        rnz[x] = std::sqrt(vmax(1.f - nx * nx - ny * ny, 0.f));
+        rz[x] = z;
+        auto minmod = [](float a, float b) { return a * b > 0.f ? (std::fabs(a) < std::fabs(b) ? a : b) : 0.f; };
+        rgx[x] = minmod(at(F, 5, y, xb) - z, z - at(F, 5, y, xa));
+        rgy[x] = minmod(at(F, 5, yb, x) - z, z - at(F, 5, ya, x));
+        riz[x] = inv_sigma / vmax(std::fabs(z), 1e-4f);
+        rde[x] = dom ? at(D, 0, y, x) : 0.f;
+        rdb[x] = dom ? at(D, 1, y, x) : 0.f;
+        n0[x] = n1[x] = n2[x] = den[x] = 0.f;
+      }
+      const int cyv[2] = {ty0[y], ty1[y]};
+      const float wyv[2] = {1.f - fy[y], fy[y]};
+      for (int a = 0; a < 2; ++a) {
+        const float oy = 2.f * static_cast<float>(cyv[a]) + 0.5f - static_cast<float>(y);
+        const int64_t row = static_cast<int64_t>(cyv[a]) * wc;
+        for (int bq = 0; bq < 2; ++bq) {
+          const int* txv = bq ? tx1.data() : tx0.data();
+          const float* oxv = bq ? rox1.data() : rox0.data();
+          const float* fxw = fx.data();
+          const float wy = wyv[a];
+          const float *c0 = cp.data(), *c1 = c0 + cpl, *c2 = c1 + cpl, *c3 = c2 + cpl, *c4 = c3 + cpl,
+                      *c5 = c4 + cpl, *c6 = c5 + cpl, *c7 = dom ? c6 + cpl : c6, *c8 = dom ? c7 + cpl : c6;
+          const int r32 = static_cast<int>(row);
+          const float *pnx = rnx.data(), *pny = rny.data(), *pnz = rnz.data(), *pz = rz.data(), *pgx = rgx.data(),
+                      *pgy = rgy.data(), *piz = riz.data(), *pde = rde.data(), *pdb = rdb.data();
+          float *q0 = n0.data(), *q1 = n1.data(), *q2 = n2.data(), *qd = den.data();
+          const int wi = static_cast<int>(w);
+          #pragma omp simd
+          for (int x = 0; x < wi; ++x) {
+            const int q = r32 + txv[x];
+            const float wx = bq ? fxw[x] : 1.f - fxw[x];
+            float wn = vmin(vmax(c5[q] * pnz[x] + (c4[q] * pny[x] + c3[q] * pnx[x]), 0.f), 1.f);
+            for (int k = 0; k < kBoxNormalSquarings; ++k) wn = wn * wn;
+            const float pred = pz[x] + pgx[x] * oxv[x] + pgy[x] * oy;
+            float sj = wn * exp_neg(-std::fabs(c6[q] - pred) * piz[x]);
+            const float e = c7[q] - pde[x], bb = c8[q] - pdb[x];
+            const float ds = 1.f - 0.5f * ((std::fabs(e) + std::fabs(bb)) + std::fabs(e + bb));
+            sj = dom ? sj * ds : sj;
+            const float wj = wy * wx * (sj + fl);
+            q0[x] += wj * c0[q];
+            q1[x] += wj * c1[q];
+            q2[x] += wj * c2[q];
+            qd[x] += wj;
+          }
+        }
+      }
+      float* o0 = o + y * w;
+      float* o1 = o0 + plane;
+      float* o2 = o1 + plane;
+      #pragma omp simd
+      for (int64_t x = 0; x < w; ++x) {
+        const float inv = 1.f / den[x];
+        o0[x] = log1p_pos(n0[x] * inv);
+        o1[x] = log1p_pos(n1[x] * inv);
+        o2[x] = log1p_pos(n2[x] * inv);
+      }
+    }
+  });
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "fovden fused CPU kernels (see fused.cpp)";
   m.def("prepare", &prepare, py::arg("color"), py::arg("albedo"), py::arg("normal"), py::arg("depth"),
@@ -2078,8 +2259,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
         py::arg("a_gain") = py::none(), py::arg("shrink_detail") = 0.0, py::arg("shrink_coarse") = 0.0,
         py::arg("var_scale") = 1.0, py::arg("n_max") = 9.0, py::arg("shrink_box") = 0.0,
-        py::arg("box_depth_sigma") = 0.05, py::arg("box_cap") = 2.0,
+        py::arg("box_depth_sigma") = 0.05, py::arg("box_cap") = 2.0, py::arg("coarse_geo") = py::none(),
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
+  m.def("joint_bilateral_up", &joint_bilateral_up, py::arg("coarse"), py::arg("features"),
+        py::arg("domain") = py::none(), py::arg("coarse_domain") = py::none(), py::arg("depth_sigma") = 0.05,
+        py::arg("floor") = 1e-4, "filtering.joint_bilateral_upsample2x as log1p(J), two passes");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");
   m.def("expm1", &expm1_tensor, "expm1(x) as the kernels compute it");

@@ -17,6 +17,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ..pyramid import downsample2x
+
 #: :func:`apply_domain_kernel`'s floor of the renormalising sum (only an underflowed sum reaches it).
 DOMAIN_KERNEL_EPS = 1e-12
 #: :func:`apply_masked_kernel`'s floor of the valid weight mass (below it the filtered history is 0).
@@ -178,6 +180,12 @@ def apply_domain_kernel(x: torch.Tensor, logits: torch.Tensor, domain: torch.Ten
     return num / den
 
 
+def _unit_normal(normal_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(nx, ny, sqrt(max(1 - nx^2 - ny^2, 0)))`` from the features' camera-space ``normal.X/Y``."""
+    nx, ny = normal_xy[:, 0:1], normal_xy[:, 1:2]
+    return nx, ny, (1.0 - nx * nx - ny * ny).clamp_min(0.0).sqrt()
+
+
 def edge_stopped_box_mean(x: torch.Tensor, normal_xy: torch.Tensor, depth: torch.Tensor,
                           domain: torch.Tensor | None, k: int) -> torch.Tensor:
     """The k x k mean of ``x`` over the taps on the centre pixel's surface (SVGF's edge-stopping weights).
@@ -199,8 +207,7 @@ def edge_stopped_box_mean(x: torch.Tensor, normal_xy: torch.Tensor, depth: torch
     None (no domain term); k: odd window size.
     Returns: (N, C, h, w).
     """
-    nx, ny = normal_xy[:, 0:1], normal_xy[:, 1:2]
-    nz = (1.0 - nx * nx - ny * ny).clamp_min(0.0).sqrt()
+    nx, ny, nz = _unit_normal(normal_xy)
     inv_z = (1.0 / BOX_DEPTH_SIGMA) / depth.abs().clamp_min(1e-4)
     c = x.shape[1]
     parts = [x, nx, ny, nz, depth] + ([domain] if domain is not None else [])
@@ -220,6 +227,111 @@ def edge_stopped_box_mean(x: torch.Tensor, normal_xy: torch.Tensor, depth: torch
         num.addcmul_(sj, tap[:, :c])
         den.add_(sj)
     return num / den.clamp_min(DOMAIN_KERNEL_EPS)
+
+
+#: :func:`joint_bilateral_upsample2x`: each tap's weight is ``b_j (s_j + JBU_FLOOR)``, so that where no
+#: coarse tap shares the pixel's surface the plain bilinear upsampling is what remains.
+JBU_FLOOR = 1e-4
+
+
+def _bilinear_taps(n_fine: int, n_coarse: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The two taps and the far tap's weight of :func:`fovden.pyramid.upsample2x` along one axis
+    (``F.interpolate``, bilinear, ``align_corners=False``): ``src = max((i + 0.5) / 2 - 0.5, 0)``,
+    taps ``floor(src)`` and ``min(floor(src) + 1, n_coarse - 1)``, weight ``src - floor(src)`` on the
+    second. Returns (n_fine,) long, long, float32."""
+    src = ((torch.arange(n_fine, device=device, dtype=torch.float32) + 0.5) * 0.5 - 0.5).clamp_min(0.0)
+    i0 = src.floor()
+    return i0.long(), (i0 + 1).clamp_max(n_coarse - 1).long(), src - i0
+
+
+def _minmod(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per element the one of ``a``, ``b`` of smaller magnitude, 0 where their signs differ (a one-sided
+    derivative that does not reach across a depth step on either side)."""
+    return torch.where(a * b > 0, torch.where(a.abs() < b.abs(), a, b), torch.zeros_like(a))
+
+
+def depth_gradient(depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 1, h, w) depth -> its per-pixel x and y derivatives (per pixel), each the minmod of the forward
+    and backward differences (replicate-padded), so a pixel beside an occlusion edge keeps the slope of
+    its own surface."""
+    p = F.pad(depth, (1, 1, 1, 1), mode="replicate")
+    c = p[..., 1:-1, 1:-1]
+    gx = _minmod(p[..., 1:-1, 2:] - c, c - p[..., 1:-1, :-2])
+    gy = _minmod(p[..., 2:, 1:-1] - c, c - p[..., :-2, 1:-1])
+    return gx, gy
+
+
+def joint_bilateral_upsample2x(coarse: torch.Tensor, normal_xy: torch.Tensor, depth: torch.Tensor,
+                               domain: torch.Tensor | None = None, coarse_domain: torch.Tensor | None = None
+                               ) -> torch.Tensor:
+    """Upsample a coarser scale's (linear) result 2x with bilinear weights times each tap's geometric
+    similarity to the fine pixel (joint bilateral upsampling, Kopf et al. 2007, with SVGF's edge-stopping
+    functions, Schied et al. 2017, Eq. 3-4)::
+
+        up(p)  = sum_j b_j (s_j + JBU_FLOOR) c_j / sum_j b_j (s_j + JBU_FLOOR)
+        s_j    = clamp(n_j . n_p, 0, 1)^BOX_NORMAL_POWER
+                 * exp(-|z_j - (z_p + grad z_p . (q_j - p))| / (BOX_DEPTH_SIGMA * max(|z_p|, 1e-4)))
+                 [* domain_similarity(D_j, D_p)]
+
+    ``b_j`` the four bilinear weights of :func:`fovden.pyramid.upsample2x`, ``q_j`` tap ``j``'s centre
+    in fine pixels, ``n_j``, ``z_j`` the coarse pixel's normal and depth (2x2 means of the fine
+    features, which is what the coarser scale's features hold where the crop starts on an even pixel),
+    ``grad z_p`` the fine depth's one-sided derivatives (:func:`depth_gradient`): a coarse tap on the
+    pixel's own plane, slanted or not, predicts its depth and gets ``s = 1``; a coarse pixel that
+    averages two surfaces (an occlusion edge inside its 2x2 block) has neither's depth nor normal.
+
+    Why: at a tread's edge in front of a lit wall (the selection set's staircase2, 384x216) the compositor
+    takes the coarser result (a = 0.88, learned), whose pixels straddle the edge, and the tread's bottom
+    row came out at up to 5x the reference, an orange fringe under every tread (836 wood pixels above 2x
+    the reference in frame 11, 329 with this). ``NetworkConfig.coarse_geometry``; the compositor reads
+    it within ``MultiScaleDenoiser._geometry_cap``'s bound.
+
+    Args:
+        coarse: (N, C, ceil(h/2), ceil(w/2)) linear values.
+        normal_xy: (N, 2, h, w), depth: (N, 1, h, w): the fine scale's features.
+        domain: (N, 2, h, w) the fine scale's surface domain, or None (no domain term);
+        coarse_domain: (N, 2, ceil(h/2), ceil(w/2)) the coarser scale's, or None: the 2x2 means of ``domain``.
+    Returns:
+        (N, C, h, w).
+    """
+    h, w = depth.shape[-2:]
+    hc, wc = coarse.shape[-2:]
+    geo_c = downsample2x(torch.cat((normal_xy, depth), 1))
+    if geo_c.shape[-2:] != (hc, wc):
+        raise ValueError(f"joint_bilateral_upsample2x: coarse {tuple(coarse.shape)} does not cover a {h}x{w} layer")
+    nx, ny, nz = _unit_normal(normal_xy)
+    gx, gy = depth_gradient(depth)
+    inv_z = (1.0 / BOX_DEPTH_SIGMA) / depth.abs().clamp_min(1e-4)
+    y0, y1, ly = _bilinear_taps(h, hc, depth.device)
+    x0, x1, lx = _bilinear_taps(w, wc, depth.device)
+    ys = torch.arange(h, device=depth.device, dtype=torch.float32)
+    xs = torch.arange(w, device=depth.device, dtype=torch.float32)
+    parts = [coarse, geo_c]
+    if domain is not None:
+        parts.append(downsample2x(domain) if coarse_domain is None else coarse_domain)
+    c_all = torch.cat(parts, 1)
+    num = torch.zeros(coarse.shape[0], coarse.shape[1], h, w, dtype=coarse.dtype, device=coarse.device)
+    den = torch.zeros_like(depth)
+    cc = coarse.shape[1]
+    for iy, wy in ((y0, 1.0 - ly), (y1, ly)):
+        oy = (2.0 * iy.float() + 0.5 - ys).view(1, 1, h, 1)
+        rows = c_all[:, :, iy]
+        for ix, wx in ((x0, 1.0 - lx), (x1, lx)):
+            tap = rows[:, :, :, ix]                                        # (N, C + 3, h, w)
+            ox = (2.0 * ix.float() + 0.5 - xs).view(1, 1, 1, w)
+            b = (wy.view(1, 1, h, 1) * wx.view(1, 1, 1, w))
+            tnx, tny, tnz = _unit_normal(tap[:, cc:cc + 2])
+            wn = (tnx * nx + tny * ny + tnz * nz).clamp(0.0, 1.0)
+            for _ in range(BOX_NORMAL_SQUARINGS):
+                wn = wn * wn
+            pred = depth + gx * ox + gy * oy
+            sj = wn * torch.exp(-(tap[:, cc + 2:cc + 3] - pred).abs() * inv_z)
+            if domain is not None:
+                sj = sj * domain_similarity(tap[:, cc + 3:cc + 5], domain)
+            wj = b * (sj + JBU_FLOOR)
+            num.addcmul_(wj, tap[:, :cc])
+            den.add_(wj)
+    return num / den
 
 
 def input_variance(lum: torch.Tensor, relstd: torch.Tensor, inv_n: torch.Tensor, window_var: torch.Tensor,

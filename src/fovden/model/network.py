@@ -54,8 +54,9 @@ from ..errors import CheckpointError
 from ..pyramid import downsample2x, low_pass, upsample2x
 from . import channels as ch
 from .features import luminance
-from .filtering import (BOX_CAP, BOX_DEPTH_SIGMA, MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel,
-                        band_shrinkage, domain_similarity, edge_stopped_box_mean, input_variance, renormalise_energy)
+from .filtering import (BOX_CAP, BOX_DEPTH_SIGMA, JBU_FLOOR, MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel,
+                        band_shrinkage, domain_similarity, edge_stopped_box_mean, input_variance,
+                        joint_bilateral_upsample2x, renormalise_energy)
 from .unet import UNet
 
 #: Format of checkpoint files; bump when the layout of the network changes incompatibly.
@@ -135,6 +136,13 @@ class NetworkConfig:
                                            # T + g (F - T), T the input's edge-stopped kernel_size^2 box mean,
                                            # g = E^2 / (E^2 + lambda_t var_F) of E = lum(F - T) (the noise
                                            # estimate of shrink_detail; same needs); 0: off (the weights before it)
+    coarse_geometry: bool = False          # kernel prediction: the compositor and the band shrinkage read the
+                                           # coarser result upsampled with each tap weighted by its geometric
+                                           # similarity to the pixel (joint bilateral,
+                                           # filtering.joint_bilateral_upsample2x), capped per channel at
+                                           # max(plain up, BOX_CAP x the kernel's own result); the UNet and the
+                                           # box's cap still read the plain up(result_{i+1}); False: plain
+                                           # bilinear everywhere (the weights before it)
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -174,6 +182,8 @@ class NetworkConfig:
         if (self.shrinks or self.shrink_box > 0.0) and (self.prediction != "kernel" or not self.input_std):
             raise CheckpointError("shrink_detail / shrink_coarse / shrink_box (the band shrinkage) need kernel "
                                   "prediction and input_std (their noise estimate is the accumulated input's spread)")
+        if self.coarse_geometry and self.prediction != "kernel":
+            raise CheckpointError("coarse_geometry (the compositor's joint bilateral coarse term) needs kernel prediction")
         if self.output_channels is None:
             self.output_channels = ch.output_channels(self.prediction, self.kernel_size, self.history_kernel_size,
                                                       self.band_gain)
@@ -355,16 +365,22 @@ class MultiScaleDenoiser(nn.Module):
         raw = raw[..., :h, :w]                                    # (N, C_out, h, w)
         if self.config.prediction == "kernel":
             domain, a_gain = self._domain_terms(domain, coarse_domain, has_coarse, (h, w))
-            module = self._fused_combine(raw, features, coarse_up) if fused else None
+            geo = has_coarse and self.config.coarse_geometry
+            cdom = None if coarse_domain is None or domain is None else coarse_domain.float()
+            module = self._fused_combine(raw, features, coarse_up, coarse) if fused else None
             if module is not None:
                 c = self.config
+                geo_log = (module.joint_bilateral_up(coarse, features, domain, cdom, BOX_DEPTH_SIGMA, JBU_FLOOR)
+                           if geo else None)                               # log1p(J), the same to float rounding
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
                                                c.band_gain, domain, a_gain, c.shrink_detail, c.shrink_coarse,
                                                0.25 ** (scale - 1), c.shrink_n_max, c.shrink_box, BOX_DEPTH_SIGMA,
-                                               BOX_CAP)
+                                               BOX_CAP, geo_log)
                 out = ScaleOutput(result, None, None, None, None)
             else:
-                out = self._combine_kernel(raw, features, coarse_up, domain, a_gain, scale)
+                j = (joint_bilateral_upsample2x(torch.expm1(coarse).clamp_min(0.0), features[:, ch.NORMAL],
+                                                features[:, ch.DEPTH], domain, cdom) if geo else None)
+                out = self._combine_kernel(raw, features, coarse_up, domain, a_gain, scale, j)
         else:
             out = self._combine_direct(raw, features, coarse_up)
         return self._renormalise(out, features, coarse, (h, w))
@@ -447,7 +463,7 @@ class MultiScaleDenoiser(nn.Module):
 
     def _combine_kernel(self, raw: torch.Tensor, features: torch.Tensor, coarse_up: torch.Tensor | None,
                         domain: torch.Tensor | None = None, a_gain: torch.Tensor | None = None,
-                        scale: int = 1) -> ScaleOutput:
+                        scale: int = 1, geo: torch.Tensor | None = None) -> ScaleOutput:
         """Kernel prediction: convex kernels and blends in the linear domain (module docstring).
 
         ``domain`` (N, 2, h, w) and ``a_gain`` (N, 1, h, w, or None at the coarsest scale), from
@@ -455,7 +471,9 @@ class MultiScaleDenoiser(nn.Module):
         centre pixel (:func:`~fovden.model.filtering.apply_domain_kernel`) and the compositor
         weight ``a`` by ``a_gain``; None: the plain kernels (one domain everywhere). ``scale``
         (1 = finest) sets the band shrinkage's noise estimate (:meth:`_noise_variance`), which
-        :meth:`_shrink_box` and :meth:`_shrink_gains` use."""
+        :meth:`_shrink_box` and :meth:`_shrink_gains` use. ``geo`` (N, 3, h, w, linear): the coarser result's
+        joint bilateral upsampling (``NetworkConfig.coarse_geometry``), which the compositor and the band
+        shrinkage then read in place of ``coarse_up`` within :meth:`_geometry_cap`'s bound; None: ``coarse_up``."""
         c = self.config
         k, kh = c.kernel_size, c.history_kernel_size
         n1, n2 = k * k, k * k + kh * kh
@@ -472,9 +490,13 @@ class MultiScaleDenoiser(nn.Module):
         if shrink:
             f_lin, w_sq, l_spread = f_lin                                   # sum_j w_j (l_j - l)^2
             f_lin = f_lin[:, :3]
+        f_kernel = f_lin                                                    # the kernel's own result
+        if shrink:
             var = self._noise_variance(lum, features, f_lin, w_sq, l_spread, scale)   # var_F, of F itself
             if c.shrink_box > 0.0:
                 f_lin = self._shrink_box(illum, features, f_lin, var, domain, coarse_lin)
+        if geo is not None and coarse_lin is not None:
+            coarse_lin = self._geometry_cap(geo, coarse_lin, f_kernel)
         if coarse_up is not None:
             a = torch.sigmoid(raw[:, n2:n2 + 1])
             lp = low_pass(f_lin)
@@ -501,6 +523,26 @@ class MultiScaleDenoiser(nn.Module):
         alpha = torch.sigmoid(raw[:, n2 + 1:n2 + 2]) * valid
         result_lin = c_lin + alpha * (h_lin - c_lin)
         return ScaleOutput(torch.log1p(result_lin), torch.log1p(f_lin), torch.log1p(c_lin), a, alpha)
+
+    @staticmethod
+    def _geometry_cap(geo: torch.Tensor, plain: torch.Tensor, f_kernel: torch.Tensor) -> torch.Tensor:
+        """The coarse term the compositor reads with ``NetworkConfig.coarse_geometry``, per channel::
+
+            coarse = min(J, max(up, BOX_CAP * F_kernel))
+
+        ``J`` the joint bilateral upsampling of the coarser result (:func:`~fovden.model.filtering.joint_bilateral_upsample2x`),
+        ``up`` its plain bilinear upsampling (``max(expm1(coarse_up), 0)``), ``F_kernel`` the scale's kernel
+        result before the box step. ``J`` may darken a pixel (the lit wall's share of a straddling coarse
+        pixel kept out of a tread's edge) as far as it likes, and lift it above ``up`` (a lit wall's edge
+        pixel whose own coarse pixel is half tread) only up to twice what the kernel finds at the pixel
+        itself, the box's cap (``BOX_CAP``) with the roles swapped. Why: uncapped, beside surfaces of
+        near-black albedo (whose demodulated illumination is 50x the scene's and noisy) ``J`` picked a bright
+        coarse tap whose own result was lifted the same way one scale down; over three scales the selection
+        set's 1920x1080 staircase2 reached 1.13x the peak bound in frame 0 (with ``J <= 2 up`` still 1.05).
+
+        Args / returns: (N, 3, h, w) linear.
+        """
+        return torch.minimum(geo, torch.maximum(plain, BOX_CAP * f_kernel))
 
     def _shrink_gains(self, f_lin: torch.Tensor, lp: torch.Tensor, coarse_lin: torch.Tensor,
                       var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
