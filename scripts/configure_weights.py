@@ -10,7 +10,8 @@ set (:data:`SETTABLE`): the input exposure's key, the band shrinkage's lambdas (
 one towards the box mean: session 17's candidate is kernel-real-v13 with ``--set shrink_box=32``) and the
 energy renormalisation's windows and bound, the accumulated input's ``accumulate_alpha_min`` and the
 geometry-aware coarse term ``coarse_geometry`` (true / false: kernel-real-v15 is kernel-real-v14 with
-``--set coarse_geometry=true``). The output keeps
+``--set coarse_geometry=true``) and the foveated composite's geometry-aware steps ``composite_geometry``
+(0-3). The output keeps
 the source's weights and meta record, adds ``meta["configured_from"]`` (the source and the changes)
 and ``meta["name"]``, and never overwrites its source.
 """
@@ -25,9 +26,10 @@ from fovden.model.network import MultiScaleDenoiser, NetworkConfig, load_checkpo
 
 #: NetworkConfig fields that need no retraining to change (they do not change the state dict).
 SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "shrink_box", "energy_window",
-            "energy_window_coarsest", "energy_ratio_max", "accumulate_alpha_min", "coarse_geometry")
-#: Of those, the integer ones (odd window sizes).
-INTEGER = ("energy_window", "energy_window_coarsest")
+            "energy_window_coarsest", "energy_ratio_max", "accumulate_alpha_min", "coarse_geometry",
+            "composite_geometry")
+#: Of those, the integer ones (odd window sizes, the composite's number of geometry-aware steps).
+INTEGER = ("energy_window", "energy_window_coarsest", "composite_geometry")
 #: Of those, the switches (``true`` / ``false``, also ``1`` / ``0``).
 BOOLEAN = ("coarse_geometry",)
 BOOLEAN_VALUES = {"true": True, "1": True, "false": False, "0": False}

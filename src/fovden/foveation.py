@@ -360,6 +360,23 @@ class FoveationLayout:
         d = self._distance(x0, y0, x1, y1, device)
         return (1.0 - smoothstep(r - b, r, d))[None, None]
 
+    def layer_weight(self, i: int, box: Box, device=None) -> torch.Tensor:
+        """Blend weight of layer i at its own pixels, float32 ``(1, 1, y1 - y0, x1 - x0)`` over
+        ``box`` (half-open, layer-i pixels): ``w_i`` (:meth:`weight`) at each layer-i pixel's centre
+        in frame pixels, ``((x + 0.5) s_i, (y + 0.5) s_i)``. What the geometry-aware composite
+        (``NetworkConfig.composite_geometry``, :func:`fovden.infer.geometry_composite`) blends layer i
+        with, at layer i's resolution; 0 outside the layer's :meth:`core_box`, as :meth:`weight` is."""
+        self._check_layer(i)
+        x0, y0, x1, y1 = box
+        if i == self.n_layers:
+            return torch.ones(1, 1, y1 - y0, x1 - x0, dtype=torch.float32, device=device)
+        s = float(layer_scale(i))
+        xs = (torch.arange(x0, x1, dtype=torch.float32, device=device) + 0.5) * s - self.gaze[0]
+        ys = (torch.arange(y0, y1, dtype=torch.float32, device=device) + 0.5) * s - self.gaze[1]
+        d = torch.sqrt(ys[:, None] ** 2 + xs[None, :] ** 2)
+        r, b = self.radii[i - 1], self._bands[i - 1]
+        return (1.0 - smoothstep(r - b, r, d))[None, None]
+
     def composite_weights(self, device=None) -> list[torch.Tensor]:
         """Effective contribution ``c_i`` of layers 1 .. N to the composite, each ``(1, 1, H, W)``.
 

@@ -48,6 +48,7 @@ from . import kernels
 from .model.channels import HISTORY_LENGTH_MAX
 from .model.features import (BLANK_ALBEDO, accumulate_input, autoexposure, domain_pyramid, surface_domain, relative_std, compress, demodulate, demodulation_factor, unmodulated_albedo, frame_depth_scale, linear_features,
                              to_radiance)
+from .model.filtering import BOX_DEPTH_SIGMA, JBU_FLOOR, joint_bilateral_upsample2x
 from .model.network import MultiScaleDenoiser, default_weights_path, load_checkpoint
 from .pyramid import build_pyramid, downsample_to_layer
 from .runtimes import make_runtime
@@ -225,6 +226,76 @@ def any_domain(domains: dict[int, torch.Tensor | None] | None, regions) -> dict[
     if domains is None:
         return None
     return domains if bool(domains[max(regions)].any()) else None
+
+
+def composite_guides(albedo: torch.Tensor, normal: torch.Tensor, depth: torch.Tensor, depth_scale: float,
+                     n_scales: int, steps: int) -> dict[int, torch.Tensor]:
+    """The geometry that :func:`geometry_composite` upsamples into: scale -> (N, 5, h_i, w_i)
+    ``[normal.X, normal.Y, depth / depth_scale, escaped, blank]`` of the whole frame at scales ``n - 1``
+    down to ``n - steps``, the 2x2-mean pyramid (:func:`fovden.pyramid.build_pyramid`) of the
+    full-resolution G-buffer and surface domain: what the network's features and domains hold at those
+    scales (:func:`fovden.model.features.linear_features`, :func:`~fovden.model.features.domain_pyramid`).
+
+    Args:
+        albedo: (N, 3, H, W) the frame's own; normal: (N, 3, H, W) camera space; depth: (N, 1, H, W);
+        depth_scale: the frame's.
+    """
+    g = torch.cat((normal[:, 0:2], depth * (1.0 / depth_scale), surface_domain(albedo, depth)), dim=1)
+    pyr = build_pyramid(g, n_scales - 1)
+    return {i: pyr[i - 1] for i in range(n_scales - steps, n_scales)}
+
+
+def jbu_log_torch(coarse_log: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+    """:func:`geometry_composite`'s upsampling step as PyTorch ops: ``log1p(J)``, ``J`` the joint
+    bilateral upsampling (:func:`fovden.model.filtering.joint_bilateral_upsample2x`, linear domain,
+    with the surface-domain term, bilinear geometry where the ray escaped) of
+    ``max(expm1(coarse_log), 0)`` guided by ``guide`` (:func:`composite_guides`'s)."""
+    lin = torch.expm1(coarse_log.float()).clamp_min(0.0)
+    return torch.log1p(joint_bilateral_upsample2x(lin, guide[:, 0:2], guide[:, 2:3], guide[:, 3:5],
+                                                  escaped_bilinear=True))
+
+
+def geometry_composite(layers: dict[int, "LayerResult"], layout: FoveationLayout, guides: dict[int, torch.Tensor],
+                       steps: int, jbu) -> tuple[torch.Tensor, int]:
+    """The first ``steps`` coarse-to-fine steps of the foveated composite at the layers' own resolutions,
+    with geometry-aware upsampling (``NetworkConfig.composite_geometry``)::
+
+        C_n = result_n                                   (the whole coarsest layer)
+        C_i = lerp(JBU(C_{i+1}), result_i, w_i)          i = n - 1 .. n - steps
+
+    ``JBU`` = ``jbu(C, guides[i])``: log1p of the joint bilateral 2x upsampling of the linear composite
+    on scale i's normal, depth and surface domain (Kopf et al. 2007, with SVGF's edge-stopping functions;
+    the weights of the network's coarse term, :func:`fovden.model.filtering.joint_bilateral_upsample2x`;
+    where the ray escaped the geometry term is 1, the domain term alone keeps sky and surfaces apart:
+    an escaped pixel has no surface to match, and the environment's own edges, a sky line over a black
+    ground, would otherwise be spread as far as the escaped region reaches), so that in the
+    periphery, where the coarse layers are all there is, a lit wall's illumination does not spread over
+    the object in front of it (plain bilinear upsampling from layer n blurs every silhouette over
+    ``s_n`` = 8 frame pixels); ``w_i`` :meth:`fovden.foveation.FoveationLayout.layer_weight`, layer i's
+    smoothstep weight at its own pixel centres, applied over its box. The remaining layers
+    (``n - steps - 1`` .. 1) are blended as before, at full resolution, on the bilinear upsampling
+    of the returned ``C``.
+
+    Args:
+        layers: scale -> :class:`LayerResult` (log-illumination; layer n whole).
+        guides: :func:`composite_guides`'s.
+        jbu: ``(coarse_log (1, 3, hc, wc), guide (1, 3, h, w)) -> (1, 3, h, w)`` log-illumination:
+            :func:`jbu_log_torch` or the fused kernels' ``joint_bilateral_up``.
+
+    Returns:
+        ``(C, b)``: (1, 3, h_b, w_b) float32 log-illumination over the whole layer b = n - steps.
+    """
+    n = layout.n_layers
+    out = layers[n].log_illum.float()
+    for i in range(n - 1, n - 1 - steps, -1):
+        out = jbu(out, guides[i])
+        lr = layers.get(i)
+        if lr is not None and layout.core_box(i) is not None:
+            x0, y0, x1, y1 = lr.box
+            wgt = layout.layer_weight(i, lr.box, device=out.device)
+            win = out[..., y0:y1, x0:x1]
+            out[..., y0:y1, x0:x1] = torch.lerp(win, lr.log_illum.float(), wgt)
+    return out, n - steps
 
 
 def drop_non_finite(planar: torch.Tensor) -> torch.Tensor:
@@ -411,7 +482,7 @@ class TorchBackend(Backend):
                              None if acc is None else keep_acc(acc, state_dtype), any_domain(domains, regions), exposure)
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        log_out = layers[1].log_illum if layout is None else self._composite(layers, layout)
+        log_out = layers[1].log_illum if layout is None else self._composite(layers, layout, f, feats)
         d = feats.demod.tensor
         n, _, h, w = d.shape
         # [radiance (3), depth / depth_scale (1), normal (3), n (1)], planar, then interleaved
@@ -429,11 +500,18 @@ class TorchBackend(Backend):
         radiance = planar[:, 0:3]   # in the input exposure's units, as the state keeps it
         return (radiance * (1.0 / feats.exposure) if feats.exposure != 1.0 else radiance), state
 
-    def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout) -> torch.Tensor:
-        """Coarse-to-fine alpha blend at full resolution, region-wise (paper Sec. 2.1)."""
+    def _composite(self, layers: dict[int, LayerResult], layout: FoveationLayout, f: dict[str, torch.Tensor],
+                   feats: FrameFeatures) -> torch.Tensor:
+        """Coarse-to-fine alpha blend at full resolution, region-wise (paper Sec. 2.1), after
+        :func:`geometry_composite`'s first steps with ``NetworkConfig.composite_geometry``."""
         n, h, w = self.model.n_scales, layout.height, layout.width
-        out = _upsample_to(layers[n].log_illum, layer_scale(n), (h, w))     # (1, 3, H, W)
-        for i in range(n - 1, 0, -1):
+        base, b = layers[n].log_illum, n
+        steps = self.model.config.composite_geometry
+        if steps:
+            guides = composite_guides(f["albedo"], f["normal"], f["depth"], feats.depth_scale, n, steps)
+            base, b = geometry_composite(layers, layout, guides, steps, jbu_log_torch)
+        out = _upsample_to(base, layer_scale(b), (h, w))     # (1, 3, H, W)
+        for i in range(b - 1, 0, -1):
             if i not in layers:
                 continue
             s = layer_scale(i)
@@ -507,8 +585,14 @@ class FusedBackend(Backend):
         if layout is None:
             base, base_scale, gaze = layers[1].log_illum, 1, (0.0, 0.0)
         else:
-            base, base_scale, gaze = layers[n].log_illum, layer_scale(n), layout.gaze
-            for i in range(n - 1, 0, -1):
+            base, b = layers[n].log_illum, n
+            steps = self.model.config.composite_geometry
+            if steps:   # the guides in one pass each (kernels.composite_guide = composite_guides)
+                guides = {i: self.kernels.composite_guide(f["albedo"], f["normal"], f["depth"], feats.depth_scale, i,
+                                                          BLANK_ALBEDO) for i in range(n - steps, n)}
+                base, b = geometry_composite(layers, layout, guides, steps, self._jbu)
+            base_scale, gaze = layer_scale(b), layout.gaze
+            for i in range(b - 1, 0, -1):
                 region = layout.core_box_frame(i)
                 if i not in layers or region is None:
                     continue
@@ -529,6 +613,11 @@ class FusedBackend(Backend):
                                       BLANK_ALBEDO if self.model.config.unmodulated_blank_albedo else 0.0,
                                       1.0 / feats.exposure)
         return radiance, state
+
+    def _jbu(self, coarse_log: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+        """:func:`jbu_log_torch` in the fused kernels (``joint_bilateral_up``, the guide's channels from 0)."""
+        return self.kernels.joint_bilateral_up(coarse_log.contiguous(), guide, guide[:, 3:5], None, BOX_DEPTH_SIGMA,
+                                               JBU_FLOOR, 0, True)
 
 
 # ---------------------------------------------------------------------------------- denoiser

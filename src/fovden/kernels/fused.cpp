@@ -2104,15 +2104,21 @@ torch::Tensor expm1_tensor(torch::Tensor x) {
 // (sigma_z max(|z|, 1e-4))) [* domain_similarity], (n_j, z_j) the 2x2 means of the fine features'
 // normal.X/Y and depth.Z under coarse pixel j (replicated at an odd edge), (gx, gy) the minmod of the
 // fine depth's one-sided differences. One pass over the coarse pixels (their linear value, geometry
-// and domain), then one over the fine rows (at::parallel_for). features: (1, C >= 6, h, w), any
+// and domain), then one over the fine rows (at::parallel_for). features: (1, C >= guide_channel + 3,
+// h, w), normal.X / Y and depth.Z from guide_channel on (3: the network's features; 0: the geometry
+// composite's guides, fovden.infer.composite_guides); escaped_bilinear: s_j = 1 where the fine depth is
+// <= 0 (the composite's rule: no surface to match), any
 // strides; domain: (1, 2, h, w) or None; coarse_domain: (1, 2, hc, wc) or None (then the 2x2 means of
 // domain). Returns (1, 3, h, w) NCHW.
 torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c10::optional<torch::Tensor> domain,
-                                 c10::optional<torch::Tensor> coarse_domain, double depth_sigma, double floor_w) {
+                                 c10::optional<torch::Tensor> coarse_domain, double depth_sigma, double floor_w,
+                                 int64_t guide_channel, bool escaped_bilinear) {
   TORCH_CHECK(features.dim() == 4 && coarse.dim() == 4, "joint_bilateral_up: 4-d tensors expected");
+  TORCH_CHECK(guide_channel >= 0, "joint_bilateral_up: guide_channel >= 0");
   const int64_t h = features.size(2), w = features.size(3);
   const int64_t hc = (h + 1) / 2, wc = (w + 1) / 2;
-  const View F = make_view(features, "features", 6, h, w, true);
+  const int g0 = static_cast<int>(guide_channel);   // normal.X, normal.Y, depth.Z at g0, g0 + 1, g0 + 2
+  const View F = make_view(features, "features", g0 + 3, h, w, true);
   const View C = make_view(coarse, "coarse", 3, hc, wc, false);
   const bool dom = domain.has_value() && domain->defined();
   View D, DC;
@@ -2135,8 +2141,8 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
         const int64_t o = cy * wc + cx;
         for (int c = 0; c < 3; ++c) cp[c * cpl + o] = vmax(expm1_(at(C, c, cy, cx)), 0.f);
         float g[3];
-        for (int q = 0; q < 3; ++q) {   // normal.X, normal.Y, depth.Z: features 3, 4, 5
-          const int c = 3 + q;
+        for (int q = 0; q < 3; ++q) {   // normal.X, normal.Y, depth.Z: features g0 .. g0 + 2
+          const int c = g0 + q;
           g[q] = 0.5f * (0.5f * at(F, c, y0, x0) + 0.5f * at(F, c, y0, x1)) + 0.5f * (0.5f * at(F, c, y1, x0) + 0.5f * at(F, c, y1, x1));
         }
         cp[3 * cpl + o] = g[0];
@@ -2182,14 +2188,14 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
       const int64_t ya = std::max<int64_t>(y - 1, 0), yb = std::min<int64_t>(y + 1, h - 1);
       for (int64_t x = 0; x < w; ++x) {
         const int64_t xa = std::max<int64_t>(x - 1, 0), xb = std::min<int64_t>(x + 1, w - 1);
-        const float nx = at(F, 3, y, x), ny = at(F, 4, y, x), z = at(F, 5, y, x);
+        const float nx = at(F, g0, y, x), ny = at(F, g0 + 1, y, x), z = at(F, g0 + 2, y, x);
         rnx[x] = nx;
         rny[x] = ny;
         rnz[x] = std::sqrt(vmax(1.f - nx * nx - ny * ny, 0.f));
         rz[x] = z;
         auto minmod = [](float a, float b) { return a * b > 0.f ? (std::fabs(a) < std::fabs(b) ? a : b) : 0.f; };
-        rgx[x] = minmod(at(F, 5, y, xb) - z, z - at(F, 5, y, xa));
-        rgy[x] = minmod(at(F, 5, yb, x) - z, z - at(F, 5, ya, x));
+        rgx[x] = minmod(at(F, g0 + 2, y, xb) - z, z - at(F, g0 + 2, y, xa));
+        rgy[x] = minmod(at(F, g0 + 2, yb, x) - z, z - at(F, g0 + 2, ya, x));
         riz[x] = inv_sigma / vmax(std::fabs(z), 1e-4f);
         rde[x] = dom ? at(D, 0, y, x) : 0.f;
         rdb[x] = dom ? at(D, 1, y, x) : 0.f;
@@ -2223,6 +2229,7 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
             const float e = c7[q] - pde[x], bb = c8[q] - pdb[x];
             const float ds = 1.f - 0.5f * ((std::fabs(e) + std::fabs(bb)) + std::fabs(e + bb));
             sj = dom ? sj * ds : sj;
+            sj = (escaped_bilinear & !(pz[x] > 0.f)) ? 1.f : sj;   // an escaped pixel: bilinear
             const float wj = wy * wx * (sj + fl);
             q0[x] += wj * c0[q];
             q1[x] += wj * c1[q];
@@ -2246,6 +2253,83 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
   return out;
 }
 
+// fovden.infer.composite_guides at one scale, in one pass over the frame: (1, 5, h_i, w_i)
+// [normal.X, normal.Y, depth / depth_scale, escaped, blank] of scale `level` (1 = the frame), the
+// 2x2-mean pyramid (pyramid.downsample2x, replicating an odd last row / column at every level) of
+// the full-resolution values, escaped = depth <= 0, blank = a hit whose albedo is below blank_thresh
+// in every channel (features.surface_domain). The nested means are separable: along each axis a
+// scale-i pixel reads 2^(i-1) frame columns (repeated where an odd level replicated one) with weight
+// 2^(1-i) each (built by composing the levels' clamped index pairs), so no level in between is written.
+torch::Tensor composite_guide(torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double depth_scale,
+                              int64_t level, double blank_thresh) {
+  TORCH_CHECK(level >= 1 && level <= 8, "composite_guide: level in 1..8, got ", level);
+  const int64_t H = depth.size(2), W = depth.size(3);
+  check_plane(albedo, "albedo", 3, H, W);
+  check_plane(normal, "normal", 3, H, W);
+  check_plane(depth, "depth", 1, H, W);
+  // per axis: the frame indices each scale-i index averages (2^(i-1) of them, equal weights)
+  auto axis = [level](int64_t n, int64_t& ni) {
+    std::vector<std::vector<int64_t>> idx(static_cast<size_t>(n));
+    for (int64_t i = 0; i < n; ++i) idx[i] = {i};
+    int64_t cur = n;
+    for (int64_t l = 1; l < level; ++l) {
+      const int64_t nxt = (cur + 1) / 2;
+      std::vector<std::vector<int64_t>> out(static_cast<size_t>(nxt));
+      for (int64_t j = 0; j < nxt; ++j) {
+        const int64_t a = 2 * j, b = std::min<int64_t>(2 * j + 1, cur - 1);
+        out[j] = idx[a];
+        out[j].insert(out[j].end(), idx[b].begin(), idx[b].end());
+      }
+      idx.swap(out);
+      cur = nxt;
+    }
+    ni = cur;
+    return idx;
+  };
+  int64_t hi = 0, wi = 0;
+  const auto ry = axis(H, hi), rx = axis(W, wi);
+  auto out = torch::empty({1, 5, hi, wi}, depth.options());
+  const float* al = albedo.data_ptr<float>();
+  const float* nr = normal.data_ptr<float>();
+  const float* dp = depth.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  const int64_t plane = H * W, oplane = hi * wi;
+  const float inv_s = static_cast<float>(1.0 / depth_scale), bt = static_cast<float>(blank_thresh);
+  const float wgt = 1.f / static_cast<float>(ry[0].size() * rx[0].size());
+  at::parallel_for(0, hi, 4, [&](int64_t b0, int64_t e0) {
+    std::vector<float> acc(5 * static_cast<size_t>(W));   // the block rows' column sums, per value
+    for (int64_t y = b0; y < e0; ++y) {
+      std::fill(acc.begin(), acc.end(), 0.f);
+      for (int64_t fy : ry[y]) {
+        const int64_t row = fy * W;
+        const float *a0 = al + row, *a1 = al + plane + row, *a2 = al + 2 * plane + row;
+        const float *n0 = nr + row, *n1 = nr + plane + row, *d = dp + row;
+        float *s0 = acc.data(), *s1 = s0 + W, *s2 = s1 + W, *s3 = s2 + W, *s4 = s3 + W;
+        #pragma omp simd
+        for (int64_t x = 0; x < W; ++x) {
+          const bool esc = d[x] <= 0.f;   // features.surface_domain
+          const bool blank = !esc & (a0[x] < bt) & (a1[x] < bt) & (a2[x] < bt);
+          s0[x] += n0[x];
+          s1[x] += n1[x];
+          s2[x] += d[x] * inv_s;
+          s3[x] += esc ? 1.f : 0.f;
+          s4[x] += blank ? 1.f : 0.f;
+        }
+      }
+      for (int c = 0; c < 5; ++c) {
+        const float* sc = acc.data() + c * W;
+        float* oc = o + c * oplane + y * wi;
+        for (int64_t x = 0; x < wi; ++x) {
+          float v = 0.f;
+          for (int64_t fx : rx[x]) v += sc[fx];
+          oc[x] = v * wgt;
+        }
+      }
+    }
+  });
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "fovden fused CPU kernels (see fused.cpp)";
   m.def("prepare", &prepare, py::arg("color"), py::arg("albedo"), py::arg("normal"), py::arg("depth"),
@@ -2263,7 +2347,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "MultiScaleDenoiser._combine_kernel's result (kernel prediction), two passes");
   m.def("joint_bilateral_up", &joint_bilateral_up, py::arg("coarse"), py::arg("features"),
         py::arg("domain") = py::none(), py::arg("coarse_domain") = py::none(), py::arg("depth_sigma") = 0.05,
-        py::arg("floor") = 1e-4, "filtering.joint_bilateral_upsample2x as log1p(J), two passes");
+        py::arg("floor") = 1e-4, py::arg("guide_channel") = 3, py::arg("escaped_bilinear") = false,
+        "filtering.joint_bilateral_upsample2x as log1p(J), two passes");
+  m.def("composite_guide", &composite_guide, py::arg("albedo"), py::arg("normal"), py::arg("depth"),
+        py::arg("depth_scale"), py::arg("level"), py::arg("blank_thresh"),
+        "infer.composite_guides at one scale, one pass over the frame");
   m.def("depth_scale", &depth_scale, "mean depth of the pixels that hit (features.frame_depth_scale)");
   m.def("log1p_pos", &log1p_pos_tensor, "log1p(max(x, 0)) as the kernels compute it");
   m.def("expm1", &expm1_tensor, "expm1(x) as the kernels compute it");

@@ -262,8 +262,8 @@ def depth_gradient(depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def joint_bilateral_upsample2x(coarse: torch.Tensor, normal_xy: torch.Tensor, depth: torch.Tensor,
-                               domain: torch.Tensor | None = None, coarse_domain: torch.Tensor | None = None
-                               ) -> torch.Tensor:
+                               domain: torch.Tensor | None = None, coarse_domain: torch.Tensor | None = None,
+                               escaped_bilinear: bool = False) -> torch.Tensor:
     """Upsample a coarser scale's (linear) result 2x with bilinear weights times each tap's geometric
     similarity to the fine pixel (joint bilateral upsampling, Kopf et al. 2007, with SVGF's edge-stopping
     functions, Schied et al. 2017, Eq. 3-4)::
@@ -291,6 +291,10 @@ def joint_bilateral_upsample2x(coarse: torch.Tensor, normal_xy: torch.Tensor, de
         normal_xy: (N, 2, h, w), depth: (N, 1, h, w): the fine scale's features.
         domain: (N, 2, h, w) the fine scale's surface domain, or None (no domain term);
         coarse_domain: (N, 2, ceil(h/2), ceil(w/2)) the coarser scale's, or None: the 2x2 means of ``domain``.
+        escaped_bilinear: where the fine pixel's ray escaped (depth <= 0: no surface, so no geometry to
+            match) take ``s_j = 1``, the plain bilinear upsampling (the geometry-aware composite,
+            ``fovden.infer.geometry_composite``: every escaped pixel, sky or a black band of the environment
+            below it, would look alike and take each other's values across the frame's sky line).
     Returns:
         (N, C, h, w).
     """
@@ -328,6 +332,8 @@ def joint_bilateral_upsample2x(coarse: torch.Tensor, normal_xy: torch.Tensor, de
             sj = wn * torch.exp(-(tap[:, cc + 2:cc + 3] - pred).abs() * inv_z)
             if domain is not None:
                 sj = sj * domain_similarity(tap[:, cc + 3:cc + 5], domain)
+            if escaped_bilinear:
+                sj = torch.where(depth > 0, sj, torch.ones_like(sj))
             wj = b * (sj + JBU_FLOOR)
             num.addcmul_(wj, tap[:, :cc])
             den.add_(wj)

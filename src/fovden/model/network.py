@@ -143,6 +143,13 @@ class NetworkConfig:
                                            # max(plain up, BOX_CAP x the kernel's own result); the UNet and the
                                            # box's cap still read the plain up(result_{i+1}); False: plain
                                            # bilinear everywhere (the weights before it)
+    composite_geometry: int = 0            # foveated output only: how many of the composite's coarse-to-fine
+                                           # steps (layer n -> n-1 -> ... -> 1) upsample the coarser composite
+                                           # with joint bilateral weights on the scale's normal and depth
+                                           # (fovden.infer.geometry_composite), each layer then blended in at its
+                                           # own resolution; the rest bilinear at full resolution, as before;
+                                           # 0 (the weights before it): every step bilinear, layer n's edges
+                                           # blurred across s_n pixels in the periphery
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -184,6 +191,9 @@ class NetworkConfig:
                                   "prediction and input_std (their noise estimate is the accumulated input's spread)")
         if self.coarse_geometry and self.prediction != "kernel":
             raise CheckpointError("coarse_geometry (the compositor's joint bilateral coarse term) needs kernel prediction")
+        if not 0 <= self.composite_geometry < self.n_scales:
+            raise CheckpointError(f"composite_geometry must be 0 (off) .. {self.n_scales - 1} (every step), "
+                                  f"got {self.composite_geometry}")
         if self.output_channels is None:
             self.output_channels = ch.output_channels(self.prediction, self.kernel_size, self.history_kernel_size,
                                                       self.band_gain)
