@@ -206,3 +206,29 @@ def test_the_fused_guides_equal_the_reference():
         for i, g in ref.items():
             got = module.composite_guide(albedo, frame["normal"], frame["depth"], 1.3, i, BLANK_ALBEDO)
             assert got.shape == g.shape and torch.allclose(got, g, rtol=1e-5, atol=1e-6), (h, w, i)
+
+
+def test_escaped_pixels_under_the_finer_layers_are_their_input():
+    """composite_escaped_input: in the periphery an escaped pixel's output is its noisy input (the
+    environment along its ray), on both paths; surfaces, the full mode and the fovea are untouched."""
+    torch.manual_seed(1)
+    model = MultiScaleDenoiser(_config(composite_geometry=1, composite_escaped_input=True)).eval()
+    off = MultiScaleDenoiser(_config(composite_geometry=1)).eval()
+    off.load_state_dict(model.state_dict())
+    frames = [_frame(216, 384, seed=10 + t, shift=1.0 if t else 0.0) for t in range(2)]
+    gaze = (300.0, 180.0)                                     # the escaped block (top-left) in the periphery
+    dens = [FoveatedDenoiser(model=m, fused=fu, half_history=False, channels_last=False)
+            for m in (model, off) for fu in (False, True)]
+    with torch.no_grad():
+        for t, f in enumerate(frames):
+            a, b, c, d = (den(f, gaze=gaze).radiance for den in dens)
+            esc = (f["depth"] <= 0).expand_as(a)
+            assert torch.allclose(a[esc], f["color"][esc], rtol=1e-5, atol=1e-6), f"frame {t}"
+            assert torch.allclose(b, a, rtol=1e-4, atol=1e-4), f"frame {t}: the fused path differs"
+            if t == 0:   # later frames' history differs, as the output does
+                assert torch.equal(a[~esc], c[~esc]) or torch.allclose(a[~esc], c[~esc], rtol=1e-6, atol=1e-7)
+            assert not torch.allclose(a[esc], c[esc], rtol=1e-3, atol=1e-3)
+    full = FoveatedDenoiser(model=model, full=True, half_history=False)
+    full_off = FoveatedDenoiser(model=off, full=True, half_history=False)
+    with torch.no_grad():
+        assert torch.equal(full(frames[0]).radiance, full_off(frames[0]).radiance)

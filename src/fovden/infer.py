@@ -511,6 +511,9 @@ class TorchBackend(Backend):
             guides = composite_guides(f["albedo"], f["normal"], f["depth"], feats.depth_scale, n, steps)
             base, b = geometry_composite(layers, layout, guides, steps, jbu_log_torch)
         out = _upsample_to(base, layer_scale(b), (h, w))     # (1, 3, H, W)
+        if self.model.config.composite_escaped_input:   # an escaped pixel under the finer layers: its input
+            inp = torch.log1p(f["color"] * (feats.exposure / (1.0 + self.model.config.demod_eps)))
+            out = torch.where(f["depth"] <= 0, inp, out)
         for i in range(b - 1, 0, -1):
             if i not in layers:
                 continue
@@ -577,7 +580,7 @@ class FusedBackend(Backend):
                              outs[n] if cfg.history_length else None, acc, any_domain(domains, regions), exposure)
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        n = self.model.n_scales
+        n, cfg = self.model.n_scales, self.model.config
         _, _, h, w = f["color"].shape
         radiance = f["color"].new_empty(1, 3, h, w)
         state = f["color"].new_empty(1, h, w, 8, dtype=state_dtype)
@@ -611,7 +614,9 @@ class FusedBackend(Backend):
                                       bands, float(gaze[0]), float(gaze[1]), f["albedo"], f["normal"], f["depth"],
                                       self.model.config.demod_eps, feats.depth_scale, feats.length,
                                       BLANK_ALBEDO if self.model.config.unmodulated_blank_albedo else 0.0,
-                                      1.0 / feats.exposure)
+                                      1.0 / feats.exposure,
+                                      f["color"] if layout is not None and cfg.composite_escaped_input else None,
+                                      feats.exposure / (1.0 + cfg.demod_eps))
         return radiance, state
 
     def _jbu(self, coarse_log: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:

@@ -1094,13 +1094,16 @@ inline void drop_non_finite(float* v, float* dq, const float* nr[4], int64_t W, 
 // (features.unmodulated_albedo, NetworkConfig.unmodulated_blank_albedo) on the frame's own albedo:
 // d = 1 + eps where a hit's albedo is below it in every channel. out_scale: the radiance planes are
 // multiplied by it (1 / the input exposure k), the state keeps the radiance in k's units.
+// escaped_color (1, 3, H, W) or None: where the ray escaped (depth <= 0) the base composite is
+// replaced by log1p(escaped_color * color_scale) before the finer layers blend in
+// (NetworkConfig.composite_escaped_input; color_scale = k / (1 + eps)).
 void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor base, int64_t base_scale,
                       std::vector<torch::Tensor> finer, std::vector<std::vector<int64_t>> boxes,
                       std::vector<int64_t> scales, std::vector<std::vector<int64_t>> regions,
                       std::vector<double> radii, std::vector<double> bands, double gaze_x, double gaze_y,
                       torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps,
                       double depth_scale, c10::optional<torch::Tensor> length, double blank_thresh,
-                      double out_scale) {
+                      double out_scale, c10::optional<torch::Tensor> escaped_color, double color_scale) {
   const int64_t H = radiance.size(2), W = radiance.size(3);
   check_plane(radiance, "radiance", 3, H, W);
   const float* len = nullptr;
@@ -1123,6 +1126,12 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
   const float bt = static_cast<float>(blank_thresh);
   TORCH_CHECK(out_scale > 0.0 && std::isfinite(out_scale), "out_scale must be finite and > 0, got ", out_scale);
   const float os = static_cast<float>(out_scale);
+  const float* ecol = nullptr;   // NetworkConfig.composite_escaped_input: the noisy colour, (1, 3, H, W)
+  if (escaped_color.has_value() && escaped_color->defined() && escaped_color->numel() > 0) {
+    check_plane(*escaped_color, "escaped_color", 3, H, W);
+    ecol = escaped_color->data_ptr<float>();
+  }
+  const float ecs = static_cast<float>(color_scale);
   // tap tables: base over the whole frame, finer layers over their regions; columns index a
   // blended row (stride 1), rows the layer itself
   Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, 1);
@@ -1152,6 +1161,15 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     for (int64_t y = begin; y < end; ++y) {
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
       for (int c = 0; c < 3; ++c) upsample_cols(bcols, tmp.data() + c * B.w, v.data() + c * W);
+      if (ecol) {   // under the finer layers an escaped pixel is its own input: log1p(k color / (1 + eps))
+        const float* dr0 = dep + y * W;
+        for (int c = 0; c < 3; ++c) {
+          const float* cc = ecol + c * plane + y * W;
+          float* vc = v.data() + c * W;
+          for (int64_t x = 0; x < W; ++x)
+            if (dr0[x] <= 0.f) vc[x] = log1p_pos(cc[x] * ecs);
+        }
+      }
       const float dyg = static_cast<float>(y) + 0.5f - gy;
       for (size_t j = 0; j < layers.size(); ++j) {
         const Layer& L = layers[j];
@@ -2338,7 +2356,12 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("per_scale"), py::arg("prev_acc") = py::none(), py::arg("acc_out") = py::none(),
         py::arg("alpha_min") = 0.0, py::arg("moments") = false, py::arg("blank_thresh") = 0.0,
         py::arg("blank_rule") = false, py::arg("domain") = false, py::arg("color_scale") = 1.0, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
-  m.def("composite_finish", &composite_finish, "coarse-to-fine composite, expm1, re-modulation, history packing");
+  m.def("composite_finish", &composite_finish, py::arg("radiance"), py::arg("state"), py::arg("base"),
+        py::arg("base_scale"), py::arg("finer"), py::arg("boxes"), py::arg("scales"), py::arg("regions"),
+        py::arg("radii"), py::arg("bands"), py::arg("gaze_x"), py::arg("gaze_y"), py::arg("albedo"),
+        py::arg("normal"), py::arg("depth"), py::arg("eps"), py::arg("depth_scale"), py::arg("length"),
+        py::arg("blank_thresh"), py::arg("out_scale"), py::arg("escaped_color") = py::none(),
+        py::arg("color_scale") = 1.0, "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
         py::arg("a_gain") = py::none(), py::arg("shrink_detail") = 0.0, py::arg("shrink_coarse") = 0.0,

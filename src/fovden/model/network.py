@@ -150,6 +150,12 @@ class NetworkConfig:
                                            # own resolution; the rest bilinear at full resolution, as before;
                                            # 0 (the weights before it): every step bilinear, layer n's edges
                                            # blurred across s_n pixels in the periphery
+    composite_escaped_input: bool = False  # foveated output only: where the ray escaped (depth <= 0: sky,
+                                           # environment) the composite under the finer layers is the pixel's
+                                           # own noisy input (the environment along the primary ray, free of
+                                           # Monte Carlo noise) instead of the coarse layers' result, which at
+                                           # 1/8 resolution spreads a bright sky over the black band below it and
+                                           # the window frame beside it; layers 1-3 still blend in over it
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
