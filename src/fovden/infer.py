@@ -279,7 +279,7 @@ def geometry_composite(layers: dict[int, "LayerResult"], layout: FoveationLayout
     Args:
         layers: scale -> :class:`LayerResult` (log-illumination; layer n whole).
         guides: :func:`composite_guides`'s.
-        jbu: ``(coarse_log (1, 3, hc, wc), guide (1, 3, h, w)) -> (1, 3, h, w)`` log-illumination:
+        jbu: ``(coarse_log (1, 3, hc, wc), guide (1, 5, h, w)) -> (1, 3, h, w)`` log-illumination:
             :func:`jbu_log_torch` or the fused kernels' ``joint_bilateral_up``.
 
     Returns:

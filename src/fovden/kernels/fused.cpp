@@ -1163,11 +1163,17 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       for (int c = 0; c < 3; ++c) upsample_cols(bcols, tmp.data() + c * B.w, v.data() + c * W);
       if (ecol) {   // under the finer layers an escaped pixel is its own input: log1p(k color / (1 + eps))
         const float* dr0 = dep + y * W;
-        for (int c = 0; c < 3; ++c) {
+        int any = 0;
+        #pragma omp simd reduction(+:any)
+        for (int64_t x = 0; x < W; ++x) any += dr0[x] <= 0.f ? 1 : 0;
+        for (int c = 0; any > 0 && c < 3; ++c) {
           const float* cc = ecol + c * plane + y * W;
           float* vc = v.data() + c * W;
-          for (int64_t x = 0; x < W; ++x)
-            if (dr0[x] <= 0.f) vc[x] = log1p_pos(cc[x] * ecs);
+          #pragma omp simd
+          for (int64_t x = 0; x < W; ++x) {
+            const float in = log1p_pos(cc[x] * ecs);   // computed for every pixel of the row: if-convertible
+            vc[x] = dr0[x] <= 0.f ? in : vc[x];
+          }
         }
       }
       const float dyg = static_cast<float>(y) + 0.5f - gy;
@@ -2146,31 +2152,53 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
   TORCH_CHECK(depth_sigma > 0.0 && floor_w >= 0.0, "joint_bilateral_up: depth_sigma > 0, floor >= 0");
   auto out = torch::empty({1, 3, h, w}, features.options().memory_format(at::MemoryFormat::Contiguous));
   if (h == 0 || w == 0) return out;
-  auto at = [](const View& v, int c, int64_t y, int64_t x) { return v.p[c * v.sc + y * v.sy + x * v.sx]; };
   // coarse planes: linear RGB, nx, ny, nz, z, [domain e, b]
   const int np = dom ? 9 : 7;
   std::vector<float> cp(static_cast<size_t>(np) * hc * wc);
   const int64_t cpl = hc * wc;
+  // a coarse pixel's 2x2 block: columns x0 = 2 cx and x1 = min(2 cx + 1, w - 1) (replicated at an odd edge)
+  std::vector<int64_t> bx0(wc), bx1(wc);
+  for (int64_t cx = 0; cx < wc; ++cx) {
+    bx0[cx] = 2 * cx;
+    bx1[cx] = std::min<int64_t>(2 * cx + 1, w - 1);
+  }
   at::parallel_for(0, hc, 16, [&](int64_t b0, int64_t e0) {
     for (int64_t cy = b0; cy < e0; ++cy) {
       const int64_t y0 = 2 * cy, y1 = std::min<int64_t>(2 * cy + 1, h - 1);
-      for (int64_t cx = 0; cx < wc; ++cx) {
-        const int64_t x0 = 2 * cx, x1 = std::min<int64_t>(2 * cx + 1, w - 1);
-        const int64_t o = cy * wc + cx;
-        for (int c = 0; c < 3; ++c) cp[c * cpl + o] = vmax(expm1_(at(C, c, cy, cx)), 0.f);
-        float g[3];
-        for (int q = 0; q < 3; ++q) {   // normal.X, normal.Y, depth.Z: features g0 .. g0 + 2
-          const int c = g0 + q;
-          g[q] = 0.5f * (0.5f * at(F, c, y0, x0) + 0.5f * at(F, c, y0, x1)) + 0.5f * (0.5f * at(F, c, y1, x0) + 0.5f * at(F, c, y1, x1));
+      const int64_t o = cy * wc;
+      for (int c = 0; c < 3; ++c) {
+        const float* cr = C.p + c * C.sc + cy * C.sy;
+        float* dst = cp.data() + c * cpl + o;
+        #pragma omp simd
+        for (int64_t cx = 0; cx < wc; ++cx) dst[cx] = vmax(expm1_(cr[cx * C.sx]), 0.f);
+      }
+      // the 2x2 means, as pyramid.downsample2x rounds them: normal.X, normal.Y, depth.Z, [domain e, b]
+      auto mean2x2 = [&](const View& v, int c, float* dst) {
+        const float* r0 = v.p + c * v.sc + y0 * v.sy;
+        const float* r1 = v.p + c * v.sc + y1 * v.sy;
+        const int64_t vx = v.sx;
+        for (int64_t cx = 0; cx < wc; ++cx) {
+          const int64_t a = bx0[cx] * vx, b = bx1[cx] * vx;
+          dst[cx] = 0.5f * (0.5f * r0[a] + 0.5f * r0[b]) + 0.5f * (0.5f * r1[a] + 0.5f * r1[b]);
         }
-        cp[3 * cpl + o] = g[0];
-        cp[4 * cpl + o] = g[1];
-        cp[5 * cpl + o] = std::sqrt(vmax(1.f - g[0] * g[0] - g[1] * g[1], 0.f));
-        cp[6 * cpl + o] = g[2];
-        if (dom) {
-          for (int q = 0; q < 2; ++q)
-            cp[(7 + q) * cpl + o] = has_dc ? at(DC, q, cy, cx)
-                : 0.5f * (0.5f * at(D, q, y0, x0) + 0.5f * at(D, q, y0, x1)) + 0.5f * (0.5f * at(D, q, y1, x0) + 0.5f * at(D, q, y1, x1));
+      };
+      float* gx = cp.data() + 3 * cpl + o;
+      float* gy = cp.data() + 4 * cpl + o;
+      float* gz = cp.data() + 5 * cpl + o;
+      mean2x2(F, g0, gx);
+      mean2x2(F, g0 + 1, gy);
+      mean2x2(F, g0 + 2, cp.data() + 6 * cpl + o);
+      #pragma omp simd
+      for (int64_t cx = 0; cx < wc; ++cx) gz[cx] = std::sqrt(vmax(1.f - gx[cx] * gx[cx] - gy[cx] * gy[cx], 0.f));
+      if (dom) {
+        for (int q = 0; q < 2; ++q) {
+          float* dst = cp.data() + (7 + q) * cpl + o;
+          if (has_dc) {
+            const float* r = DC.p + q * DC.sc + cy * DC.sy;
+            for (int64_t cx = 0; cx < wc; ++cx) dst[cx] = r[cx * DC.sx];
+          } else {
+            mean2x2(D, q, dst);
+          }
         }
       }
     }
@@ -2202,21 +2230,42 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
       rox0[x] = 2.f * static_cast<float>(tx0[x]) + 0.5f - static_cast<float>(x);
       rox1[x] = 2.f * static_cast<float>(tx1[x]) + 0.5f - static_cast<float>(x);
     }
+    std::vector<float> zl(w), zr(w), zu(w), zd(w);   // the depth row's left / right neighbours, the rows above / below
     for (int64_t y = b0; y < e0; ++y) {
       const int64_t ya = std::max<int64_t>(y - 1, 0), yb = std::min<int64_t>(y + 1, h - 1);
+      // the row's guide values, one strided load each (features: any strides), then vector loops
+      const float* fx0 = F.p + g0 * F.sc + y * F.sy;
+      const float* fx1 = fx0 + F.sc;
+      const float* fz = fx1 + F.sc;
+      const float* fzu = F.p + (g0 + 2) * F.sc + ya * F.sy;
+      const float* fzd = F.p + (g0 + 2) * F.sc + yb * F.sy;
+      const int64_t sx = F.sx;
       for (int64_t x = 0; x < w; ++x) {
-        const int64_t xa = std::max<int64_t>(x - 1, 0), xb = std::min<int64_t>(x + 1, w - 1);
-        const float nx = at(F, g0, y, x), ny = at(F, g0 + 1, y, x), z = at(F, g0 + 2, y, x);
-        rnx[x] = nx;
-        rny[x] = ny;
+        rnx[x] = fx0[x * sx];
+        rny[x] = fx1[x * sx];
+        rz[x] = fz[x * sx];
+        zu[x] = fzu[x * sx];
+        zd[x] = fzd[x * sx];
+      }
+      zl[0] = rz[0];
+      zr[w - 1] = rz[w - 1];
+      for (int64_t x = 1; x < w; ++x) zl[x] = rz[x - 1];
+      for (int64_t x = 0; x + 1 < w; ++x) zr[x] = rz[x + 1];
+      if (dom) {
+        for (int64_t x = 0; x < w; ++x) {
+          rde[x] = D.p[y * D.sy + x * D.sx];
+          rdb[x] = D.p[D.sc + y * D.sy + x * D.sx];
+        }
+      }
+      #pragma omp simd
+      for (int64_t x = 0; x < w; ++x) {
+        const float nx = rnx[x], ny = rny[x], z = rz[x];
         rnz[x] = std::sqrt(vmax(1.f - nx * nx - ny * ny, 0.f));
-        rz[x] = z;
-        auto minmod = [](float a, float b) { return a * b > 0.f ? (std::fabs(a) < std::fabs(b) ? a : b) : 0.f; };
-        rgx[x] = minmod(at(F, g0 + 2, y, xb) - z, z - at(F, g0 + 2, y, xa));
-        rgy[x] = minmod(at(F, g0 + 2, yb, x) - z, z - at(F, g0 + 2, ya, x));
+        const float a = zr[x] - z, b = z - zl[x], c = zd[x] - z, d = z - zu[x];
+        // minmod: the one-sided difference of smaller magnitude, 0 where their signs differ
+        rgx[x] = a * b > 0.f ? (std::fabs(a) < std::fabs(b) ? a : b) : 0.f;
+        rgy[x] = c * d > 0.f ? (std::fabs(c) < std::fabs(d) ? c : d) : 0.f;
         riz[x] = inv_sigma / vmax(std::fabs(z), 1e-4f);
-        rde[x] = dom ? at(D, 0, y, x) : 0.f;
-        rdb[x] = dom ? at(D, 1, y, x) : 0.f;
         n0[x] = n1[x] = n2[x] = den[x] = 0.f;
       }
       const int cyv[2] = {ty0[y], ty1[y]};
