@@ -11,7 +11,8 @@ one towards the box mean: session 17's candidate is kernel-real-v13 with ``--set
 energy renormalisation's windows and bound, the accumulated input's ``accumulate_alpha_min`` and the
 geometry-aware coarse term ``coarse_geometry`` (true / false: kernel-real-v15 is kernel-real-v14 with
 ``--set coarse_geometry=true``) and the foveated composite's geometry-aware steps ``composite_geometry``
-(0-3) and its escaped-pixel rule ``composite_escaped_input`` (true / false). The output keeps
+(0-3) and its escaped-pixel rule ``composite_escaped_input`` (true / false), and ``escaped_input``, that rule in
+the full output too (true / false). The output keeps
 the source's weights and meta record, adds ``meta["configured_from"]`` (the source and the changes)
 and ``meta["name"]``, and never overwrites its source.
 """
@@ -27,11 +28,11 @@ from fovden.model.network import MultiScaleDenoiser, NetworkConfig, load_checkpo
 #: NetworkConfig fields that need no retraining to change (they do not change the state dict).
 SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "shrink_box", "energy_window",
             "energy_window_coarsest", "energy_ratio_max", "accumulate_alpha_min", "coarse_geometry",
-            "composite_geometry", "composite_escaped_input")
+            "composite_geometry", "composite_escaped_input", "escaped_input")
 #: Of those, the integer ones (odd window sizes, the composite's number of geometry-aware steps).
 INTEGER = ("energy_window", "energy_window_coarsest", "composite_geometry")
 #: Of those, the switches (``true`` / ``false``, also ``1`` / ``0``).
-BOOLEAN = ("coarse_geometry", "composite_escaped_input")
+BOOLEAN = ("coarse_geometry", "composite_escaped_input", "escaped_input")
 BOOLEAN_VALUES = {"true": True, "1": True, "false": False, "0": False}
 
 

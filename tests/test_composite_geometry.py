@@ -232,3 +232,26 @@ def test_escaped_pixels_under_the_finer_layers_are_their_input():
     full_off = FoveatedDenoiser(model=off, full=True, half_history=False)
     with torch.no_grad():
         assert torch.equal(full(frames[0]).radiance, full_off(frames[0]).radiance)
+
+
+def test_escaped_input_everywhere_on_both_paths():
+    """escaped_input: every escaped pixel of the full and the foveated output (fovea included) is its
+    input, on both paths; the other pixels of the full output are untouched."""
+    torch.manual_seed(2)
+    model = MultiScaleDenoiser(_config(composite_geometry=1, escaped_input=True)).eval()
+    off = MultiScaleDenoiser(_config(composite_geometry=1)).eval()
+    off.load_state_dict(model.state_dict())
+    f = _frame(216, 384, seed=20, shift=0.0)
+    esc = (f["depth"] <= 0).expand(1, 3, 216, 384)
+    with torch.no_grad():
+        for full in (True, False):
+            gaze = (30.0, 20.0)                                   # the escaped block inside the fovea
+            kw = dict(full=True) if full else {}
+            a, b = (FoveatedDenoiser(model=model, fused=fu, half_history=False, channels_last=False, **kw)(f, gaze=gaze)
+                    .radiance for fu in (False, True))
+            c = FoveatedDenoiser(model=off, fused=False, half_history=False, channels_last=False, **kw)(f, gaze=gaze).radiance
+            assert torch.allclose(a[esc], f["color"][esc], rtol=1e-5, atol=1e-6), f"full={full}"
+            assert torch.allclose(b, a, rtol=1e-4, atol=1e-4), f"full={full}: the fused path differs"
+            assert not torch.allclose(a[esc], c[esc], rtol=1e-3, atol=1e-3)
+            if full:
+                assert torch.equal(a[~esc], c[~esc])

@@ -255,6 +255,13 @@ def jbu_log_torch(coarse_log: torch.Tensor, guide: torch.Tensor) -> torch.Tensor
                                                   escaped_bilinear=True))
 
 
+def escaped_log_input(f: dict[str, torch.Tensor], feats: "FrameFeatures", cfg) -> torch.Tensor:
+    """(N, 3, H, W) ``log1p(k color / (1 + eps))``: the log-illumination whose re-modulation by an escaped
+    pixel's ``d = 1 + eps`` is its own input ``color`` (``NetworkConfig.escaped_input``,
+    ``composite_escaped_input``; ``k`` the input exposure)."""
+    return torch.log1p(f["color"] * (feats.exposure / (1.0 + cfg.demod_eps)))
+
+
 def geometry_composite(layers: dict[int, "LayerResult"], layout: FoveationLayout, guides: dict[int, torch.Tensor],
                        steps: int, jbu) -> tuple[torch.Tensor, int]:
     """The first ``steps`` coarse-to-fine steps of the foveated composite at the layers' own resolutions,
@@ -483,6 +490,8 @@ class TorchBackend(Backend):
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         log_out = layers[1].log_illum if layout is None else self._composite(layers, layout, f, feats)
+        if self.model.config.escaped_input:   # an escaped pixel's output is its input, full or foveated
+            log_out = torch.where(f["depth"] <= 0, escaped_log_input(f, feats, self.model.config), log_out)
         d = feats.demod.tensor
         n, _, h, w = d.shape
         # [radiance (3), depth / depth_scale (1), normal (3), n (1)], planar, then interleaved
@@ -512,8 +521,7 @@ class TorchBackend(Backend):
             base, b = geometry_composite(layers, layout, guides, steps, jbu_log_torch)
         out = _upsample_to(base, layer_scale(b), (h, w))     # (1, 3, H, W)
         if self.model.config.composite_escaped_input:   # an escaped pixel under the finer layers: its input
-            inp = torch.log1p(f["color"] * (feats.exposure / (1.0 + self.model.config.demod_eps)))
-            out = torch.where(f["depth"] <= 0, inp, out)
+            out = torch.where(f["depth"] <= 0, escaped_log_input(f, feats, self.model.config), out)
         for i in range(b - 1, 0, -1):
             if i not in layers:
                 continue
@@ -615,8 +623,9 @@ class FusedBackend(Backend):
                                       self.model.config.demod_eps, feats.depth_scale, feats.length,
                                       BLANK_ALBEDO if self.model.config.unmodulated_blank_albedo else 0.0,
                                       1.0 / feats.exposure,
-                                      f["color"] if layout is not None and cfg.composite_escaped_input else None,
-                                      feats.exposure / (1.0 + cfg.demod_eps))
+                                      f["color"] if cfg.escaped_input or (layout is not None
+                                                                          and cfg.composite_escaped_input) else None,
+                                      feats.exposure / (1.0 + cfg.demod_eps), cfg.escaped_input)
         return radiance, state
 
     def _jbu(self, coarse_log: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:

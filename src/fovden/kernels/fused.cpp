@@ -1096,14 +1096,16 @@ inline void drop_non_finite(float* v, float* dq, const float* nr[4], int64_t W, 
 // multiplied by it (1 / the input exposure k), the state keeps the radiance in k's units.
 // escaped_color (1, 3, H, W) or None: where the ray escaped (depth <= 0) the base composite is
 // replaced by log1p(escaped_color * color_scale) before the finer layers blend in
-// (NetworkConfig.composite_escaped_input; color_scale = k / (1 + eps)).
+// (NetworkConfig.composite_escaped_input; color_scale = k / (1 + eps)), or with escaped_last after
+// them, so that the output there is the input (NetworkConfig.escaped_input).
 void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor base, int64_t base_scale,
                       std::vector<torch::Tensor> finer, std::vector<std::vector<int64_t>> boxes,
                       std::vector<int64_t> scales, std::vector<std::vector<int64_t>> regions,
                       std::vector<double> radii, std::vector<double> bands, double gaze_x, double gaze_y,
                       torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps,
                       double depth_scale, c10::optional<torch::Tensor> length, double blank_thresh,
-                      double out_scale, c10::optional<torch::Tensor> escaped_color, double color_scale) {
+                      double out_scale, c10::optional<torch::Tensor> escaped_color, double color_scale,
+                      bool escaped_last) {
   const int64_t H = radiance.size(2), W = radiance.size(3);
   check_plane(radiance, "radiance", 3, H, W);
   const float* len = nullptr;
@@ -1161,7 +1163,8 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     for (int64_t y = begin; y < end; ++y) {
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
       for (int c = 0; c < 3; ++c) upsample_cols(bcols, tmp.data() + c * B.w, v.data() + c * W);
-      if (ecol) {   // under the finer layers an escaped pixel is its own input: log1p(k color / (1 + eps))
+      // an escaped pixel is its own input, log1p(k color / (1 + eps)): under the finer layers, or last
+      auto escaped_input = [&]() {
         const float* dr0 = dep + y * W;
         int any = 0;
         #pragma omp simd reduction(+:any)
@@ -1175,7 +1178,8 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
             vc[x] = dr0[x] <= 0.f ? in : vc[x];
           }
         }
-      }
+      };
+      if (ecol && !escaped_last) escaped_input();
       const float dyg = static_cast<float>(y) + 0.5f - gy;
       for (size_t j = 0; j < layers.size(); ++j) {
         const Layer& L = layers[j];
@@ -1191,6 +1195,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
           for (int k = 0; k < n; ++k) vc[k] = aten_lerp(vc[k], u[k], wgt[k]);
         }
       }
+      if (ecol && escaped_last) escaped_input();
       const int64_t row = y * W;
       const float* dr = dep + row;
       if (bt > 0.f) {   // the rule's mask: a hit below bt in every channel
@@ -2410,7 +2415,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("radii"), py::arg("bands"), py::arg("gaze_x"), py::arg("gaze_y"), py::arg("albedo"),
         py::arg("normal"), py::arg("depth"), py::arg("eps"), py::arg("depth_scale"), py::arg("length"),
         py::arg("blank_thresh"), py::arg("out_scale"), py::arg("escaped_color") = py::none(),
-        py::arg("color_scale") = 1.0, "coarse-to-fine composite, expm1, re-modulation, history packing");
+        py::arg("color_scale") = 1.0, py::arg("escaped_last") = false,
+        "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),
         py::arg("a_gain") = py::none(), py::arg("shrink_detail") = 0.0, py::arg("shrink_coarse") = 0.0,

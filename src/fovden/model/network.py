@@ -156,6 +156,10 @@ class NetworkConfig:
                                            # Monte Carlo noise) instead of the coarse layers' result, which at
                                            # 1/8 resolution spreads a bright sky over the black band below it and
                                            # the window frame beside it; layers 1-3 still blend in over it
+    escaped_input: bool = False            # full and foveated output: every pixel whose ray escaped is its own
+                                           # noisy input, after every layer (composite_escaped_input's rule
+                                           # everywhere: the kernels' average over the sky's neighbours only
+                                           # blurs it, and at the sky line spreads it over a black ground)
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
