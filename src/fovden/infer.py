@@ -296,8 +296,8 @@ def geometry_composite(layers: dict[int, "LayerResult"], layout: FoveationLayout
     out = layers[n].log_illum.float()
     for i in range(n - 1, n - 1 - steps, -1):
         out = jbu(out, guides[i])
-        lr = layers.get(i)
-        if lr is not None and layout.core_box(i) is not None:
+        lr = layers.get(i)   # present only where layer i's region meets the frame
+        if lr is not None:
             x0, y0, x1, y1 = lr.box
             wgt = layout.layer_weight(i, lr.box, device=out.device)
             win = out[..., y0:y1, x0:x1]
