@@ -2138,10 +2138,14 @@ torch::Tensor expm1_tensor(torch::Tensor x) {
 // composite's guides, fovden.infer.composite_guides); escaped_bilinear: s_j = 1 where the fine depth is
 // <= 0 (the composite's rule: no surface to match), any
 // strides; domain: (1, 2, h, w) or None; coarse_domain: (1, 2, hc, wc) or None (then the 2x2 means of
-// domain). Returns (1, 3, h, w) NCHW.
+// domain). Returns (1, 3, h, w) NCHW. With gain_out ((1, 1, h, w) contiguous float32) and support_power
+// p > 0 it also writes filtering.support_gain (NetworkConfig.coarse_support) of the support
+// sum_j b_j s_j: 1 - surf (1 - clamp(support, 0, 1)^p), surf = clamp(1 - e - b, 0, 1) of the fine
+// domain (1 without one); p = 0.25, 0.5 and 1 as square roots (std::pow elsewhere).
 torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c10::optional<torch::Tensor> domain,
                                  c10::optional<torch::Tensor> coarse_domain, double depth_sigma, double floor_w,
-                                 int64_t guide_channel, bool escaped_bilinear) {
+                                 int64_t guide_channel, bool escaped_bilinear, double support_power,
+                                 c10::optional<torch::Tensor> gain_out) {
   TORCH_CHECK(features.dim() == 4 && coarse.dim() == 4, "joint_bilateral_up: 4-d tensors expected");
   TORCH_CHECK(guide_channel >= 0, "joint_bilateral_up: guide_channel >= 0");
   const int64_t h = features.size(2), w = features.size(3);
@@ -2156,6 +2160,15 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
   if (has_dc) DC = make_view(*coarse_domain, "coarse_domain", 2, hc, wc, false);
   TORCH_CHECK(depth_sigma > 0.0 && floor_w >= 0.0, "joint_bilateral_up: depth_sigma > 0, floor >= 0");
   auto out = torch::empty({1, 3, h, w}, features.options().memory_format(at::MemoryFormat::Contiguous));
+  // filtering.support_gain of the taps' support sum_j b_j s_j (NetworkConfig.coarse_support), written to gain_out
+  const bool want_gain = gain_out.has_value() && gain_out->defined();
+  float* gp = nullptr;
+  if (want_gain) {
+    check_plane(*gain_out, "gain_out", 1, h, w);
+    TORCH_CHECK(support_power > 0.0, "joint_bilateral_up: support_power > 0 with gain_out");
+    gp = gain_out->data_ptr<float>();
+  }
+  const float sp_pow = static_cast<float>(support_power);
   if (h == 0 || w == 0) return out;
   // coarse planes: linear RGB, nx, ny, nz, z, [domain e, b]
   const int np = dom ? 9 : 7;
@@ -2229,7 +2242,7 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
   at::parallel_for(0, h, 8, [&](int64_t b0, int64_t e0) {
     // the row's fine geometry, then each of the 4 taps over the row in one vectorisable loop
     std::vector<float> rnx(w), rny(w), rnz(w), rz(w), rgx(w), rgy(w), riz(w), rde(w), rdb(w), rox0(w), rox1(w),
-        n0(w), n1(w), n2(w), den(w);
+        n0(w), n1(w), n2(w), den(w), sup(w);
     std::vector<int> rq0(w), rq1(w);
     for (int64_t x = 0; x < w; ++x) {
       rox0[x] = 2.f * static_cast<float>(tx0[x]) + 0.5f - static_cast<float>(x);
@@ -2271,7 +2284,7 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
         rgx[x] = a * b > 0.f ? (std::fabs(a) < std::fabs(b) ? a : b) : 0.f;
         rgy[x] = c * d > 0.f ? (std::fabs(c) < std::fabs(d) ? c : d) : 0.f;
         riz[x] = inv_sigma / vmax(std::fabs(z), 1e-4f);
-        n0[x] = n1[x] = n2[x] = den[x] = 0.f;
+        n0[x] = n1[x] = n2[x] = den[x] = sup[x] = 0.f;
       }
       const int cyv[2] = {ty0[y], ty1[y]};
       const float wyv[2] = {1.f - fy[y], fy[y]};
@@ -2288,7 +2301,7 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
           const int r32 = static_cast<int>(row);
           const float *pnx = rnx.data(), *pny = rny.data(), *pnz = rnz.data(), *pz = rz.data(), *pgx = rgx.data(),
                       *pgy = rgy.data(), *piz = riz.data(), *pde = rde.data(), *pdb = rdb.data();
-          float *q0 = n0.data(), *q1 = n1.data(), *q2 = n2.data(), *qd = den.data();
+          float *q0 = n0.data(), *q1 = n1.data(), *q2 = n2.data(), *qd = den.data(), *qs = sup.data();
           const int wi = static_cast<int>(w);
           #pragma omp simd
           for (int x = 0; x < wi; ++x) {
@@ -2302,11 +2315,13 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
             const float ds = 1.f - 0.5f * ((std::fabs(e) + std::fabs(bb)) + std::fabs(e + bb));
             sj = dom ? sj * ds : sj;
             sj = (escaped_bilinear & !(pz[x] > 0.f)) ? 1.f : sj;   // an escaped pixel: bilinear
-            const float wj = wy * wx * (sj + fl);
+            const float b = wy * wx;
+            const float wj = b * (sj + fl);
             q0[x] += wj * c0[q];
             q1[x] += wj * c1[q];
             q2[x] += wj * c2[q];
             qd[x] += wj;
+            qs[x] += b * sj;
           }
         }
       }
@@ -2319,6 +2334,16 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
         o0[x] = log1p_pos(n0[x] * inv);
         o1[x] = log1p_pos(n1[x] * inv);
         o2[x] = log1p_pos(n2[x] * inv);
+      }
+      if (gp) {   // g = 1 - surf (1 - clamp(support, 0, 1)^p), surf = clamp(1 - e - b, 0, 1) (1 without a domain)
+        float* go = gp + y * w;
+        for (int64_t x = 0; x < w; ++x) {
+          const float c = vmin(vmax(sup[x], 0.f), 1.f);
+          const float g = sp_pow == 0.25f ? std::sqrt(std::sqrt(c)) : sp_pow == 0.5f ? std::sqrt(c)
+                          : sp_pow == 1.f ? c : std::pow(c, sp_pow);
+          const float surf = dom ? vmin(vmax(1.f - rde[x] - rdb[x], 0.f), 1.f) : 1.f;
+          go[x] = 1.f - surf * (1.f - g);
+        }
       }
     }
   });
@@ -2426,7 +2451,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("joint_bilateral_up", &joint_bilateral_up, py::arg("coarse"), py::arg("features"),
         py::arg("domain") = py::none(), py::arg("coarse_domain") = py::none(), py::arg("depth_sigma") = 0.05,
         py::arg("floor") = 1e-4, py::arg("guide_channel") = 3, py::arg("escaped_bilinear") = false,
-        "filtering.joint_bilateral_upsample2x as log1p(J), two passes");
+        py::arg("support_power") = 0.0, py::arg("gain_out") = py::none(),
+        "filtering.joint_bilateral_upsample2x as log1p(J), two passes (and filtering.support_gain into gain_out)");
   m.def("composite_guide", &composite_guide, py::arg("albedo"), py::arg("normal"), py::arg("depth"),
         py::arg("depth_scale"), py::arg("level"), py::arg("blank_thresh"),
         "infer.composite_guides at one scale, one pass over the frame");

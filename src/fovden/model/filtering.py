@@ -263,7 +263,8 @@ def depth_gradient(depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def joint_bilateral_upsample2x(coarse: torch.Tensor, normal_xy: torch.Tensor, depth: torch.Tensor,
                                domain: torch.Tensor | None = None, coarse_domain: torch.Tensor | None = None,
-                               escaped_bilinear: bool = False) -> torch.Tensor:
+                               escaped_bilinear: bool = False, support: bool = False
+                               ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Upsample a coarser scale's (linear) result 2x with bilinear weights times each tap's geometric
     similarity to the fine pixel (joint bilateral upsampling, Kopf et al. 2007, with SVGF's edge-stopping
     functions, Schied et al. 2017, Eq. 3-4)::
@@ -295,8 +296,10 @@ def joint_bilateral_upsample2x(coarse: torch.Tensor, normal_xy: torch.Tensor, de
             match) take ``s_j = 1``, the plain bilinear upsampling (the geometry-aware composite,
             ``fovden.infer.geometry_composite``: every escaped pixel, sky or a black band of the environment
             below it, would look alike and take each other's values across the frame's sky line).
+        support: also return the (N, 1, h, w) support ``sum_j b_j s_j`` in [0, 1] (:func:`support_gain`):
+            the share of the bilinear weight on coarse pixels of the fine pixel's own surface.
     Returns:
-        (N, C, h, w).
+        (N, C, h, w), or ``(up, support)`` with ``support``.
     """
     h, w = depth.shape[-2:]
     hc, wc = coarse.shape[-2:]
@@ -316,6 +319,7 @@ def joint_bilateral_upsample2x(coarse: torch.Tensor, normal_xy: torch.Tensor, de
     c_all = torch.cat(parts, 1)
     num = torch.zeros(coarse.shape[0], coarse.shape[1], h, w, dtype=coarse.dtype, device=coarse.device)
     den = torch.zeros_like(depth)
+    sup = torch.zeros_like(depth) if support else None
     cc = coarse.shape[1]
     for iy, wy in ((y0, 1.0 - ly), (y1, ly)):
         oy = (2.0 * iy.float() + 0.5 - ys).view(1, 1, h, 1)
@@ -337,7 +341,33 @@ def joint_bilateral_upsample2x(coarse: torch.Tensor, normal_xy: torch.Tensor, de
             wj = b * (sj + JBU_FLOOR)
             num.addcmul_(wj, tap[:, :cc])
             den.add_(wj)
-    return num / den
+            if sup is not None:
+                sup.addcmul_(b, sj)
+    return (num / den, sup) if support else num / den
+
+
+def support_gain(support: torch.Tensor, domain: torch.Tensor | None, power: float) -> torch.Tensor:
+    """The compositor's gain on its coarse term from the joint bilateral support (``NetworkConfig.coarse_support``)::
+
+        g = 1 - surf * (1 - clamp(support, 0, 1)^power),   surf = clamp(1 - escaped - blank, 0, 1)
+
+    ``support`` = ``sum_j b_j s_j`` of :func:`joint_bilateral_upsample2x`: 1 inside a surface, near 0 where
+    every coarse pixel under the bilinear taps straddles an edge or lies on another surface, so that no
+    upsampling of the coarser scale holds this pixel's illumination. There the compositor's ``a`` (trained to
+    take the coarser result's low frequencies; 0.9 at a tread's edge row) is lowered and the pixel keeps more
+    of its own kernel's result. Only on ordinary surfaces (``surf``, 1 or 0 at scale 1): on a sky pixel or a
+    blank-albedo slat of a blind, whose values are radiance, the domain term already keeps the classes apart,
+    and a kernel's own result over a one- or two-pixel structure is mostly noise (the selection set's dining
+    room at x8: full-output relMSE 5.54 -> 7.75 without this restriction).
+
+    Args: support (N, 1, h, w); domain (N, 2, h, w) ``[escaped, blank]`` or None (every pixel a surface);
+    power > 0. Returns (N, 1, h, w) in [0, 1].
+    """
+    g = support.clamp(0.0, 1.0) ** power
+    if domain is None:
+        return g
+    surf = (1.0 - domain[:, 0:1] - domain[:, 1:2]).clamp(0.0, 1.0)
+    return 1.0 - surf * (1.0 - g)
 
 
 def input_variance(lum: torch.Tensor, relstd: torch.Tensor, inv_n: torch.Tensor, window_var: torch.Tensor,

@@ -56,7 +56,7 @@ from . import channels as ch
 from .features import luminance
 from .filtering import (BOX_CAP, BOX_DEPTH_SIGMA, JBU_FLOOR, MASKED_KERNEL_EPS, apply_domain_kernel, apply_kernel, apply_masked_kernel,
                         band_shrinkage, domain_similarity, edge_stopped_box_mean, input_variance,
-                        joint_bilateral_upsample2x, renormalise_energy)
+                        joint_bilateral_upsample2x, renormalise_energy, support_gain)
 from .unet import UNet
 
 #: Format of checkpoint files; bump when the layout of the network changes incompatibly.
@@ -160,6 +160,12 @@ class NetworkConfig:
                                            # noisy input, after every layer (composite_escaped_input's rule
                                            # everywhere: the kernels' average over the sky's neighbours only
                                            # blurs it, and at the sky line spreads it over a black ground)
+    coarse_support: float = 0.0            # > 0 (an exponent p), with coarse_geometry: the compositor's weight a on
+                                           # the coarser result times 1 - surf (1 - support^p) (filtering.support_gain):
+                                           # support = the share of the joint bilateral taps' bilinear weight on the
+                                           # pixel's own surface, so a pixel none of whose coarse pixels lies on its
+                                           # surface (a tread's edge row in front of a lit wall) keeps more of its own
+                                           # kernel's result; 0: a as the network gives it (the weights before it)
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -201,6 +207,11 @@ class NetworkConfig:
                                   "prediction and input_std (their noise estimate is the accumulated input's spread)")
         if self.coarse_geometry and self.prediction != "kernel":
             raise CheckpointError("coarse_geometry (the compositor's joint bilateral coarse term) needs kernel prediction")
+        if not (self.coarse_support >= 0.0 and math.isfinite(self.coarse_support)):
+            raise CheckpointError(f"coarse_support must be 0 (off) or a finite exponent > 0, got {self.coarse_support}")
+        if self.coarse_support and not self.coarse_geometry:
+            raise CheckpointError("coarse_support (the compositor's support gain) needs coarse_geometry (its support is "
+                                  "the joint bilateral upsampling's)")
         if not 0 <= self.composite_geometry < self.n_scales:
             raise CheckpointError(f"composite_geometry must be 0 (off) .. {self.n_scales - 1} (every step), "
                                   f"got {self.composite_geometry}")
@@ -388,10 +399,15 @@ class MultiScaleDenoiser(nn.Module):
             geo = has_coarse and self.config.coarse_geometry
             cdom = None if coarse_domain is None or domain is None else coarse_domain.float()
             module = self._fused_combine(raw, features, coarse_up, coarse) if fused else None
+            p = self.config.coarse_support if geo else 0.0
             if module is not None:
                 c = self.config
-                geo_log = (module.joint_bilateral_up(coarse, features, domain, cdom, BOX_DEPTH_SIGMA, JBU_FLOOR)
+                gain = torch.empty_like(features[:, :1]) if p else None   # support_gain, in the same pass
+                geo_log = (module.joint_bilateral_up(coarse, features, domain, cdom, BOX_DEPTH_SIGMA, JBU_FLOOR,
+                                                     support_power=p, gain_out=gain)
                            if geo else None)                               # log1p(J), the same to float rounding
+                if gain is not None:
+                    a_gain = gain if a_gain is None else a_gain * gain
                 result = module.kernel_combine(raw, features, coarse_up, c.kernel_size, c.history_kernel_size,
                                                c.band_gain, domain, a_gain, c.shrink_detail, c.shrink_coarse,
                                                0.25 ** (scale - 1), c.shrink_n_max, c.shrink_box, BOX_DEPTH_SIGMA,
@@ -399,7 +415,11 @@ class MultiScaleDenoiser(nn.Module):
                 out = ScaleOutput(result, None, None, None, None)
             else:
                 j = (joint_bilateral_upsample2x(torch.expm1(coarse).clamp_min(0.0), features[:, ch.NORMAL],
-                                                features[:, ch.DEPTH], domain, cdom) if geo else None)
+                                                features[:, ch.DEPTH], domain, cdom, support=bool(p)) if geo else None)
+                if p:
+                    j, support = j
+                    gain = support_gain(support, domain, p)
+                    a_gain = gain if a_gain is None else a_gain * gain
                 out = self._combine_kernel(raw, features, coarse_up, domain, a_gain, scale, j)
         else:
             out = self._combine_direct(raw, features, coarse_up)
