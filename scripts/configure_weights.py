@@ -13,7 +13,8 @@ geometry-aware coarse term ``coarse_geometry`` (true / false: kernel-real-v15 is
 ``--set coarse_geometry=true``) and the foveated composite's geometry-aware steps ``composite_geometry``
 (0-3) and its escaped-pixel rule ``composite_escaped_input`` (true / false), and ``escaped_input``, that rule in
 the full output too (true / false), and the compositor's support gain ``coarse_support`` (its exponent, 0 off:
-kernel-real-v18 is kernel-real-v17 with ``--set coarse_support=0.25``). The output keeps
+kernel-real-v18 is kernel-real-v17 with ``--set coarse_support=0.25``), and ``blank_input`` (true / false: a
+blank-albedo pixel is its accumulated input). The output keeps
 the source's weights and meta record, adds ``meta["configured_from"]`` (the source and the changes)
 and ``meta["name"]``, and never overwrites its source.
 """
@@ -30,11 +31,11 @@ from fovden.model.network import MultiScaleDenoiser, NetworkConfig, load_checkpo
 SETTABLE = ("exposure_key", "shrink_detail", "shrink_coarse", "shrink_box", "energy_window",
             "energy_window_coarsest", "energy_ratio_max", "accumulate_alpha_min", "coarse_geometry",
             "composite_geometry", "composite_escaped_input", "escaped_input",
-            "coarse_support")
+            "coarse_support", "blank_input")
 #: Of those, the integer ones (odd window sizes, the composite's number of geometry-aware steps).
 INTEGER = ("energy_window", "energy_window_coarsest", "composite_geometry")
 #: Of those, the switches (``true`` / ``false``, also ``1`` / ``0``).
-BOOLEAN = ("coarse_geometry", "composite_escaped_input", "escaped_input")
+BOOLEAN = ("coarse_geometry", "composite_escaped_input", "escaped_input", "blank_input")
 BOOLEAN_VALUES = {"true": True, "1": True, "false": False, "0": False}
 
 

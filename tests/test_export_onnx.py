@@ -53,7 +53,7 @@ def exports(tmp_path_factory):
     torch.manual_seed(0)
     config = NetworkConfig(scale_widths=((8, 12, 16), (8, 12), (8, 12), (8,)), accumulate_input=True, energy_window=5,
                            energy_window_coarsest=7, band_gain=True, input_std=True, shrink_detail=2.0,
-                           shrink_coarse=4.0, shrink_box=32.0, coarse_geometry=True)
+                           shrink_coarse=4.0, shrink_box=32.0, coarse_geometry=True, coarse_support=0.25)
     small = root / "small.pt"
     model = MultiScaleDenoiser(config)
     with torch.no_grad():                 # b = sigmoid(4 logit + 3) about 0.05: the detail band gain matters
@@ -302,8 +302,12 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
     geo = coarse_up is not None and m["constants"].get("coarse_geometry", False)   # network_config.coarse_geometry
     if geo:
         assert any(step.startswith("G = min(J,") for step in m["combine"]["steps"])
-        J = joint_bilateral(m, f64, feats, coarse.astype(np.float64), domain, coarse_domain)
+        J, S = joint_bilateral(m, f64, feats, coarse.astype(np.float64), domain, coarse_domain)
         F_kernel = F
+        if "coarse_support" in m["constants"]:              # network_config.coarse_support
+            assert any(step.startswith("g_s = ") for step in m["combine"]["steps"])
+            surf = 1.0 if domain is None else np.clip(1.0 - domain[:, 0:1] - domain[:, 1:2], 0.0, 1.0)
+            a_gain = a_gain * (1.0 - surf * (1.0 - np.clip(S, 0.0, 1.0) ** m["constants"]["coarse_support"]))
     if m["constants"].get("shrink_box", 0.0) > 0:           # network_config.shrink_box, every scale
         F = shrink_box(m, f64, feats, F, var, l_in, domain, coarse_up)
     if geo:   # the compositor and the band shrinkage read G (the box's cap read the plain coarse_up)
@@ -334,7 +338,8 @@ def scale_step(export, scale, features, coarse, domain=None, coarse_domain=None)
 
 def joint_bilateral(m, f64, feats, coarse, domain, coarse_domain):
     """The manifest's joint bilateral upsampling J of the coarser result (network_config.coarse_geometry):
-    (N, 3, h, w), linear; ``domain`` / ``coarse_domain`` the surface domains (None without the mask)."""
+    ``(J (N, 3, h, w) linear, S (N, 1, h, w) its support)``; ``domain`` / ``coarse_domain`` the surface domains
+    (None without the mask)."""
     cst = m["constants"]
     nxy = f64[:, [channel(feats, "normal.X"), channel(feats, "normal.Y")]]
     z = f64[:, [channel(feats, "depth.Z")]]
@@ -362,7 +367,7 @@ def joint_bilateral(m, f64, feats, coarse, domain, coarse_domain):
         return [(i0.astype(int), 1.0 - (src - i0)), (np.minimum(i0 + 1, nc - 1).astype(int), src - i0)]
 
     nx, ny, nz = unit(nxy)
-    num, den = 0.0, 0.0
+    num, den, sup = 0.0, 0.0, 0.0
     for iy, wy in axis_taps(h, geo.shape[-2]):
         for ix, wx in axis_taps(w, geo.shape[-1]):
             tg = geo[:, :, iy][:, :, :, ix]
@@ -377,8 +382,8 @@ def joint_bilateral(m, f64, feats, coarse, domain, coarse_domain):
             if domain is not None:
                 e = e * similarity(tg[:, 3:5], domain)
             wj = b * (e + cst["jbu_floor"])
-            num, den = num + wj * tc, den + wj
-    return num / den
+            num, den, sup = num + wj * tc, den + wj, sup + b * e
+    return num / den, sup
 
 
 def box(x, k):

@@ -446,6 +446,8 @@ def _constants(c) -> dict[str, Any]:
         if c.coarse_geometry:   # joint bilateral upsampling of the coarser result, docs/onnx.md step 4
             out.update(coarse_geometry=True, box_depth_sigma=BOX_DEPTH_SIGMA, box_normal_power=BOX_NORMAL_POWER,
                        box_cap=BOX_CAP, jbu_floor=JBU_FLOOR)
+            if c.coarse_support:   # the compositor's support gain, docs/onnx.md step 4
+                out["coarse_support"] = c.coarse_support
     if c.composite_escaped_input:   # the foveated composite's escaped pixels, docs/onnx.md "Foveated output"
         out["composite_escaped_input"] = True
     if c.escaped_input:   # every output's escaped pixels, docs/onnx.md step 5
@@ -724,6 +726,19 @@ def _geometry_steps(c) -> list[str]:
         "F_kernel = F as the kernel gives it (before the box step below)",
         "G = min(J, max(max(expm1(coarse_up), 0), box_cap * F_kernel))   (per channel; scales 1..N-1: the band "
         "shrinkage's el and the compositor's C read G in place of max(expm1(coarse_up), 0); the box's U does not)",
+        *_support_steps(c),
+    ]
+
+
+def _support_steps(c) -> list[str]:
+    """With ``coarse_support``: the compositor's support gain (filtering.support_gain)."""
+    if not c.coarse_support:
+        return []
+    surf = "clamp(1 - D_i.escaped - D_i.blank, 0, 1)" if c.domain_mask else "1"
+    return [
+        "S = sum_j b_j s_j   (J's taps, without jbu_floor: the share of the bilinear weight on the pixel's surface)",
+        f"g_s = 1 - surf * (1 - clamp(S, 0, 1)^coarse_support),  surf = {surf}   (scales 1..N-1)",
+        "a = a * g_s   (the compositor's a below, after every other gain)",
     ]
 
 

@@ -262,6 +262,19 @@ def escaped_log_input(f: dict[str, torch.Tensor], feats: "FrameFeatures", cfg) -
     return torch.log1p(f["color"] * (feats.exposure / (1.0 + cfg.demod_eps)))
 
 
+def blank_pixels(f: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(N, 1, H, W) bool: the hits whose own albedo is below :data:`BLANK_ALBEDO` in every channel (emitters,
+    black BSDFs: the blank-albedo rule's pixels, :func:`fovden.model.features.unmodulated_albedo`; the surface
+    domain's ``blank`` class at scale 1)."""
+    return (f["depth"] > 0) & (f["albedo"] < BLANK_ALBEDO).all(dim=1, keepdim=True)
+
+
+def blank_radiance(feats: "FrameFeatures") -> torch.Tensor:
+    """(N, 3, H, W) float32: this frame's accumulated input as kept (:func:`keep_acc`, in the input exposure's
+    units), the radiance of a blank-albedo pixel with ``NetworkConfig.blank_input``."""
+    return feats.acc[..., 0:3].permute(0, 3, 1, 2).float()
+
+
 def geometry_composite(layers: dict[int, "LayerResult"], layout: FoveationLayout, guides: dict[int, torch.Tensor],
                        steps: int, jbu) -> tuple[torch.Tensor, int]:
     """The first ``steps`` coarse-to-fine steps of the foveated composite at the layers' own resolutions,
@@ -497,6 +510,8 @@ class TorchBackend(Backend):
         # [radiance (3), depth / depth_scale (1), normal (3), n (1)], planar, then interleaved
         planar = d.new_empty(n, 8, h, w)
         torch.mul(torch.expm1(log_out.float()).clamp_min_(0.0), d, out=planar[:, 0:3])
+        if self.model.config.blank_input:   # a blank-albedo pixel's radiance is its accumulated input
+            planar[:, 0:3] = torch.where(blank_pixels(f), blank_radiance(feats), planar[:, 0:3])
         torch.mul(f["depth"], 1.0 / feats.depth_scale, out=planar[:, 3:4])
         planar[:, 4:7] = f["normal"]
         if feats.length is None:
@@ -625,7 +640,8 @@ class FusedBackend(Backend):
                                       1.0 / feats.exposure,
                                       f["color"] if cfg.escaped_input or (layout is not None
                                                                           and cfg.composite_escaped_input) else None,
-                                      feats.exposure / (1.0 + cfg.demod_eps), cfg.escaped_input)
+                                      feats.exposure / (1.0 + cfg.demod_eps), cfg.escaped_input,
+                                      feats.acc if cfg.blank_input else None)
         return radiance, state
 
     def _jbu(self, coarse_log: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:

@@ -1097,7 +1097,9 @@ inline void drop_non_finite(float* v, float* dq, const float* nr[4], int64_t W, 
 // escaped_color (1, 3, H, W) or None: where the ray escaped (depth <= 0) the base composite is
 // replaced by log1p(escaped_color * color_scale) before the finer layers blend in
 // (NetworkConfig.composite_escaped_input; color_scale = k / (1 + eps)), or with escaped_last after
-// them, so that the output there is the input (NetworkConfig.escaped_input).
+// them, so that the output there is the input (NetworkConfig.escaped_input). blank_acc (1, H, W, 4), the
+// accumulated input as prepare kept it (float32 or float16, [RGB, rms]), or None: with the blank-albedo rule
+// (blank_thresh > 0) a blank pixel's radiance is its RGB (NetworkConfig.blank_input; infer.blank_radiance).
 void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor base, int64_t base_scale,
                       std::vector<torch::Tensor> finer, std::vector<std::vector<int64_t>> boxes,
                       std::vector<int64_t> scales, std::vector<std::vector<int64_t>> regions,
@@ -1105,7 +1107,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
                       torch::Tensor albedo, torch::Tensor normal, torch::Tensor depth, double eps,
                       double depth_scale, c10::optional<torch::Tensor> length, double blank_thresh,
                       double out_scale, c10::optional<torch::Tensor> escaped_color, double color_scale,
-                      bool escaped_last) {
+                      bool escaped_last, c10::optional<torch::Tensor> blank_acc) {
   const int64_t H = radiance.size(2), W = radiance.size(3);
   check_plane(radiance, "radiance", 3, H, W);
   const float* len = nullptr;
@@ -1134,6 +1136,17 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     ecol = escaped_color->data_ptr<float>();
   }
   const float ecs = static_cast<float>(color_scale);
+  const void* bacc = nullptr;   // NetworkConfig.blank_input: the accumulated input, interleaved [RGB, rms]
+  bool bacc_half = false;
+  if (blank_acc.has_value() && blank_acc->defined() && blank_acc->numel() > 0) {
+    TORCH_CHECK(blank_thresh > 0.0, "composite_finish: blank_acc needs the blank-albedo rule (blank_thresh > 0)");
+    TORCH_CHECK(blank_acc->dim() == 4 && blank_acc->size(0) == 1 && blank_acc->size(1) == H && blank_acc->size(2) == W
+                && blank_acc->size(3) == 4 && blank_acc->is_contiguous(),
+                "blank_acc must be a contiguous (1, ", H, ", ", W, ", 4) accumulated input, got ", blank_acc->sizes());
+    bacc_half = blank_acc->scalar_type() == torch::kHalf;
+    TORCH_CHECK(bacc_half || blank_acc->scalar_type() == torch::kFloat32, "blank_acc must be float32 or float16");
+    bacc = blank_acc->data_ptr();
+  }
   // tap tables: base over the whole frame, finer layers over their regions; columns index a
   // blended row (stride 1), rows the layer itself
   Taps bcols = axis_taps(0, static_cast<int>(W), 0, B.scale, B.inv_scale, B.w, 1);
@@ -1222,6 +1235,16 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
             const float d = dr[x] <= 0.f ? esc : ax + e;
             vc[x] = vmax(expm1_(vc[x]), 0.f) * d;
           }
+        }
+      }
+      if (bacc) {   // a blank pixel's radiance: its accumulated input (scalar: blank pixels are few)
+        const float* o = one.data();
+        for (int64_t x = 0; x < W; ++x) {
+          if (o[x] == 0.f) continue;
+          const int64_t q = (row + x) * 4;
+          for (int c = 0; c < 3; ++c)
+            v[c * W + x] = bacc_half ? static_cast<float>(static_cast<const at::Half*>(bacc)[q + c])
+                                     : static_cast<const float*>(bacc)[q + c];
         }
       }
       // the radiance planes and the next frame's history, pixel-interleaved
@@ -2440,7 +2463,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("radii"), py::arg("bands"), py::arg("gaze_x"), py::arg("gaze_y"), py::arg("albedo"),
         py::arg("normal"), py::arg("depth"), py::arg("eps"), py::arg("depth_scale"), py::arg("length"),
         py::arg("blank_thresh"), py::arg("out_scale"), py::arg("escaped_color") = py::none(),
-        py::arg("color_scale") = 1.0, py::arg("escaped_last") = false,
+        py::arg("color_scale") = 1.0, py::arg("escaped_last") = false, py::arg("blank_acc") = py::none(),
         "coarse-to-fine composite, expm1, re-modulation, history packing");
   m.def("kernel_combine", &kernel_combine, py::arg("raw"), py::arg("features"), py::arg("coarse_up"),
         py::arg("k"), py::arg("kh"), py::arg("band_gain") = false, py::arg("domain") = py::none(),

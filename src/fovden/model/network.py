@@ -166,6 +166,12 @@ class NetworkConfig:
                                            # pixel's own surface, so a pixel none of whose coarse pixels lies on its
                                            # surface (a tread's edge row in front of a lit wall) keeps more of its own
                                            # kernel's result; 0: a as the network gives it (the weights before it)
+    blank_input: bool = False              # full and foveated output: every hit whose albedo is blank (below
+                                           # features.BLANK_ALBEDO in every channel: emitters, black BSDFs, filtered as
+                                           # radiance) is its own accumulated input, after every layer (a 1-spp sample of
+                                           # an emitter is its emission, exact; the kernels averaged a small lamp with the
+                                           # wall around it, at half its brightness); needs accumulate_input and
+                                           # unmodulated_blank_albedo; False: the network's result (the weights before it)
     feature_channels: tuple[str, ...] | None = None   # derived from ``history_length`` when None
     coarse_channels: tuple[str, ...] = ch.COARSE_CHANNELS
     output_channels: tuple[str, ...] | None = None   # derived from ``prediction`` when None
@@ -212,6 +218,9 @@ class NetworkConfig:
         if self.coarse_support and not self.coarse_geometry:
             raise CheckpointError("coarse_support (the compositor's support gain) needs coarse_geometry (its support is "
                                   "the joint bilateral upsampling's)")
+        if self.blank_input and not (self.accumulate_input and self.unmodulated_blank_albedo):
+            raise CheckpointError("blank_input (a blank-albedo pixel is its accumulated input) needs accumulate_input "
+                                  "and unmodulated_blank_albedo")
         if not 0 <= self.composite_geometry < self.n_scales:
             raise CheckpointError(f"composite_geometry must be 0 (off) .. {self.n_scales - 1} (every step), "
                                   f"got {self.composite_geometry}")
