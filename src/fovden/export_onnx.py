@@ -452,6 +452,8 @@ def _constants(c) -> dict[str, Any]:
         out["composite_escaped_input"] = True
     if c.escaped_input:   # every output's escaped pixels, docs/onnx.md step 5
         out["escaped_input"] = True
+    if c.blank_input:   # every output's blank-albedo pixels, docs/onnx.md step 5
+        out.update(blank_input=True, blank_albedo=BLANK_ALBEDO)
     if c.composite_geometry:   # the foveated composite's geometry-aware steps, docs/onnx.md "Foveated output"
         out.update(composite_geometry=c.composite_geometry, box_depth_sigma=BOX_DEPTH_SIGMA,
                    box_normal_power=BOX_NORMAL_POWER, jbu_floor=JBU_FLOOR)
