@@ -96,16 +96,14 @@ def test_the_geometry_term_lifts_at_most_to_twice_the_kernel_result():
     assert torch.allclose(g[0, 0, 0], torch.tensor([0.3, 2.0, 5.0, 4.0]))
 
 
-def test_inference_paths_training_and_the_foveated_crops_agree():
-    """With coarse_geometry on, the reference and fused paths and training's unroll compute the same
-    frames, the switch changes them, and a foveated layer's crop equals the full run inside it."""
+def assert_switch_agrees_everywhere(cfg: NetworkConfig, switch: str, off_value) -> None:
+    """With ``cfg`` (its ``switch`` on), the reference and fused paths and training's unroll compute the same
+    frames, setting ``switch`` to ``off_value`` changes them, and a foveated layer's crop equals the full
+    run inside it."""
     from fovden.train.unroll import FrameInputs, unroll
 
-    torch.manual_seed(0)
-    cfg = NetworkConfig(accumulate_input=True, input_std=True, band_gain=True, shrink_detail=2.0,
-                        shrink_coarse=4.0, shrink_box=32.0, widths=(8, 8), coarse_geometry=True)
     model = MultiScaleDenoiser(cfg).eval()
-    off = MultiScaleDenoiser(NetworkConfig.from_dict({**cfg.to_dict(), "coarse_geometry": False})).eval()
+    off = MultiScaleDenoiser(NetworkConfig.from_dict({**cfg.to_dict(), switch: off_value})).eval()
     off.load_state_dict(model.state_dict())
     frames = [_frame(64, 96, seed=t, shift=1.0 if t else 0.0) for t in range(3)]
     ref = FoveatedDenoiser(model=model, full=True, channels_last=False, half_history=False, fused=False)
@@ -119,6 +117,13 @@ def test_inference_paths_training_and_the_foveated_crops_agree():
             assert torch.allclose(b, a, rtol=1e-4, atol=1e-4), f"frame {t}: the fused path differs"
             assert not torch.allclose(a, c, rtol=1e-3, atol=1e-3), f"frame {t}: the switch changes nothing"
     assert_crops_match_full(model)
+
+
+def test_inference_paths_training_and_the_foveated_crops_agree():
+    torch.manual_seed(0)
+    assert_switch_agrees_everywhere(NetworkConfig(accumulate_input=True, input_std=True, band_gain=True,
+                                                  shrink_detail=2.0, shrink_coarse=4.0, shrink_box=32.0,
+                                                  widths=(8, 8), coarse_geometry=True), "coarse_geometry", False)
 
 
 def test_the_fused_upsampling_equals_the_reference():

@@ -5,13 +5,12 @@ pixel's bilinear taps lies on its own surface, the compositor's weight on the co
 import pytest
 import torch
 
-from fovden.infer import FoveatedDenoiser
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.filtering import BOX_DEPTH_SIGMA, JBU_FLOOR, joint_bilateral_upsample2x, support_gain
 from fovden.pyramid import downsample2x
 
-from test_coarse_geometry import _plane
-from test_shrink import _frame, assert_crops_match_full
+from test_coarse_geometry import _plane, assert_switch_agrees_everywhere
+from test_shrink import _frame
 
 
 def _edge(h=16, w=8):
@@ -96,26 +95,8 @@ def test_off_by_default_and_needs_the_geometry_term(checkpoint_without):
 
 
 def test_inference_paths_training_and_the_foveated_crops_agree():
-    """With coarse_support on, the reference and fused paths and training's unroll compute the same
-    frames, the switch changes them, and a foveated layer's crop equals the full run inside it."""
-    from fovden.train.unroll import FrameInputs, unroll
-
     torch.manual_seed(0)
-    cfg = NetworkConfig(accumulate_input=True, input_std=True, band_gain=True, shrink_detail=2.0,
-                        shrink_coarse=4.0, shrink_box=32.0, widths=(8, 8), coarse_geometry=True,
-                        coarse_support=0.25)
-    model = MultiScaleDenoiser(cfg).eval()
-    off = MultiScaleDenoiser(NetworkConfig.from_dict({**cfg.to_dict(), "coarse_support": 0.0})).eval()
-    off.load_state_dict(model.state_dict())
-    frames = [_frame(64, 96, seed=t, shift=1.0 if t else 0.0) for t in range(3)]
-    ref = FoveatedDenoiser(model=model, full=True, channels_last=False, half_history=False, fused=False)
-    fast = FoveatedDenoiser(model=model, full=True, half_history=False)
-    plain = FoveatedDenoiser(model=off, full=True, half_history=False)
-    with torch.no_grad():
-        records = unroll(model, [FrameInputs.from_full_frame(**f) for f in frames])
-        for t, (f, rec) in enumerate(zip(frames, records)):
-            a, b, c = ref(f).radiance, fast(f).radiance, plain(f).radiance
-            assert torch.allclose(a, rec.radiance, rtol=1e-4, atol=1e-5), f"frame {t}: training differs"
-            assert torch.allclose(b, a, rtol=1e-4, atol=1e-4), f"frame {t}: the fused path differs"
-            assert not torch.allclose(a, c, rtol=1e-3, atol=1e-3), f"frame {t}: the switch changes nothing"
-    assert_crops_match_full(model)
+    assert_switch_agrees_everywhere(NetworkConfig(accumulate_input=True, input_std=True, band_gain=True,
+                                                  shrink_detail=2.0, shrink_coarse=4.0, shrink_box=32.0,
+                                                  widths=(8, 8), coarse_geometry=True, coarse_support=0.25),
+                                    "coarse_support", 0.0)
