@@ -7,7 +7,6 @@ import torch
 
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.filtering import BOX_DEPTH_SIGMA, JBU_FLOOR, joint_bilateral_upsample2x, support_gain
-from fovden.pyramid import downsample2x
 
 from test_coarse_geometry import _plane, assert_switch_agrees_everywhere
 from test_shrink import _frame
