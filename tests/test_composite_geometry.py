@@ -206,6 +206,13 @@ def test_the_fused_guides_equal_the_reference():
         for i, g in ref.items():
             got = module.composite_guide(albedo, frame["normal"], frame["depth"], 1.3, i, BLANK_ALBEDO)
             assert got.shape == g.shape and torch.allclose(got, g, rtol=1e-5, atol=1e-6), (h, w, i)
+        # prepare's guides (kernels v63): the same values, from the pyramid's rows, with any boxes
+        boxes = [[0, 0, 8, 8], [2, 2, 6, 6], [0, 0, 0, 0], [0, 0, (w + 7) // 8, (h + 7) // 8]]
+        outs = module.prepare(frame["color"], albedo, frame["normal"], frame["depth"], frame["motion"], None, 1.0,
+                              1.3, 0.01, 0.1, 0.9, boxes, True, 0, True, None, None, 0.0, False,
+                              BLANK_ALBEDO, True, True, 1.0, [1, 2, 3])
+        for i, got in zip((1, 2, 3), outs[-3:]):
+            assert got.shape == ref[i].shape and torch.allclose(got, ref[i], rtol=1e-5, atol=1e-6), (h, w, i, "prepare")
 
 
 def test_escaped_pixels_under_the_finer_layers_are_their_input():

@@ -208,6 +208,8 @@ class FrameFeatures:
             :meth:`FoveatedDenoiser.__call__` sets it on the first frame of a history): the network
             sees ``k * color``, the history state and ``acc`` are kept in those units, and stage 3
             hands the radiance out divided by ``k``.
+        guides: scale -> (1, 5, h, w) :func:`composite_guides`' values as the fused ``prepare`` wrote them
+            for a foveated frame with ``composite_geometry`` (kernels v63); empty: stage 3 builds them.
     """
 
     per_scale: dict[int, torch.Tensor | None]
@@ -217,6 +219,7 @@ class FrameFeatures:
     acc: torch.Tensor | None = None
     domains: dict[int, torch.Tensor | None] | None = None
     exposure: float = 1.0
+    guides: dict[int, torch.Tensor] = field(default_factory=dict)
 
 
 def any_domain(domains: dict[int, torch.Tensor | None] | None, regions) -> dict[int, torch.Tensor | None] | None:
@@ -586,13 +589,17 @@ class FusedBackend(Backend):
         # from the frame's own albedo, which stays as it is: composite_finish applies the rule again
         rule = cfg.unmodulated_blank_albedo
         blank = BLANK_ALBEDO if rule or cfg.reads_domain else 0.0
+        # the foveated composite's guides (composite_geometry) from the pyramid's own rows (kernels v63; a
+        # copy of 5 planes of scale n - 1 and up, unused by a full frame)
+        guide_levels = list(range(n - cfg.composite_geometry, n)) if cfg.reads_domain else []
         outs = self.kernels.prepare(f["color"], f["albedo"], f["normal"], f["depth"], f["motion"],
                                     prev, prev_scale, scale, cfg.demod_eps,
                                     DEPTH_REL_TOL, NORMAL_COS_TOL, boxes, True,
                                     HISTORY_LENGTH_MAX if cfg.history_length else 0,
                                     cfg.demodulate_per_scale, prev_acc, acc,
                                     cfg.accumulate_alpha_min if cfg.accumulate_input else 0.0, cfg.input_std,
-                                    blank, rule, cfg.reads_domain, exposure)
+                                    blank, rule, cfg.reads_domain, exposure, guide_levels)
+        guides = dict(zip(guide_levels, outs[len(outs) - len(guide_levels):])) if guide_levels else {}
         # level i: (1, h, w, C) -> a channels-last (1, C, h, w) view; outs[n]: this frame's n (1, 1, H, W);
         # outs[n + i]: level i's domain (1, 2, h, w) with domain_mask
         pyr = {i: None if regions[i][1] is None else outs[i - 1].permute(0, 3, 1, 2) for i in range(1, n + 1)}
@@ -600,7 +607,8 @@ class FusedBackend(Backend):
         if cfg.reads_domain:
             domains = {i: None if regions[i][1] is None else outs[n + i] for i in range(1, n + 1)}
         return FrameFeatures(pyr, Demodulation(f["albedo"], f["depth"], cfg.demod_eps, blank_rule=rule), scale,
-                             outs[n] if cfg.history_length else None, acc, any_domain(domains, regions), exposure)
+                             outs[n] if cfg.history_length else None, acc, any_domain(domains, regions), exposure,
+                             guides)
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         n, cfg = self.model.n_scales, self.model.config
@@ -613,9 +621,10 @@ class FusedBackend(Backend):
         else:
             base, b = layers[n].log_illum, n
             steps = self.model.config.composite_geometry
-            if steps:   # the guides in one pass each (kernels.composite_guide = composite_guides)
-                guides = {i: self.kernels.composite_guide(f["albedo"], f["normal"], f["depth"], feats.depth_scale, i,
-                                                          BLANK_ALBEDO) for i in range(n - steps, n)}
+            if steps:   # the guides: prepare's, else one pass each (kernels.composite_guide = composite_guides)
+                guides = {i: feats.guides[i] if i in feats.guides else
+                          self.kernels.composite_guide(f["albedo"], f["normal"], f["depth"], feats.depth_scale, i,
+                                                       BLANK_ALBEDO) for i in range(n - steps, n)}
                 base, b = geometry_composite(layers, layout, guides, steps, self._jbu)
             base_scale, gaze = layer_scale(b), layout.gaze
             for i in range(b - 1, 0, -1):

@@ -613,6 +613,8 @@ struct LevelOut {
                                         // accum.relstd (row kStdRow)
   int dom_row = -1;                     // >= 0: the domain rows (FrameInputs::dom_row), written to
   float* dom = nullptr;                 // (2, y1 - y0, x1 - x0), planar (NCHW)
+  float* guide = nullptr;               // (5, H, W) planar, the whole level: infer.composite_guides'
+                                        // [normal.X, normal.Y, depth / scale, escaped, blank] (needs dom_row)
 };
 
 // Per-thread row buffers: two child rows per level above 1, planar.
@@ -705,7 +707,17 @@ void level_row(const FrameInputs& in, const std::vector<LevelOut>& levels, Scrat
         o[x] = 0.5f * (0.5f * ac[2 * x] + 0.5f * ac[2 * x]) + 0.5f * (0.5f * bc[2 * x] + 0.5f * bc[2 * x]);
     }
   }
-  if (store) store_row(levels[k], y, dst, scratch.tmp.data());
+  if (store) {
+    store_row(levels[k], y, dst, scratch.tmp.data());
+    const LevelOut& L = levels[k];
+    if (L.guide != nullptr) {   // the composite's guide of this level: whole rows, 2x2 means as the features
+      const int rows5[5] = {3, 4, 5, in.dom_row, in.dom_row + 1};   // in.dom_row: L.dom_row is set with a box only
+      const int64_t gp = static_cast<int64_t>(L.H) * L.W;
+      for (int c = 0; c < 5; ++c)
+        std::memcpy(L.guide + c * gp + static_cast<int64_t>(y) * L.W, dst + static_cast<int64_t>(rows5[c]) * L.W,
+                    sizeof(float) * L.W);
+    }
+  }
 }
 
 void check_plane(const torch::Tensor& t, const char* name, int64_t c, int64_t h, int64_t w) {
@@ -773,6 +785,12 @@ bool check_acc(const torch::Tensor& t, const char* name, int64_t h, int64_t w) {
 // color_scale k (NetworkConfig.exposure_key, fovden.infer's input exposure): the colour is read as
 // k * color everywhere (features, accumulation, moments); the history state and the accumulated
 // input are kept in those units already (1: the colour as it is, bit for bit).
+//
+// guide_levels (scales, 1-based; needs domain): for each, the whole level's (1, 5, h, w) planar
+// [normal.X, normal.Y, depth / depth_scale, escaped, blank] (fovden.infer.composite_guides, the foveated
+// composite's guide, NetworkConfig.composite_geometry), copied from the level's rows as the pyramid
+// computes them, appended last: composite_guide's values without its own pass over the frame (the
+// same 2x2 means, rounded as the features are).
 std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, torch::Tensor normal,
                                    torch::Tensor depth, torch::Tensor motion, c10::optional<torch::Tensor> prev,
                                    double prev_depth_scale,
@@ -780,7 +798,8 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
                                    std::vector<std::vector<int64_t>> boxes, bool compress, int64_t n_max,
                                    bool per_scale, c10::optional<torch::Tensor> prev_acc,
                                    c10::optional<torch::Tensor> acc_out, double alpha_min, bool moments,
-                                   double blank_thresh, bool blank_rule, bool domain, double color_scale) {
+                                   double blank_thresh, bool blank_rule, bool domain, double color_scale,
+                                   std::vector<int64_t> guide_levels) {
   const int64_t H = color.size(2), W = color.size(3);
   check_plane(color, "color", 3, H, W);
   check_plane(albedo, "albedo", 3, H, W);
@@ -884,6 +903,15 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
     w = (w + 1) / 2;
   }
 
+  std::vector<torch::Tensor> guides;   // infer.composite_guides at the levels asked for (scales, 1-based)
+  for (int64_t g : guide_levels) {
+    TORCH_CHECK(g >= 1 && g <= n, "guide level ", g, " outside 1..", n);
+    TORCH_CHECK(domain, "the composite's guides need the surface domain (domain=True)");
+    LevelOut& L = levels[g - 1];
+    TORCH_CHECK(L.guide == nullptr, "guide level ", g, " given twice");
+    guides.push_back(torch::empty({1, 5, L.H, L.W}, color.options()));
+    L.guide = guides.back().data_ptr<float>();
+  }
   const int top = n - 1;
   at::parallel_for(0, levels[top].H, 1, [&](int64_t begin, int64_t end) {
     Scratch scratch(in.W);
@@ -896,6 +924,7 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
   });
   outputs.push_back(length_plane);
   outputs.insert(outputs.end(), domains.begin(), domains.end());
+  outputs.insert(outputs.end(), guides.begin(), guides.end());
   return outputs;
 }
 
@@ -2457,7 +2486,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("depth_tol"), py::arg("normal_cos"), py::arg("boxes"), py::arg("compress"), py::arg("n_max"),
         py::arg("per_scale"), py::arg("prev_acc") = py::none(), py::arg("acc_out") = py::none(),
         py::arg("alpha_min") = 0.0, py::arg("moments") = false, py::arg("blank_thresh") = 0.0,
-        py::arg("blank_rule") = false, py::arg("domain") = false, py::arg("color_scale") = 1.0, "warp + validity + (accumulation +) features + pyramid + log compression, one pass");
+        py::arg("blank_rule") = false, py::arg("domain") = false, py::arg("color_scale") = 1.0,
+        py::arg("guide_levels") = std::vector<int64_t>{},
+        "warp + validity + (accumulation +) features + pyramid + log compression (+ the composite's guides), one pass");
   m.def("composite_finish", &composite_finish, py::arg("radiance"), py::arg("state"), py::arg("base"),
         py::arg("base_scale"), py::arg("finer"), py::arg("boxes"), py::arg("scales"), py::arg("regions"),
         py::arg("radii"), py::arg("bands"), py::arg("gaze_x"), py::arg("gaze_y"), py::arg("albedo"),
