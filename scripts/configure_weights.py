@@ -13,7 +13,7 @@ geometry-aware coarse term ``coarse_geometry`` (true / false: kernel-real-v15 is
 ``--set coarse_geometry=true``) and the foveated composite's geometry-aware steps ``composite_geometry``
 (0-3) and its escaped-pixel rule ``composite_escaped_input`` (true / false), and ``escaped_input``, that rule in
 the full output too (true / false), and the compositor's support gain ``coarse_support`` (its exponent, 0 off:
-kernel-real-v18 is kernel-real-v17 with ``--set coarse_support=0.25``), and ``blank_input`` (true / false: a
+kernel-real-v18 is kernel-real-v17 with ``--set coarse_support=0.25``; it creates light at 1920x1080), and ``blank_input`` (true / false: a
 blank-albedo pixel is its accumulated input). The output keeps
 the source's weights and meta record, adds ``meta["configured_from"]`` (the source and the changes)
 and ``meta["name"]``, and never overwrites its source.
