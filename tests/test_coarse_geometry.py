@@ -126,6 +126,17 @@ def test_inference_paths_training_and_the_foveated_crops_agree():
                                                   widths=(8, 8), coarse_geometry=True), "coarse_geometry", False)
 
 
+def jbu_features(h: int, w: int) -> torch.Tensor:
+    """(1, 12, h, w) channels-last network features for the upsampling's tests: a random frame's normal.X/Y
+    and depth.Z in channels 3-5, and a near block (depth 0.4) whose borders are occlusion edges."""
+    frame = _frame(h, w, seed=h, shift=0.0)
+    feats = torch.zeros(1, 12, h, w)
+    feats[:, 3:5] = frame["normal"][:, :2]
+    feats[:, 5:6] = frame["depth"]
+    feats[:, 5:6, 5:9, 3:12] = 0.4
+    return feats.contiguous(memory_format=torch.channels_last)
+
+
 def test_the_fused_upsampling_equals_the_reference():
     """kernels.joint_bilateral_up = log1p(filtering.joint_bilateral_upsample2x) to float rounding: odd and
     even sizes, channels-last features, with and without the domains (given or 2x2-averaged)."""
@@ -138,12 +149,7 @@ def test_the_fused_upsampling_equals_the_reference():
         pytest.skip("fused kernels unavailable")
     g = torch.Generator().manual_seed(3)
     for h, w in ((17, 23), (16, 24)):
-        frame = _frame(h, w, seed=h, shift=0.0)
-        feats = torch.zeros(1, 12, h, w)
-        feats[:, 3:5] = frame["normal"][:, :2]
-        feats[:, 5:6] = frame["depth"]
-        feats[:, 5:6, 5:9, 3:12] = 0.4                          # a near block: occlusion edges
-        feats = feats.contiguous(memory_format=torch.channels_last)
+        feats = jbu_features(h, w)
         coarse = torch.log1p(torch.rand(1, 3, (h + 1) // 2, (w + 1) // 2, generator=g) * 5.0)
         u = torch.rand(1, 1, h, w, generator=g)               # one class a pixel: escaped, blank or surface
         domain = torch.cat(((u < 0.2).float(), ((u >= 0.2) & (u < 0.4)).float()), dim=1)

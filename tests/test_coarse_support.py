@@ -8,8 +8,7 @@ import torch
 from fovden.model import MultiScaleDenoiser, NetworkConfig
 from fovden.model.filtering import BOX_DEPTH_SIGMA, JBU_FLOOR, joint_bilateral_upsample2x, support_gain
 
-from test_coarse_geometry import _plane, assert_switch_agrees_everywhere
-from test_shrink import _frame
+from test_coarse_geometry import _plane, assert_switch_agrees_everywhere, jbu_features
 
 
 def _edge(h=16, w=8):
@@ -61,12 +60,7 @@ def test_the_fused_gain_equals_the_reference():
         pytest.skip("fused kernels unavailable")
     g = torch.Generator().manual_seed(5)
     for h, w in ((17, 23), (16, 24)):
-        frame = _frame(h, w, seed=h, shift=0.0)
-        feats = torch.zeros(1, 12, h, w)
-        feats[:, 3:5] = frame["normal"][:, :2]
-        feats[:, 5:6] = frame["depth"]
-        feats[:, 5:6, 5:9, 3:12] = 0.4
-        feats = feats.contiguous(memory_format=torch.channels_last)
+        feats = jbu_features(h, w)
         coarse = torch.log1p(torch.rand(1, 3, (h + 1) // 2, (w + 1) // 2, generator=g) * 5.0)
         u = torch.rand(1, 1, h, w, generator=g)
         domain = torch.cat(((u < 0.2).float(), ((u >= 0.2) & (u < 0.4)).float()), dim=1)
