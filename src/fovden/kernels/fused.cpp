@@ -1200,6 +1200,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination, then radiance, of one row
     std::vector<float> tmp(3 * static_cast<size_t>(widest) + 8);   // + 8: upsample_cols' block loads
     std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W)), dq(static_cast<size_t>(W));
+    std::vector<float> dmod(static_cast<size_t>(W));   // d of one channel's row
     std::vector<float> one(bt > 0.f ? static_cast<size_t>(W) : 0);   // 1 where the albedo is blank
     std::vector<float> fix;   // drop_non_finite's normal / length rows, sized on first use
     for (int64_t y = begin; y < end; ++y) {
@@ -1240,31 +1241,36 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       if (ecol && escaped_last) escaped_input();
       const int64_t row = y * W;
       const float* dr = dep + row;
-      if (bt > 0.f) {   // the rule's mask: a hit below bt in every channel
+      // locals, not the closure's references: with them GCC 12 left the loops below scalar ("no vectype")
+      const float bt_ = bt, e_ = e, esc_ = esc;
+      if (bt_ > 0.f) {   // the rule's mask: a hit below bt in every channel (selects, so it vectorises)
         const float *a0 = alb + row, *a1 = alb + plane + row, *a2 = alb + 2 * plane + row;
         #pragma omp simd
         for (int64_t x = 0; x < W; ++x)
-          one[x] = ((a0[x] < bt) & (a1[x] < bt) & (a2[x] < bt) & (dr[x] > 0.f)) ? 1.f : 0.f;
+          one[x] = (a0[x] < bt_ ? 1.f : 0.f) * (a1[x] < bt_ ? 1.f : 0.f) * (a2[x] < bt_ ? 1.f : 0.f)
+                   * (dr[x] > 0.f ? 1.f : 0.f);
       }
-      for (int c = 0; c < 3; ++c) {   // max(expm1(.), 0) * d, in place
+      for (int c = 0; c < 3; ++c) {   // max(expm1(.), 0) * d, in place: d first, then one loop of expm1_
         const float* a = alb + c * plane + row;
         float* vc = v.data() + c * W;
-        if (bt > 0.f) {
+        float* dc = dmod.data();
+        if (bt_ > 0.f) {
           const float* o = one.data();
           #pragma omp simd
           for (int64_t x = 0; x < W; ++x) {
-            const float ax = o[x] != 0.f ? 1.f : a[x];   // features.unmodulated_albedo
-            const float d = dr[x] <= 0.f ? esc : ax + e;
-            vc[x] = vmax(expm1_(vc[x]), 0.f) * d;
+            const float ax = a[x];   // loaded unconditionally so the selects are if-convertible
+            const float ar = o[x] != 0.f ? 1.f : ax;   // features.unmodulated_albedo
+            dc[x] = dr[x] <= 0.f ? esc_ : ar + e_;
           }
         } else {
           #pragma omp simd
           for (int64_t x = 0; x < W; ++x) {
-            const float ax = a[x];   // loaded unconditionally so the select is if-convertible
-            const float d = dr[x] <= 0.f ? esc : ax + e;
-            vc[x] = vmax(expm1_(vc[x]), 0.f) * d;
+            const float ax = a[x];
+            dc[x] = dr[x] <= 0.f ? esc_ : ax + e_;
           }
         }
+        #pragma omp simd
+        for (int64_t x = 0; x < W; ++x) vc[x] = vmax(expm1_(vc[x]), 0.f) * dc[x];
       }
       if (bacc) {   // a blank pixel's radiance: its accumulated input (scalar: blank pixels are few)
         const float* o = one.data();
