@@ -178,6 +178,12 @@ inline void write_outputs(const float* const src[8], float* const dst[3], int64_
 template <typename T> inline T vmax(T a, T b) { return a < b ? b : a; }
 template <typename T> inline T vmin(T a, T b) { return b < a ? b : a; }
 
+// A loop-invariant switch as a float (1 or 0) for the selects inside vectorised loops: GCC 12 leaves a
+// loop scalar when a select's condition is a bool or int parameter ("no vectype for stmt"), not when
+// it is a float comparison. Test it as on(f) (f != 0); the selected values are the bool's.
+inline float flag(bool b) { return b ? 1.f : 0.f; }
+inline bool on(float f) { return f != 0.f; }
+
 inline float bits_to_float(int32_t i) { float f; std::memcpy(&f, &i, 4); return f; }
 inline int32_t float_to_bits(float f) { int32_t i; std::memcpy(&i, &f, 4); return i; }
 
@@ -1917,15 +1923,16 @@ void combine_down_up(const CombineSetup& S, CombineWork& W, int ci) {
 // the band gain) and into W.ga the compositor weight (1 - (1 - a) g_a) a_gain, with
 // g = band^2 / (band^2 + lambda var_F + 1e-12) of the luminances of D = f - low_pass(f) and
 // E = low_pass(f) - max(expm1(coarse), 0) (filtering.band_shrinkage; 1 where its lambda is 0).
-void shrink_gains(const CombineSetup& S, CombineWork& W, const float* st, const float* u0, const float* u1,
-                  float l0, float l1) {
+// (noinline, as geo_cap_row: inlined into combine_finish, GCC 12 left its loop scalar, "no vectype")
+__attribute__((noinline)) void shrink_gains(const CombineSetup& S, CombineWork& W, const float* st,
+                                            const float* u0, const float* u1, float l0, float l1) {
   const int64_t w = S.w;
   const float *f0 = st, *f1 = st + w, *f2 = st + 2 * w;
   const float *sa = st + 7 * w, *sb = st + 8 * w, *var = st + 9 * w, *ag = st + 10 * w;
   const float *c0 = W.coarse.data(), *c1 = c0 + w, *c2 = c0 + 2 * w;
   float *gb = W.gb.data(), *ga = W.ga.data();
   const float lam_b = S.lam_b, lam_a = S.lam_a;
-  const bool band = S.band;
+  const float band = flag(S.band);
   #pragma omp simd
   for (int64_t x = 0; x < w; ++x) {
     const float p0 = u0[x] * l0 + u1[x] * l1;
@@ -1934,10 +1941,23 @@ void shrink_gains(const CombineSetup& S, CombineWork& W, const float* st, const 
     const float d = luma(f0[x] - p0, f1[x] - p1, f2[x] - p2);
     const float e = luma(p0 - vmax(expm1_(c0[x]), 0.f), p1 - vmax(expm1_(c1[x]), 0.f), p2 - vmax(expm1_(c2[x]), 0.f));
     const float d2 = d * d, e2 = e * e;
-    const float g_b = lam_b > 0.f ? d2 / (d2 + lam_b * var[x] + 1e-12f) : 1.f;
-    const float g_a = lam_a > 0.f ? e2 / (e2 + lam_a * var[x] + 1e-12f) : 1.f;
-    gb[x] = band ? sb[x] * g_b : g_b;
+    const float v = var[x];   // loaded unconditionally, so the selects are if-convertible
+    const float g_b = lam_b > 0.f ? d2 / (d2 + lam_b * v + 1e-12f) : 1.f;
+    const float g_a = lam_a > 0.f ? e2 / (e2 + lam_a * v + 1e-12f) : 1.f;
+    const float b = sb[x];   // loaded unconditionally (a stage plane: always readable)
+    gb[x] = on(band) ? b * g_b : g_b;
     ga[x] = (1.f - (1.f - sa[x]) * g_a) * ag[x];
+  }
+}
+
+// One channel row of the geometry-aware coarse term: cu = log1p(min(J, max(coarse, cap f))), J and
+// coarse read as log1p values (cu in place). Its own function, not inlined: inlined into
+// combine_finish, GCC 12 left the loop scalar ("no vectype for stmt"), as a function it is vectorised.
+__attribute__((noinline)) void geo_cap_row(float* cu, const float* jg, const float* f, float cap, int64_t w) {
+  #pragma omp simd
+  for (int64_t x = 0; x < w; ++x) {
+    const float j = vmax(expm1_(jg[x]), 0.f), k = vmax(expm1_(cu[x]), 0.f), fc = cap * f[x];
+    cu[x] = log1p_pos(vmin(j, vmax(k, fc)));
   }
 }
 
@@ -1958,16 +1978,10 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
     gather_row(S.coarse, y, 0, S.w, 0, 3, W.coarse.data(), w);
     if (S.has_geo) {
       gather_row(S.cgeo, y, 0, S.w, 0, 3, W.cg.data(), w);
-      const float* fk = S.box ? st + 11 * w : st;
+      const int64_t fk = S.box ? 11 * w : 0;   // the kernel's f before the box step, else f
       const float cap = S.box_cap;
-      for (int c = 0; c < 3; ++c) {
-        float* cu = W.coarse.data() + c * w;
-        const float* jg = W.cg.data() + c * w;
-        const float* f = fk + c * w;
-        #pragma omp simd
-        for (int64_t x = 0; x < w; ++x)
-          cu[x] = log1p_pos(vmin(vmax(expm1_(jg[x]), 0.f), vmax(vmax(expm1_(cu[x]), 0.f), cap * f[x])));
-      }
+      for (int c = 0; c < 3; ++c)
+        geo_cap_row(W.coarse.data() + c * w, W.cg.data() + c * w, st + fk + c * w, cap, w);
     }
     const int i0 = S.rows.off[y], i1 = i0 + S.rows.step[y];
     u0 = W.up_row(S, i0);
@@ -1980,7 +1994,7 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
     a = W.ga.data();
     sb = W.gb.data();
   }
-  const bool band = S.band || (S.has_coarse && S.shrink);
+  const float band = flag(S.band || (S.has_coarse && S.shrink));
   for (int c = 0; c < 3; ++c) {
     const float* f = st + c * w;
     const float* hv = st + (3 + c) * w;
@@ -1993,7 +2007,8 @@ void combine_finish(const CombineSetup& S, CombineWork& W, int y, float* out) {
       for (int64_t x = 0; x < w; ++x) {
         const float lp = t0[x] * l0 + t1[x] * l1;
         const float cl = vmax(expm1_(cu[x]), 0.f);
-        const float drop = band ? (1.f - sb[x]) * (f[x] - lp) : 0.f;   // 0: the plain compositor's bits
+        const float b = sb[x];   // loaded unconditionally (a stage plane: always readable)
+        const float drop = on(band) ? (1.f - b) * (f[x] - lp) : 0.f;   // 0: the plain compositor's bits
         const float cv = vmax(f[x] - a[x] * lp + a[x] * cl - drop, 0.f);
         const float rv = cv + alpha[x] * (hv[x] - cv);
         o[x] = log1p_pos(vmax(rv, 0.f));
@@ -2361,18 +2376,20 @@ torch::Tensor joint_bilateral_up(torch::Tensor coarse, torch::Tensor features, c
                       *pgy = rgy.data(), *piz = riz.data(), *pde = rde.data(), *pdb = rdb.data();
           float *q0 = n0.data(), *q1 = n1.data(), *q2 = n2.data(), *qd = den.data(), *qs = sup.data();
           const int wi = static_cast<int>(w);
+          const float domf = flag(dom), esc_bil = flag(escaped_bilinear), right = flag(bq != 0);
           #pragma omp simd
           for (int x = 0; x < wi; ++x) {
             const int q = r32 + txv[x];
-            const float wx = bq ? fxw[x] : 1.f - fxw[x];
+            const float fw = fxw[x];
+            const float wx = on(right) ? fw : 1.f - fw;
             float wn = vmin(vmax(c5[q] * pnz[x] + (c4[q] * pny[x] + c3[q] * pnx[x]), 0.f), 1.f);
             for (int k = 0; k < kBoxNormalSquarings; ++k) wn = wn * wn;
             const float pred = pz[x] + pgx[x] * oxv[x] + pgy[x] * oy;
             float sj = wn * exp_neg(-std::fabs(c6[q] - pred) * piz[x]);
             const float e = c7[q] - pde[x], bb = c8[q] - pdb[x];
             const float ds = 1.f - 0.5f * ((std::fabs(e) + std::fabs(bb)) + std::fabs(e + bb));
-            sj = dom ? sj * ds : sj;
-            sj = (escaped_bilinear & !(pz[x] > 0.f)) ? 1.f : sj;   // an escaped pixel: bilinear
+            sj = on(domf) ? sj * ds : sj;
+            sj = (on(esc_bil) & !(pz[x] > 0.f)) ? 1.f : sj;   // an escaped pixel: bilinear
             const float b = wy * wx;
             const float wj = b * (sj + fl);
             q0[x] += wj * c0[q];
