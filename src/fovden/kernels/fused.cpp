@@ -1249,12 +1249,15 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       const float* dr = dep + row;
       // locals, not the closure's references: with them GCC 12 left the loops below scalar ("no vectype")
       const float bt_ = bt, e_ = e, esc_ = esc;
+      float blanks = 0.f;   // the row's blank pixels (exact: at most W, an integer below 2^24)
       if (bt_ > 0.f) {   // the rule's mask: a hit below bt in every channel (selects, so it vectorises)
         const float *a0 = alb + row, *a1 = alb + plane + row, *a2 = alb + 2 * plane + row;
-        #pragma omp simd
-        for (int64_t x = 0; x < W; ++x)
+        #pragma omp simd reduction(+:blanks)
+        for (int64_t x = 0; x < W; ++x) {
           one[x] = (a0[x] < bt_ ? 1.f : 0.f) * (a1[x] < bt_ ? 1.f : 0.f) * (a2[x] < bt_ ? 1.f : 0.f)
                    * (dr[x] > 0.f ? 1.f : 0.f);
+          blanks += one[x];
+        }
       }
       for (int c = 0; c < 3; ++c) {   // max(expm1(.), 0) * d, in place: d first, then one loop of expm1_
         const float* a = alb + c * plane + row;
@@ -1278,7 +1281,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
         #pragma omp simd
         for (int64_t x = 0; x < W; ++x) vc[x] = vmax(expm1_(vc[x]), 0.f) * dc[x];
       }
-      if (bacc) {   // a blank pixel's radiance: its accumulated input (scalar: blank pixels are few)
+      if (bacc && blanks > 0.f) {   // a blank pixel's radiance: its accumulated input (scalar: blank pixels are few)
         const float* o = one.data();
         for (int64_t x = 0; x < W; ++x) {
           if (o[x] == 0.f) continue;
