@@ -11,7 +11,7 @@ re-modulation of ``composite_finish`` and three loops of ``kernel_combine`` and
 ``joint_bilateral_up`` that way, 2-3x slower than their vector form (BENCHMARKS.md). The script
 compiles ``fused.cpp`` with the flags :mod:`fovden.kernels` uses (``_CFLAGS``, this CPU's
 ``-march=native``) plus ``-fopt-info-vec-optimized``, and names every pragma whose loop (the
-pragma's next 8 lines) has no "loop vectorized" note. Exit status 1 when there is one, 0 when
+pragma's next 8 lines, up to the next pragma) has no "loop vectorized" note. Exit status 1 when there is one, 0 when
 none. Scalar loops without the pragma (tails, per-pixel fix-ups) are not checked.
 
 Needs a C++ compiler and torch's headers (the venv ``make setup`` builds); writes only a temporary
@@ -56,11 +56,12 @@ def scalar_pragmas(source: Path, report: str) -> list[tuple[int, str]]:
     name = re.escape(source.name)
     done = {int(m.group(1)) for m in re.finditer(rf"{name}:(\d+):\d+: optimized: loop vectorized", report)}
     lines = source.read_text().splitlines()
+    pragmas = [i for i, text in enumerate(lines, start=1) if text.strip().startswith("#pragma omp simd")]
     out = []
-    for i, text in enumerate(lines, start=1):
-        if text.strip().startswith("#pragma omp simd"):
-            if not any(i + k in done for k in range(1, REACH + 1)):
-                out.append((i + 1, lines[i].strip() if i < len(lines) else ""))
+    for j, i in enumerate(pragmas):
+        end = min(i + REACH, pragmas[j + 1] - 1 if j + 1 < len(pragmas) else i + REACH)   # not the next loop's
+        if not any(k in done for k in range(i + 1, end + 1)):
+            out.append((i + 1, lines[i].strip() if i < len(lines) else ""))
     return out
 
 
