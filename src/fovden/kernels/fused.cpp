@@ -1207,7 +1207,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
     std::vector<float> tmp(3 * static_cast<size_t>(widest) + 8);   // + 8: upsample_cols' block loads
     std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W)), dq(static_cast<size_t>(W));
     std::vector<float> dmod(static_cast<size_t>(W));   // d of one channel's row
-    std::vector<float> one(bt > 0.f ? static_cast<size_t>(W) : 0);   // 1 where the albedo is blank
+    std::vector<float> one(static_cast<size_t>(W), 0.f);   // 1 where the albedo is blank (all 0 without the rule)
     std::vector<float> fix;   // drop_non_finite's normal / length rows, sized on first use
     for (int64_t y = begin; y < end; ++y) {
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
@@ -1247,7 +1247,8 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       if (ecol && escaped_last) escaped_input();
       const int64_t row = y * W;
       const float* dr = dep + row;
-      // locals, not the closure's references: with them GCC 12 left the loops below scalar ("no vectype")
+      // locals rather than the closure's references, and d in a loop of its own: so GCC 12 vectorises the
+      // loops below (one loop over the references, selects and expm1_ together ran scalar, "no vectype")
       const float bt_ = bt, e_ = e, esc_ = esc;
       float blanks = 0.f;   // the row's blank pixels (exact: at most W, an integer below 2^24)
       if (bt_ > 0.f) {   // the rule's mask: a hit below bt in every channel (selects, so it vectorises)
@@ -1263,20 +1264,12 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
         const float* a = alb + c * plane + row;
         float* vc = v.data() + c * W;
         float* dc = dmod.data();
-        if (bt_ > 0.f) {
-          const float* o = one.data();
-          #pragma omp simd
-          for (int64_t x = 0; x < W; ++x) {
-            const float ax = a[x];   // loaded unconditionally so the selects are if-convertible
-            const float ar = o[x] != 0.f ? 1.f : ax;   // features.unmodulated_albedo
-            dc[x] = dr[x] <= 0.f ? esc_ : ar + e_;
-          }
-        } else {
-          #pragma omp simd
-          for (int64_t x = 0; x < W; ++x) {
-            const float ax = a[x];
-            dc[x] = dr[x] <= 0.f ? esc_ : ax + e_;
-          }
+        const float* o = one.data();
+        #pragma omp simd
+        for (int64_t x = 0; x < W; ++x) {
+          const float ax = a[x];   // loaded unconditionally so the selects are if-convertible
+          const float ar = o[x] != 0.f ? 1.f : ax;   // features.unmodulated_albedo (o is 0 without the rule)
+          dc[x] = dr[x] <= 0.f ? esc_ : ar + e_;
         }
         #pragma omp simd
         for (int64_t x = 0; x < W; ++x) vc[x] = vmax(expm1_(vc[x]), 0.f) * dc[x];
