@@ -56,6 +56,37 @@ def test_clean_layers_are_returned_unchanged():
         assert n == 0 and clean is x
 
 
+@pytest.mark.parametrize("layer", LAYER_NAMES)
+def test_the_clean_check_agrees_with_the_rules_value_by_value(layer):
+    """sanitize_layer skips its masks when one reduction says a buffer is clean; a single bad value
+    anywhere (each special value of every rule, and the values just inside the bounds) must still be
+    found and replaced, and a buffer whose values are all inside the bounds returned as it is."""
+    channels = {"color": 3, "albedo": 3, "normal": 3, "depth": 1, "motion": 2}[layer]
+    big = torch.finfo(torch.float32).max
+    specials = [NAN, INF, -INF, -1e-30, -1.0, DEPTH_INFINITE, 2 * DEPTH_INFINITE, MOTION_LIMIT, -MOTION_LIMIT,
+                2 * MOTION_LIMIT, -2 * MOTION_LIMIT, big, -big, 0.0, -0.0]
+    base = torch.rand(1, channels, 5, 7) + 0.5
+    for v in specials:
+        x = base.clone()
+        x[0, channels - 1, 3, 4] = v
+        y = x.clone()
+        got, n = sanitize_layer(layer, x)
+        torch.testing.assert_close(x, y, rtol=0, atol=0, equal_nan=True)   # the input is never written
+        if layer in ("color", "albedo"):
+            bad = not (math.isfinite(v) and v >= 0)
+        elif layer == "depth":
+            bad = not (math.isfinite(v) and 0 <= v < DEPTH_INFINITE)
+        elif layer == "normal":
+            bad = not math.isfinite(v)
+        else:
+            bad = not (math.isfinite(v) and abs(v) <= MOTION_LIMIT)
+        assert n == int(bad), f"{layer}: value {v}"
+        if not bad:
+            assert got is x
+        else:
+            assert torch.isfinite(got).all() and torch.equal(got[0, :, :3], x[0, :, :3])
+
+
 # ------------------------------------------------------------------------------ the denoiser
 
 def _frames(width=64, height=48, n=5, seed=0):
