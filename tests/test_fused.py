@@ -122,7 +122,9 @@ def test_prepare_equals_reference_features_pyramid_and_crops(fused, size, histor
     prev_scale = 1.7                       # the state keeps depth / its frame's depth scale
     if history is not None:
         n_prev = torch.randint(1, HISTORY_LENGTH_MAX + 1, (1, 1, h, w), generator=torch.Generator().manual_seed(3))
-        prev = torch.cat([torch.rand(1, 3, h, w) * 2, _frame(h, w, seed=2)["depth"] * (1.02 / prev_scale),
+        # seeded: drawn from the global generator, a rare draw put a rounding difference just past atol (1 run in 300)
+        radiance = torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(4)) * 2
+        prev = torch.cat([radiance, _frame(h, w, seed=2)["depth"] * (1.02 / prev_scale),
                           _frame(h, w, seed=1)["normal"], n_prev.float()], dim=1).to(history)
         prev8 = prev.permute(0, 2, 3, 1).contiguous()   # (1, H, W, 8), n in the 8th slot
     scale = frame_depth_scale(f["depth"])

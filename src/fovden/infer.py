@@ -265,6 +265,15 @@ def escaped_log_input(f: dict[str, torch.Tensor], feats: "FrameFeatures", cfg) -
     return torch.log1p(f["color"] * (feats.exposure / (1.0 + cfg.demod_eps)))
 
 
+def escaped_radiance(f: dict[str, torch.Tensor], feats: "FrameFeatures", cfg) -> torch.Tensor:
+    """(N, 3, H, W) ``max(k color / (1 + eps), 0) (1 + eps)``: an escaped pixel's re-modulated output under
+    ``NetworkConfig.escaped_input``, its own input (in the input exposure's units, as the state keeps it):
+    what ``max(expm1(escaped_log_input), 0) d`` gives to float rounding, without the round trip through the
+    log domain (kernels v68 compute the same in ``composite_finish``)."""
+    e = 1.0 + cfg.demod_eps
+    return (f["color"] * (feats.exposure / e)).clamp_min(0.0) * e
+
+
 def blank_pixels(f: dict[str, torch.Tensor]) -> torch.Tensor:
     """(N, 1, H, W) bool: the hits whose own albedo is below :data:`BLANK_ALBEDO` in every channel (emitters,
     black BSDFs: the blank-albedo rule's pixels, :func:`fovden.model.features.unmodulated_albedo`; the surface
@@ -506,13 +515,14 @@ class TorchBackend(Backend):
 
     def finish(self, layers, layout, f, feats, state_dtype) -> tuple[torch.Tensor, torch.Tensor]:
         log_out = layers[1].log_illum if layout is None else self._composite(layers, layout, f, feats)
-        if self.model.config.escaped_input:   # an escaped pixel's output is its input, full or foveated
-            log_out = torch.where(f["depth"] <= 0, escaped_log_input(f, feats, self.model.config), log_out)
         d = feats.demod.tensor
         n, _, h, w = d.shape
         # [radiance (3), depth / depth_scale (1), normal (3), n (1)], planar, then interleaved
         planar = d.new_empty(n, 8, h, w)
         torch.mul(torch.expm1(log_out.float()).clamp_min_(0.0), d, out=planar[:, 0:3])
+        if self.model.config.escaped_input:   # an escaped pixel's output is its input, full or foveated
+            planar[:, 0:3] = torch.where(f["depth"] <= 0, escaped_radiance(f, feats, self.model.config),
+                                         planar[:, 0:3])
         if self.model.config.blank_input:   # a blank-albedo pixel's radiance is its accumulated input
             planar[:, 0:3] = torch.where(blank_pixels(f), blank_radiance(feats), planar[:, 0:3])
         torch.mul(f["depth"], 1.0 / feats.depth_scale, out=planar[:, 3:4])
