@@ -49,27 +49,6 @@ constexpr float kLumR = 0.2126f, kLumG = 0.7152f, kLumB = 0.0722f;
 constexpr int kState = 8;   // history state, pixel-interleaved: radiance RGB, depth, normal XYZ, n (0
                             // without the history length)
 
-// The rows [0, n) of one thread's task: blocks of `block` rows dealt round-robin to `tasks` tasks.
-// A foveated frame's extra work (the boxes' features, the finer layers' blend) lies in the rows
-// near the gaze, all of which at::parallel_for's contiguous ranges give to one thread at a corner.
-struct RowDeal {
-  int64_t n, block, task, tasks;
-  template <class G> void each(G&& g) const {
-    for (int64_t b0 = task * block; b0 < n; b0 += tasks * block)
-      for (int64_t y = b0; y < std::min(n, b0 + block); ++y) g(y);
-  }
-};
-
-// f(RowDeal) once per thread (at::parallel_for over the thread count; serial where nested). Every
-// row is computed the same way whichever task it falls to, so the results do not depend on it.
-template <class F> void parallel_rows(int64_t n, int64_t block, F&& f) {
-  const int64_t blocks = (n + block - 1) / block;
-  const int64_t tasks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), blocks));
-  at::parallel_for(0, tasks, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t t = begin; t < end; ++t) f(RowDeal{n, block, t, tasks});
-  });
-}
-
 // ------------------------------------------------------------------------------------ prepare
 
 // Everything one full-resolution feature row needs (pointers to NCHW planes).
@@ -275,16 +254,13 @@ inline float expm1_(float x) {
 // Per-thread workspace of one full-resolution row, structure of arrays (SIMD-friendly).
 struct RowWork {
   explicit RowWork(int W)
-      : o00(W), dx(W), dy(W), on(W), wx(W), wy(W), inb(W), h(8 * static_cast<size_t>(W)), alb(3 * static_cast<size_t>(W)),
-        acc(4 * static_cast<size_t>(W)) {}
+      : o00(W), dx(W), dy(W), on(W), wx(W), wy(W), inb(W), h(8 * static_cast<size_t>(W)), alb(3 * static_cast<size_t>(W)) {}
   std::vector<int32_t> o00, dx, dy;       // top-left tap (float offset in the state), +1 column / +1 row (0 off-frame)
   std::vector<int32_t> on;                // the nearest tap (history length only)
   std::vector<float> wx, wy;              // bilinear fractions (east, south)
   std::vector<float> inb;                 // 1 where the previous position is on screen
   std::vector<float> h;                   // (8, W) warped history planes: 7 bilinear, n nearest
   std::vector<float> alb;                 // (3, W) the row's albedo after the blank-albedo rule (blank_row)
-  std::vector<float> acc;                 // (W, 4) the previous accumulated input at the history's taps, when
-                                          // history_taps blends it (acc_with_taps)
 };
 
 // Row y's albedo, channel c, as d is made of it: the blank-albedo rule's (RowWork::alb, written by
@@ -305,33 +281,6 @@ inline const float* row_albedo(const FrameInputs& in, const RowWork& r, int y, i
 // (nearbyint, Vectorized::round), which the + 1.5 * 2^23 of the floor below already computes.
 inline __m256 load8(const float* p) { return _mm256_loadu_ps(p); }
 inline __m256 load8(const at::Half* p) { return _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p))); }
-
-inline __m128 load4(const float* p) { return _mm_loadu_ps(p); }
-inline __m128 load4(const at::Half* p) { return _mm_cvtph_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(p))); }
-inline void store4(float* p, __m128 v) { _mm_storeu_ps(p, v); }
-inline void store4(at::Half* p, __m128 v) {
-  _mm_storel_epi64(reinterpret_cast<__m128i*>(p), _mm_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT));
-}
-
-// Whether history_taps blends the previous accumulated input at its own taps (into RowWork::acc, for
-// accumulate_row): with one, kept in the state's dtype (fovden.infer keeps both in state_dtype).
-inline bool acc_with_taps(const FrameInputs& in) {
-  return in.alpha_min > 0.f && in.prev != nullptr && in.prev_acc != nullptr && in.acc_half == in.prev_half;
-}
-
-// Bilinear blend of pixel j's 4-value accumulated input at its history taps: the state's offsets
-// halved (o00 = (y0 W + x0) kState -> (y0 W + x0) 4; dx, dy likewise), history_taps' blend.
-template <typename T>
-inline __m128 acc_blend(const T* prev_acc, const RowWork& r, int j) {
-  const T* p00 = prev_acc + r.o00[j] / 2;
-  const T* p10 = p00 + r.dy[j] / 2;
-  const int dx = r.dx[j] / 2;
-  const __m128 a = load4(p00), b = load4(p00 + dx), c = load4(p10), d = load4(p10 + dx);
-  const __m128 w = _mm_set1_ps(r.wx[j]);
-  const __m128 top = _mm_fmadd_ps(w, _mm_sub_ps(b, a), a);
-  const __m128 bottom = _mm_fmadd_ps(w, _mm_sub_ps(d, c), c);
-  return _mm_fmadd_ps(_mm_set1_ps(r.wy[j]), _mm_sub_ps(bottom, top), top);
-}
 
 template <typename T, bool Length>
 void history_taps(const FrameInputs& in, int y, RowWork& r) {
@@ -376,9 +325,6 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
   // channels instead of 7 gathers from 7 planes (float16: one 16-byte load and a conversion)
   float* hp[7];
   for (int c = 0; c < 7; ++c) hp[c] = r.h.data() + static_cast<int64_t>(c) * W;
-  // the previous accumulated input at the same taps (acc_with_taps; accumulate_row reads r.acc): its
-  // offsets are the state's halved (4 values a pixel instead of 8), the blend acc_taps' own
-  const T* pacc = acc_with_taps(in) ? static_cast<const T*>(in.prev_acc) : nullptr;
   int x = 0;
 #if defined(__AVX2__) && defined(__FMA__)
   // 8 pixels at a time: one 8-channel bilinear blend per pixel, then a transpose to the planes
@@ -399,13 +345,11 @@ void history_taps(const FrameInputs& in, int y, RowWork& r) {
       const __m256 top = _mm256_fmadd_ps(w, _mm256_sub_ps(b, a), a);
       const __m256 bottom = _mm256_fmadd_ps(w, _mm256_sub_ps(d, c), c);
       acc[k] = _mm256_fmadd_ps(_mm256_set1_ps(r.wy[j]), _mm256_sub_ps(bottom, top), top);
-      if (pacc != nullptr) store4(r.acc.data() + static_cast<int64_t>(j) * 4, acc_blend(pacc, r, j));
     }
     transpose8(acc);
     for (int c = 0; c < 7; ++c) _mm256_storeu_ps(hp[c] + x, acc[c]);
   }
 #endif
-  for (int j = x; pacc != nullptr && j < W; ++j) store4(r.acc.data() + static_cast<int64_t>(j) * 4, acc_blend(pacc, r, j));
   for (; x < W; ++x) {   // the same operations, one pixel at a time
     const T* p00 = prev + r.o00[x];
     const T* p01 = p00 + r.dx[x];
@@ -441,6 +385,12 @@ inline const float* hs7(const RowWork& r, int W) { return r.h.data() + static_ca
 // history was rejected, so acc = color exactly there (weight 1). The illumination features f[0..2]
 // become acc (divided by d here without per-scale demodulation), and acc_out keeps acc with the
 // finite-history rule (non-finite -> 0; float16 saturating at 65504, as fovden.infer.keep_acc).
+inline __m128 load4(const float* p) { return _mm_loadu_ps(p); }
+inline __m128 load4(const at::Half* p) { return _mm_cvtph_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(p))); }
+inline void store4(float* p, __m128 v) { _mm_storeu_ps(p, v); }
+inline void store4(at::Half* p, __m128 v) {
+  _mm_storel_epi64(reinterpret_cast<__m128i*>(p), _mm_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT));
+}
 
 // Bilinear blend of a pixel's 4-value accumulated input at its history taps (history_taps' blend).
 template <typename T>
@@ -477,7 +427,6 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
   const int W = in.W;
   const int64_t row = static_cast<int64_t>(y) * W;
   const T* prev = in.prev != nullptr ? static_cast<const T*>(in.prev_acc) : nullptr;
-  const bool pre = acc_with_taps(in);   // history_taps has blended prev at its taps into r.acc
   T* out = static_cast<T*>(in.acc_out) + row * 4;
   const float* nl = in.length_out + row;
   const float* col[3] = {in.color[0] + row, in.color[1] + row, in.color[2] + row};
@@ -494,9 +443,7 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
   // vectorised lerp (base + coeff (end - start), coeff = w or w - 1), the kept values transposed back
   for (; x + 4 <= W; x += 4) {
     __m128 h[4];
-    for (int k = 0; k < 4; ++k)
-      h[k] = pre ? _mm_loadu_ps(r.acc.data() + static_cast<int64_t>(x + k) * 4)
-                 : prev != nullptr ? acc_taps(prev, r, x + k, down) : zero;
+    for (int k = 0; k < 4; ++k) h[k] = prev != nullptr ? acc_taps(prev, r, x + k, down) : zero;
     _MM_TRANSPOSE4_PS(h[0], h[1], h[2], h[3]);
     const __m128 alpha = prev != nullptr ? _mm_max_ps(_mm_div_ps(one, _mm_loadu_ps(nl + x)), amin) : one;
     const __m128 low = _mm_cmplt_ps(alpha, halfv);
@@ -525,8 +472,7 @@ void accumulate_row(const FrameInputs& in, int y, const RowWork& r, float* const
   }
   for (; x < W; ++x) {   // the same operations, one pixel at a time
     alignas(16) float h[4] = {0.f, 0.f, 0.f, 0.f};
-    if (pre) _mm_store_ps(h, _mm_loadu_ps(r.acc.data() + static_cast<int64_t>(x) * 4));
-    else if (prev != nullptr) _mm_store_ps(h, acc_taps(prev, r, x, down));
+    if (prev != nullptr) _mm_store_ps(h, acc_taps(prev, r, x, down));
     const float alpha = prev != nullptr ? vmax(1.f / nl[x], in.alpha_min) : 1.f;
     const bool low = alpha < 0.5f;
     const bool escaped = dep[x] <= 0.f;
@@ -973,14 +919,14 @@ std::vector<torch::Tensor> prepare(torch::Tensor color, torch::Tensor albedo, to
     L.guide = guides.back().data_ptr<float>();
   }
   const int top = n - 1;
-  parallel_rows(levels[top].H, 1, [&](const RowDeal& rows) {
+  at::parallel_for(0, levels[top].H, 1, [&](int64_t begin, int64_t end) {
     Scratch scratch(in.W);
     for (int s = 0; s < 2; ++s) {
       scratch.rows[s].resize(n);
       for (int k = 0; k < n; ++k) scratch.rows[s][k].resize(static_cast<size_t>(levels[k].W) * in.nrow);
     }
     std::vector<float> row(static_cast<size_t>(levels[top].W) * in.nrow);
-    rows.each([&](int64_t y) { level_row(in, levels, scratch, top, static_cast<int>(y), row.data(), true); });
+    for (int64_t y = begin; y < end; ++y) level_row(in, levels, scratch, top, static_cast<int>(y), row.data(), true);
   });
   outputs.push_back(length_plane);
   outputs.insert(outputs.end(), domains.begin(), domains.end());
@@ -1258,14 +1204,14 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
   const float* nrm = normal.data_ptr<float>();
   const float* dep = depth.data_ptr<float>();
   const int64_t plane = H * W;
-  parallel_rows(H, 8, [&](const RowDeal& rows) {
+  at::parallel_for(0, H, 4, [&](int64_t begin, int64_t end) {
     std::vector<float> v(3 * static_cast<size_t>(W));   // (3, W) log-illumination, then radiance, of one row
     std::vector<float> tmp(3 * static_cast<size_t>(widest) + 8);   // + 8: upsample_cols' block loads
     std::vector<float> u(static_cast<size_t>(W)), wgt(static_cast<size_t>(W)), dq(static_cast<size_t>(W));
     std::vector<float> dmod(static_cast<size_t>(W));   // d of one channel's row
     std::vector<float> one(static_cast<size_t>(W), 0.f);   // 1 where the albedo is blank (all 0 without the rule)
     std::vector<float> fix;   // drop_non_finite's normal / length rows, sized on first use
-    rows.each([&](int64_t y) {
+    for (int64_t y = begin; y < end; ++y) {
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
       for (int c = 0; c < 3; ++c) upsample_cols(bcols, tmp.data() + c * B.w, v.data() + c * W);
       // an escaped pixel is its own input, log1p(k color / (1 + eps)): under the finer layers, or last
@@ -1366,7 +1312,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       float* const outs[3] = {out + row, out + plane + row, out + 2 * plane + row};
       if (half_state) write_outputs(planes, outs, W, static_cast<at::Half*>(st) + row * kState, os);
       else write_outputs(planes, outs, W, static_cast<float*>(st) + row * kState, os);
-    });
+    }
     stream_fence();
   });
 }
