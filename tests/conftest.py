@@ -8,6 +8,20 @@ import pytest
 import torch
 
 
+@pytest.fixture(autouse=True)
+def _seeded_generators():
+    """Every test starts from the same global random state (torch, numpy, random), so that a test's
+    draws do not depend on which tests ran before it: a draw that fails a tolerance fails every run,
+    not one run in a few hundred (a history buffer drawn from the global generator once did)."""
+    import random
+
+    import numpy as np
+
+    random.seed(0)
+    np.random.seed(0)
+    torch.manual_seed(0)
+
+
 @pytest.fixture
 def make_sequence(tmp_path):
     """Factory: ``make_sequence(name="seq", width=48, height=32, frames=4, **kw)`` -> path of a
