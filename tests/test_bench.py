@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from fovden.bench import (TARGET_OIDN_FRACTION, TARGET_SPEEDUP_CENTRE, TARGET_SPEEDUP_CORNER, BenchConfig,
-                          ModeResult, evaluate_targets, format_report, run_bench)
+                          BenchResult, ModeResult, evaluate_targets, format_report, run_bench)
 from fovden.cli import main
 from fovden.synthetic import synthetic_frame
 from fovden.warp import backward_warp
@@ -77,6 +77,24 @@ def test_targets_known_answers():
     # without OIDN there is no OIDN target
     assert [t.name for t in evaluate_targets({k: modes[k] for k in ("full", "foveated-corner")})] == [
         "speedup full/foveated, gaze corner"]
+
+
+def test_paired_speedup_is_the_median_of_per_frame_ratios():
+    # a machine that is 3x slower in the last two cycles: every cycle's full frame is 10x its corner
+    # frame, but the corner's median (100 ms) comes from the fast phase and the full's (3000 ms) from
+    # the slow one, so the ratio of medians says 30x
+    full = ModeResult("full", 3000.0, 1000.0, 3300.0, 3, times_ms=[1000.0, 3300.0, 3000.0])
+    corner = ModeResult("foveated-corner", 100.0, 100.0, 300.0, 3, times_ms=[100.0, 100.0, 300.0])   # ratios 10, 33, 10
+    modes = {"full": full, "foveated-corner": corner}
+    machine = {"cpu": "test", "torch": torch.__version__, "torch_threads": 1}
+    res = BenchResult(BenchConfig(width=W, height=H), machine, "test", modes, evaluate_targets(modes))
+    assert res.speedup("full", "foveated-corner") == pytest.approx(30.0)
+    assert res.paired_speedup("full", "foveated-corner") == pytest.approx(10.0)
+    assert res.to_dict()["speedups_paired"]["full_over_foveated_corner"] == pytest.approx(10.0)
+    assert res.to_dict()["speedups_paired"]["full_over_foveated_centre"] is None   # no centre mode
+    assert "foveated-corner 10.00x" in format_report(res)
+    corner.times_ms = [100.0, 100.0]                   # frame counts differ: no pairing
+    assert res.paired_speedup("full", "foveated-corner") is None
 
 
 def test_cli_writes_json(tmp_path, capsys):

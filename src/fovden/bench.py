@@ -147,6 +147,8 @@ class ModeResult:
         core_bound: :meth:`FoveationLayout.speedup_bound` (no halos), foveated modes only.
         peak_mem_mb: CUDA: peak allocated memory of this mode; CPU: process peak RSS so far.
         gaze: gaze point (pixels) of a foveated mode.
+        times_ms: wall ms of each timed frame, in frame order (the fovden modes are timed
+            interleaved, so index t of two of them was measured within one cycle of frames).
     """
 
     name: str
@@ -160,6 +162,7 @@ class ModeResult:
     core_bound: float | None = None
     peak_mem_mb: float | None = None
     gaze: tuple[float, float] | None = None
+    times_ms: list[float] = field(default_factory=list)
 
     @property
     def halo_bound(self) -> float | None:
@@ -194,6 +197,17 @@ class BenchResult:
         a, b = self.modes.get(num), self.modes.get(den)
         return None if a is None or b is None else a.median_ms / b.median_ms
 
+    def paired_speedup(self, num: str, den: str) -> float | None:
+        """The median over frames t of ``modes[num].times_ms[t] / modes[den].times_ms[t]``: each ratio
+        of two frames timed within one interleaved cycle (seconds apart), so a machine whose speed
+        drifts over minutes (a shared VM: 2x within a session here) moves both alike; the ratio of
+        medians (:meth:`speedup`) mixes frames of different phases. None if either mode is missing
+        or their frame counts differ."""
+        a, b = self.modes.get(num), self.modes.get(den)
+        if a is None or b is None or not a.times_ms or len(a.times_ms) != len(b.times_ms):
+            return None
+        return statistics.median(x / y for x, y in zip(a.times_ms, b.times_ms))
+
     def to_dict(self) -> dict[str, Any]:
         modes = {}
         for name, m in self.modes.items():
@@ -212,6 +226,10 @@ class BenchResult:
                 "oidn_fast_over_foveated_corner": self.speedup("oidn-fast", "foveated-corner"),
                 "svgf_over_foveated_centre": self.speedup("svgf", "foveated-centre"),
                 "svgf_over_foveated_corner": self.speedup("svgf", "foveated-corner"),
+            },
+            "speedups_paired": {
+                "full_over_foveated_centre": self.paired_speedup("full", "foveated-centre"),
+                "full_over_foveated_corner": self.paired_speedup("full", "foveated-corner"),
             },
             "targets": [asdict(t) for t in self.targets],
         }
@@ -328,7 +346,7 @@ def _fovden_modes(plan: list[tuple[str, Gaze, bool, str]], den: FoveatedDenoiser
         out[name] = ModeResult(name, statistics.median(tm), min(tm), max(tm), len(tm), stages,
                                whole_px=st[-1][1], computed_px=st[-1][2], core_bound=st[-1][3],
                                peak_mem_mb=_peak_mem_mb(device),
-                               gaze=None if isinstance(gaze, list) else gaze)
+                               gaze=None if isinstance(gaze, list) else gaze, times_ms=list(tm))
     return out
 
 
@@ -339,7 +357,7 @@ def _oidn_mode(quality: str, cfg: BenchConfig, device: torch.device) -> ModeResu
     with OIDNDenoiser(quality=quality, device=device, num_threads=cfg.threads) as oidn:
         times = _time_mode(lambda f: oidn(f["color"], f["albedo"], f["normal"]), cfg, device)
     return ModeResult(f"oidn-{quality}", statistics.median(times), min(times), max(times), len(times),
-                      peak_mem_mb=_peak_mem_mb(device))
+                      peak_mem_mb=_peak_mem_mb(device), times_ms=list(times))
 
 
 def _svgf_mode(cfg: BenchConfig, device: torch.device) -> ModeResult:
@@ -350,7 +368,7 @@ def _svgf_mode(cfg: BenchConfig, device: torch.device) -> ModeResult:
     svgf = SVGFDenoiser()
     times = _time_mode(svgf, cfg, device)
     return ModeResult("svgf", statistics.median(times), min(times), max(times), len(times),
-                      peak_mem_mb=_peak_mem_mb(device))
+                      peak_mem_mb=_peak_mem_mb(device), times_ms=list(times))
 
 
 # ---------------------------------------------------------------------------------- the run
@@ -572,6 +590,12 @@ def format_report(res: BenchResult) -> str:
             cells = [f"{r.stages_ms[c]:.1f} ({100 * r.stages_ms[c] / tot:.0f}%)" if c in r.stages_ms else "-"
                      for c in cols]
             lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {tot:.1f} |")
+    paired = [(n, res.paired_speedup("full", n)) for n in ("foveated-centre", "foveated-corner")]
+    paired = [(n, v) for n, v in paired if v is not None]
+    if paired:
+        lines += ["", "Speed-up over full as the median of per-frame ratios (full and foveated frames of one "
+                  "interleaved cycle, seconds apart; robust to a machine whose speed drifts): "
+                  + ", ".join(f"{n} {v:.2f}x" for n, v in paired)]
     lines += _runtime_table(res)
     if res.targets:
         lines += ["", "| target (issue #6) | measured | goal | result |", "|---|---:|---|---|"]
