@@ -269,7 +269,7 @@ def escaped_radiance(f: dict[str, torch.Tensor], feats: "FrameFeatures", cfg) ->
     """(N, 3, H, W) ``max(k color / (1 + eps), 0) (1 + eps)``: an escaped pixel's re-modulated output under
     ``NetworkConfig.escaped_input``, its own input (in the input exposure's units, as the state keeps it):
     what ``max(expm1(escaped_log_input), 0) d`` gives to float rounding, without the round trip through the
-    log domain (kernels v68 compute the same in ``composite_finish``)."""
+    log domain (kernels v71 and later compute the same in ``composite_finish``)."""
     e = 1.0 + cfg.demod_eps
     return (f["color"] * (feats.exposure / e)).clamp_min(0.0) * e
 

@@ -1275,9 +1275,9 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
         #pragma omp simd
         for (int64_t x = 0; x < W; ++x) vc[x] = vmax(expm1_(vc[x]), 0.f) * dc[x];
       }
-      if (ecol && escaped_last) {   // an escaped pixel's radiance, last: its input, max(k color, 0) (1 + eps) / (1 + eps)
-        // (escaped_input): the value the log-domain round trip max(expm1(log1p(k color / (1 + eps))), 0) (1 + eps)
-        // gives to float rounding, without a log1p and an expm1 for every pixel of a row with sky (kernels v68)
+      if (ecol && escaped_last) {   // escaped_input: an escaped pixel's radiance, set last, is its input
+        // max(k color / (1 + eps), 0) (1 + eps), what the log-domain round trip max(expm1(log1p(.)), 0) (1 + eps)
+        // gives to float rounding, without a log1p for every pixel of a row with sky (kernels v71)
         int any = 0;
         #pragma omp simd reduction(+:any)
         for (int64_t x = 0; x < W; ++x) any += dr[x] <= 0.f ? 1 : 0;
