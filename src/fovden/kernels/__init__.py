@@ -26,7 +26,7 @@ from pathlib import Path
 
 _SOURCE = Path(__file__).with_name("fused.cpp")
 #: Bump with any change of fused.cpp's interface (part of the build's cache key).
-_VERSION = 72
+_VERSION = 73
 #: Compiled for the CPU it runs on (``-march=native``: AVX2/AVX-512 gathers and selects); the
 #: CPU model is part of the cache key so a shared home directory never runs another CPU's build.
 _CFLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-trapping-math", "-fno-math-errno", "-fopenmp"]

@@ -1115,6 +1115,14 @@ inline void drop_non_finite(float* v, float* dq, const float* nr[4], int64_t W, 
   }
 }
 
+// Whether a row of depth holds an escaped pixel (depth <= 0): a reduction, so it vectorises.
+inline bool row_has_escaped(const float* depth_row, int64_t W) {
+  int any = 0;
+  #pragma omp simd reduction(+:any)
+  for (int64_t x = 0; x < W; ++x) any += depth_row[x] <= 0.f ? 1 : 0;
+  return any > 0;
+}
+
 }  // namespace
 
 // Composite the layers coarse to fine in log-illumination, invert the compression, re-modulate,
@@ -1215,12 +1223,10 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       blend_rows(B, brows, static_cast<int>(y), tmp.data());
       for (int c = 0; c < 3; ++c) upsample_cols(bcols, tmp.data() + c * B.w, v.data() + c * W);
       // an escaped pixel is its own input, log1p(k color / (1 + eps)): under the finer layers, or last
-      auto escaped_input = [&]() {
+      if (ecol && !escaped_last) {   // composite_escaped_input: under the finer layers, log1p(k color / (1 + eps))
         const float* dr0 = dep + y * W;
-        int any = 0;
-        #pragma omp simd reduction(+:any)
-        for (int64_t x = 0; x < W; ++x) any += dr0[x] <= 0.f ? 1 : 0;
-        for (int c = 0; any > 0 && c < 3; ++c) {
+        const bool any = row_has_escaped(dr0, W);
+        for (int c = 0; any && c < 3; ++c) {
           const float* cc = ecol + c * plane + y * W;
           float* vc = v.data() + c * W;
           #pragma omp simd
@@ -1229,8 +1235,7 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
             vc[x] = dr0[x] <= 0.f ? in : vc[x];
           }
         }
-      };
-      if (ecol && !escaped_last) escaped_input();
+      }
       const float dyg = static_cast<float>(y) + 0.5f - gy;
       for (size_t j = 0; j < layers.size(); ++j) {
         const Layer& L = layers[j];
@@ -1278,11 +1283,9 @@ void composite_finish(torch::Tensor radiance, torch::Tensor state, torch::Tensor
       if (ecol && escaped_last) {   // escaped_input: an escaped pixel's radiance, set last, is its input
         // max(k color / (1 + eps), 0) (1 + eps), what the log-domain round trip max(expm1(log1p(.)), 0) (1 + eps)
         // gives to float rounding, without a log1p for every pixel of a row with sky (kernels v71)
-        int any = 0;
-        #pragma omp simd reduction(+:any)
-        for (int64_t x = 0; x < W; ++x) any += dr[x] <= 0.f ? 1 : 0;
         const float ecs_ = ecs;
-        for (int c = 0; any > 0 && c < 3; ++c) {
+        const bool any = row_has_escaped(dr, W);
+        for (int c = 0; any && c < 3; ++c) {
           const float* cc = ecol + c * plane + row;
           float* vc = v.data() + c * W;
           #pragma omp simd
